@@ -1,0 +1,70 @@
+"""The onboard control core: setpoint guard, sliding-mode controller and tilt allocator.
+
+Consumes: :class:`~onboard.estimate.StateEstimate` (each control tick) and
+:class:`~onboard.setpoint.Setpoint6` (whenever a new reference arrives).
+Publishes: :class:`ActuatorCommand` - rotor-speed and tilt commands with the SMC and
+allocation reports behind them.
+
+Pure: the caller owns the clock and calls :meth:`FlightController.update` at
+``SMC_RATE_HZ``. The mode and failsafe state machine and the MAVLink surface wrap this core.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from onboard.allocation import AllocationResult, Allocator
+from onboard.estimate import StateEstimate
+from onboard.params import onboard_params
+from onboard.setpoint import Setpoint6
+from onboard.smc import SlidingModeController, SmcOutput
+from tiltswarm.params import ParamTable
+
+
+class ActuatorCommand(NamedTuple):
+    """Commands for the three rotors [rad/s] and the three tilt servos [rad]."""
+
+    rotor_speed_rad_s: tuple[float, float, float]
+    tilt_rad: tuple[float, float, float]
+    allocation: AllocationResult
+    smc: SmcOutput
+
+
+class FlightController:
+    """SMC + allocation with a guard that keeps the last valid setpoint."""
+
+    def __init__(self, params: ParamTable | None = None) -> None:
+        self.params = params if params is not None else onboard_params()
+        self.smc = SlidingModeController(self.params)
+        self.allocator = Allocator.from_params(self.params)
+        self.setpoint = Setpoint6()
+        self.rejected_setpoints = 0
+        self.last_rejection: str | None = None
+
+    @property
+    def rate_hz(self) -> int:
+        return int(self.params["SMC_RATE_HZ"])
+
+    def set_param(self, name: str, value: float) -> float:
+        """Change one parameter (validated) and reconfigure the controller and allocator."""
+        v = self.params.set(name, value)
+        self.smc.configure(self.params)
+        self.allocator = Allocator.from_params(self.params)
+        return v
+
+    def set_setpoint(self, sp: Setpoint6) -> str | None:
+        """Take a new setpoint. A setpoint with a NaN or infinite field is refused: the last
+        valid one stays, the refusal is counted, and the reason is returned."""
+        bad = sp.invalid_field()
+        if bad is not None:
+            self.rejected_setpoints += 1
+            self.last_rejection = f"setpoint rejected: {bad} is not finite"
+            return self.last_rejection
+        self.setpoint = sp
+        return None
+
+    def update(self, est: StateEstimate) -> ActuatorCommand:
+        """One control tick."""
+        out = self.smc.update(est, self.setpoint)
+        alloc = self.allocator.allocate(out.wrench)
+        return ActuatorCommand(alloc.rotor_speed_rad_s, alloc.tilt_rad, alloc, out)

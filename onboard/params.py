@@ -1,0 +1,64 @@
+"""Declared parameters of the flight software.
+
+``SMC_`` - sliding-mode controller (eq. 15-17, 21-23): one sliding-surface slope ``LAM``
+(lambda), one reaching gain ``K`` and one boundary-layer width ``BL`` per channel, the
+airframe model the controller assumes, and the loop rate. The paper's gains are the defaults:
+lambda = 1.4 (position), 1.3 (attitude); k = 1 (x, y), 1.5 (z), 2.5 (attitude).
+
+``MIX_`` - control allocation: the airframe geometry the allocator assumes and its limits.
+
+The boundary-layer widths make every channel's reaching law linear inside the layer with a
+corner at k / BL = 20 rad/s (``docs/smc.md``); ``BL = 0`` gives the pure ``sgn`` law.
+"""
+
+from __future__ import annotations
+
+from tiltswarm.params import Ordering, ParamSpec, ParamTable
+
+#: The six channels of the inner loop, in the order of the paper's output y = (xi, eta).
+CHANNELS: tuple[str, ...] = ("X", "Y", "Z", "ROLL", "PITCH", "YAW")
+_CHANNEL_UNITS = ("m", "m", "m", "rad", "rad", "rad")
+_PAPER_LAMBDA = (1.4, 1.4, 1.4, 1.3, 1.3, 1.3)
+_PAPER_K = (1.0, 1.0, 1.5, 2.5, 2.5, 2.5)
+_DEFAULT_BL = (0.05, 0.05, 0.075, 0.125, 0.125, 0.125)
+
+
+def _channel_specs() -> list[ParamSpec]:
+    specs: list[ParamSpec] = []
+    for ch, unit, lam, k, bl in zip(
+        CHANNELS, _CHANNEL_UNITS, _PAPER_LAMBDA, _PAPER_K, _DEFAULT_BL, strict=True
+    ):
+        name = ch.lower()
+        specs += [
+            ParamSpec(f"SMC_{ch}_LAM", lam, 0.01, 100.0, "1/s", f"{name} sliding-surface slope"),
+            ParamSpec(f"SMC_{ch}_K", k, 0.0, 1000.0, f"{unit}/s^2", f"{name} reaching gain"),
+            ParamSpec(f"SMC_{ch}_BL", bl, 0.0, 100.0, f"{unit}/s",
+                      f"{name} boundary-layer width (0: sgn)"),
+        ]  # fmt: skip
+    return specs
+
+
+ONBOARD_SPECS: tuple[ParamSpec, ...] = (
+    *_channel_specs(),
+    ParamSpec("SMC_MASS", 1.5, 0.05, 100.0, "kg", "mass the controller assumes"),
+    ParamSpec("SMC_JXX", 0.030, 1e-5, 10.0, "kg m^2", "roll inertia the controller assumes"),
+    ParamSpec("SMC_JYY", 0.031, 1e-5, 10.0, "kg m^2", "pitch inertia the controller assumes"),
+    ParamSpec("SMC_JZZ", 0.059, 1e-5, 10.0, "kg m^2", "yaw inertia the controller assumes"),
+    ParamSpec("SMC_ATT_MAX", 0.6, 0.0, 1.2, "rad", "roll / pitch setpoint limit"),
+    ParamSpec("SMC_FORCE_LAW", 0, 0, 1, "",
+              "0: exact force inversion of eq. 7; 1: eq. 21-23 as printed", integer=True),
+    ParamSpec("SMC_RATE_HZ", 400, 50, 2000, "Hz", "onboard control-loop rate", integer=True),
+    ParamSpec("MIX_ARM", 0.30, 0.02, 5.0, "m", "arm length l0 the allocator assumes"),
+    ParamSpec("MIX_KT", 1.2e-5, 1e-9, 1e-2, "N/(rad/s)^2", "thrust constant k_t"),
+    ParamSpec("MIX_KD", 1.9e-7, 0.0, 1e-3, "N m/(rad/s)^2", "drag-torque constant k_d"),
+    ParamSpec("MIX_W_MIN", 150.0, 0.0, 10000.0, "rad/s", "lowest rotor speed commanded"),
+    ParamSpec("MIX_W_MAX", 1100.0, 1.0, 10000.0, "rad/s", "highest rotor speed commanded"),
+    ParamSpec("MIX_TILT_MAX", 0.785, 0.01, 1.57, "rad", "largest tilt commanded"),
+)  # fmt: skip
+
+ONBOARD_ORDERINGS = (Ordering("MIX_W_MIN", "MIX_W_MAX"),)
+
+
+def onboard_params(**overrides: float) -> ParamTable:
+    """The flight software's parameter table, with optional overrides by name."""
+    return ParamTable(ONBOARD_SPECS, overrides, ONBOARD_ORDERINGS)

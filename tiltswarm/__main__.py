@@ -1,0 +1,3 @@
+from tiltswarm.cli import main
+
+raise SystemExit(main())
