@@ -92,19 +92,17 @@ class SlidingModeController:
             est.yaw_rate_rad_s - erate[2],
         )
         ff = (acc[0], acc[1], acc[2], eacc[0], eacc[1], eacc[2])
-        s = [0.0] * 6
-        v = [0.0] * 6
-        lam, k, bl = self._lam, self._k, self._bl
-        for i in range(6):
-            si = ed[i] + lam[i] * e[i]
-            s[i] = si
-            w = bl[i]
-            if w > 0.0:
-                r = si / w
+        s = []
+        v = []
+        for ei, edi, ffi, lam, k, bl in zip(e, ed, ff, self._lam, self._k, self._bl, strict=True):
+            si = edi + lam * ei
+            s.append(si)
+            if bl > 0.0:
+                r = si / bl
                 sw = -1.0 if r < -1.0 else (1.0 if r > 1.0 else r)
             else:
                 sw = (si > 0.0) - (si < 0.0)
-            v[i] = -k[i] * sw + ff[i] - lam[i] * ed[i]
+            v.append(-k * sw + ffi - lam * edi)
         m = self._mass
         fn, fe, fd = m * v[0], m * v[1], m * (v[2] - GRAVITY_M_S2)
         phi, theta, psi = est.roll_rad, est.pitch_rad, est.yaw_rad

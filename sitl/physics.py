@@ -319,7 +319,7 @@ class TricopterPhysics:
         self._rk4(wr)
         self.steps += 1
         self.time_s = self.steps * self.dt
-        if self._ground:
+        if self._ground and (self.on_ground or self._s[2] >= 0.0):
             self._ground_contact(wr)
 
     def _rk4(self, wr: tuple[float, ...]) -> None:
@@ -356,7 +356,7 @@ class TricopterPhysics:
     def _ground_contact(self, wr: tuple[float, ...]) -> None:
         """Ground plane at down = 0: no penetration; resting contact stops the vehicle."""
         s = self._s
-        if s[2] < 0.0:
+        if s[2] < 0.0:  # lifted off
             self.on_ground = False
             return
         if not self.on_ground:
