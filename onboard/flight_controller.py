@@ -18,6 +18,7 @@ from onboard.estimate import StateEstimate
 from onboard.params import onboard_params
 from onboard.setpoint import Setpoint6
 from onboard.smc import SlidingModeController, SmcOutput
+from tiltswarm.airframe import GRAVITY_M_S2
 from tiltswarm.params import ParamTable
 
 
@@ -62,6 +63,15 @@ class FlightController:
             return self.last_rejection
         self.setpoint = sp
         return None
+
+    def blind_descent(self, descent_accel_m_s2: float = 0.5) -> ActuatorCommand:
+        """Level, torque-free thrust a little below hover: how a vehicle whose estimate froze
+        comes down (it cannot close any loop)."""
+        m = self.params["SMC_MASS"]
+        wrench = (0.0, 0.0, -m * (GRAVITY_M_S2 - descent_accel_m_s2), 0.0, 0.0, 0.0)
+        alloc = self.allocator.allocate(wrench)
+        smc = SmcOutput(wrench, (0.0,) * 6, (0.0,) * 6)
+        return ActuatorCommand(alloc.rotor_speed_rad_s, alloc.tilt_rad, alloc, smc)
 
     def update(self, est: StateEstimate) -> ActuatorCommand:
         """One control tick."""

@@ -62,3 +62,43 @@ ONBOARD_ORDERINGS = (Ordering("MIX_W_MIN", "MIX_W_MAX"),)
 def onboard_params(**overrides: float) -> ParamTable:
     """The flight software's parameter table, with optional overrides by name."""
     return ParamTable(ONBOARD_SPECS, overrides, ONBOARD_ORDERINGS)
+
+
+#: Commander (modes, failsafes, fault detection), battery and logging parameters.
+COMMANDER_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("FS_GCS_TIMEOUT", 3.0, 0.2, 120.0, "s",
+              "ground-station heartbeat lost this long -> failsafe hold"),
+    ParamSpec("FS_GCS_LAND_T", 5.0, 0.0, 600.0, "s", "failsafe hold this long -> land"),
+    ParamSpec("FS_SP_TIMEOUT", 1.0, 0.05, 60.0, "s", "offboard setpoint lost this long -> hold"),
+    ParamSpec("FS_BAT_LOW_PCT", 15.0, 0.0, 90.0, "%", "battery below this -> land"),
+    ParamSpec("FENCE_ENABLE", 1, 0, 1, "", "1: clamp setpoints to the geofence box",
+              integer=True),
+    ParamSpec("FENCE_N_MIN", -200.0, -1e4, 1e4, "m", "geofence, lowest north"),
+    ParamSpec("FENCE_N_MAX", 200.0, -1e4, 1e4, "m", "geofence, highest north"),
+    ParamSpec("FENCE_E_MIN", -200.0, -1e4, 1e4, "m", "geofence, lowest east"),
+    ParamSpec("FENCE_E_MAX", 200.0, -1e4, 1e4, "m", "geofence, highest east"),
+    ParamSpec("FENCE_ALT_MAX", 60.0, 0.5, 1e4, "m", "geofence, highest altitude above home"),
+    ParamSpec("TKO_ALT", 2.0, 0.3, 100.0, "m", "takeoff altitude when the command gives none"),
+    ParamSpec("TKO_SPEED", 0.5, 0.05, 5.0, "m/s", "takeoff climb rate"),
+    ParamSpec("LND_SPEED", 0.4, 0.05, 3.0, "m/s", "landing descent rate"),
+    ParamSpec("FD_ROTOR_TOL", 150.0, 10.0, 5000.0, "rad/s",
+              "rotor-speed feedback error that counts as a rotor failure"),
+    ParamSpec("FD_TILT_TOL", 0.15, 0.01, 1.5, "rad",
+              "tilt feedback error that counts as a stuck servo"),
+    ParamSpec("FD_TIME", 0.3, 0.02, 10.0, "s", "how long an actuator error must last"),
+    ParamSpec("FD_EST_TIMEOUT", 0.2, 0.01, 10.0, "s", "estimate not updated -> sensor fault"),
+    ParamSpec("LOG_RATE_HZ", 100, 1, 400, "Hz", "flight-log rate of setpoint / output / state",
+              integer=True),
+)  # fmt: skip
+
+COMMANDER_ORDERINGS = (
+    Ordering("FENCE_N_MIN", "FENCE_N_MAX"),
+    Ordering("FENCE_E_MIN", "FENCE_E_MAX"),
+)
+
+
+def vehicle_params(**overrides: float) -> ParamTable:
+    """Every parameter the vehicle's flight software exposes (PARAM protocol)."""
+    return ParamTable(
+        (*ONBOARD_SPECS, *COMMANDER_SPECS), overrides, (*ONBOARD_ORDERINGS, *COMMANDER_ORDERINGS)
+    )

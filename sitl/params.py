@@ -32,6 +32,12 @@ SIM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_WIND_D", 0.0, -10.0, 10.0, "m/s", "steady wind, down"),
     ParamSpec("SIM_RATE_HZ", 400, 400, 10000, "Hz", "physics integration rate (RK4)", integer=True),
     ParamSpec("SIM_GROUND", 1, 0, 1, "", "1: ground plane at z = 0 (NED), 0: none", integer=True),
+    ParamSpec("SIM_BAT_CAP", 3300.0, 1.0, 1e5, "mAh", "battery capacity"),
+    ParamSpec("SIM_BAT_START", 100.0, 0.0, 100.0, "%", "battery charge at start"),
+    ParamSpec("SIM_BAT_CELLS", 4, 1, 14, "", "battery cells in series", integer=True),
+    ParamSpec("SIM_BAT_R", 0.02, 0.0, 1.0, "ohm", "battery internal resistance"),
+    ParamSpec("SIM_MOT_EFF", 0.7, 0.1, 1.0, "", "motor + ESC efficiency"),
+    ParamSpec("SIM_AVIONICS_W", 5.0, 0.0, 200.0, "W", "power drawn besides the rotors"),
 )
 
 SENS_SPECS: tuple[ParamSpec, ...] = (

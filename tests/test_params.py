@@ -2,7 +2,7 @@ import math
 
 import pytest
 
-from onboard.params import ONBOARD_SPECS, onboard_params
+from onboard.params import COMMANDER_SPECS, ONBOARD_SPECS, onboard_params
 from sitl.params import SENS_SPECS, SIM_SPECS, sim_params
 from sitl.physics import TricopterPhysics
 from sitl.vehicle import VehicleSim
@@ -10,9 +10,20 @@ from tiltswarm.params import ParamError, ParamSpec, ParamTable
 
 
 def test_every_name_fits_mavlink_and_is_prefixed():
-    for spec in (*SIM_SPECS, *SENS_SPECS, *ONBOARD_SPECS):
+    for spec in (*SIM_SPECS, *SENS_SPECS, *ONBOARD_SPECS, *COMMANDER_SPECS):
         assert len(spec.name) <= 16
-        assert spec.name.split("_")[0] in {"SIM", "SENS", "SMC", "MIX"}
+        assert spec.name.split("_")[0] in {
+            "SIM",
+            "SENS",
+            "SMC",
+            "MIX",
+            "FS",
+            "FENCE",
+            "TKO",
+            "LND",
+            "FD",
+            "LOG",
+        }
         assert spec.unit is not None
 
 

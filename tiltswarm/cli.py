@@ -7,6 +7,7 @@ one-line reason on stderr.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -41,6 +42,72 @@ def _cmd_demo_boundary_layer(args: argparse.Namespace) -> int:
     return 0
 
 
+def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise CliError(f"{what} {text!r}: expected {' or '.join(map(str, n))} numbers") from None
+    if len(vals) not in n or not all(math.isfinite(v) for v in vals):
+        raise CliError(f"{what} {text!r}: expected {' or '.join(map(str, n))} finite numbers")
+    return vals
+
+
+def _sitl_config(args: argparse.Namespace):
+    from sitl.process import FaultSpec, VehicleConfig, parse_clock
+
+    if not 1 <= args.sysid <= 255:
+        raise CliError(f"--sysid {args.sysid}: must be 1..255")
+    urls = args.mavlink or [f"udpin:127.0.0.1:{14540 + args.sysid}"]
+    parse_clock(args.clock)
+    home = _floats(args.home, (3,), "--home")
+    if not (-90 <= home[0] <= 90 and -180 <= home[1] <= 180):
+        raise CliError(f"--home {args.home!r}: latitude or longitude out of range")
+    start = _floats(args.start, (2, 3), "--start")
+    start = (start[0], start[1], start[2] if len(start) == 3 else 0.0)
+    key = None
+    if args.signing_key is not None:
+        try:
+            key = bytes.fromhex(args.signing_key)
+        except ValueError:
+            raise CliError("--signing-key: not a hexadecimal string") from None
+        if len(key) != 32:
+            raise CliError(f"--signing-key: need 32 bytes (64 hex digits), got {len(key)}")
+    params = {}
+    for item in args.param:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise CliError(f"--param {item!r}: expected NAME=VALUE")
+        try:
+            params[name.strip()] = float(value)
+        except ValueError:
+            raise CliError(f"--param {item!r}: value is not a number") from None
+    if args.duration is not None and not args.duration > 0:
+        raise CliError(f"--duration must be positive, got {args.duration}")
+    return VehicleConfig(
+        sysid=args.sysid,
+        mavlink_urls=urls,
+        clock=args.clock,
+        log_dir=None if args.no_log else Path(args.log),
+        home=home,
+        start_ned=start,
+        start_yaw_rad=math.radians(args.yaw_deg),
+        seed=args.seed,
+        signing_key=key,
+        params=params,
+        faults=[FaultSpec.parse(f) for f in args.fault],
+        duration_s=args.duration if args.duration is not None else math.inf,
+        swarm=args.swarm,
+        zenoh_connect=args.zenoh_connect,
+        zenoh_listen=args.zenoh_listen,
+    )
+
+
+def _cmd_sitl(args: argparse.Namespace) -> int:
+    from sitl.process import main as sitl_main
+
+    return sitl_main(_sitl_config(args))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tiltswarm",
@@ -63,6 +130,69 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--out", type=Path, default=Path("out/boundary_layer"), help="output folder")
     bl.set_defaults(func=_cmd_demo_boundary_layer)
     demo.set_defaults(func=lambda a: _usage(demo))
+
+    st = sub.add_parser(
+        "sitl",
+        help="one simulated vehicle speaking MAVLink 2",
+        description="One software-in-the-loop tricopter: physics, onboard flight software, "
+        "MAVLink 2 links and an MCAP flight log. Faults: KIND[:INSTANCE]@T[:DURATION] with "
+        "KIND rotor, tilt, sensor or link (e.g. rotor:2@10, link@12:3).",
+    )
+    st.add_argument("--sysid", type=int, required=True, help="MAVLink system id (1..255)")
+    st.add_argument(
+        "--mavlink",
+        action="append",
+        metavar="URL",
+        default=[],
+        help="udpin:HOST:PORT or udpout:HOST:PORT (repeatable); "
+        "default udpin:127.0.0.1:<14540+sysid>",
+    )
+    st.add_argument("--clock", default="realtime", help="realtime | speedup:F | lockstep")
+    st.add_argument("--log", default="logs", metavar="DIR", help="flight-log folder")
+    st.add_argument("--no-log", action="store_true", help="write no flight log")
+    st.add_argument(
+        "--home",
+        default="47.397742,8.545594,488.0",
+        metavar="LAT,LON,ALT",
+        help="home (origin of local NED) in degrees and metres AMSL",
+    )
+    st.add_argument(
+        "--start", default="0,0", metavar="N,E[,D]", help="start position in the home frame [m]"
+    )
+    st.add_argument("--yaw-deg", type=float, default=0.0, help="start heading [deg]")
+    st.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    st.add_argument("--signing-key", metavar="HEX", help="MAVLink 2 signing secret (32 bytes)")
+    st.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set a parameter at start (SIM_, SENS_ or vehicle; repeatable)",
+    )
+    st.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="schedule a fault, e.g. rotor:2@10 (repeatable)",
+    )
+    st.add_argument("--duration", type=float, help="stop after this much simulation time [s]")
+    st.add_argument("--swarm", default="tiltswarm", help="zenoh key prefix (lockstep clock)")
+    st.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to (lockstep), e.g. tcp/127.0.0.1:7447",
+    )
+    st.add_argument(
+        "--zenoh-listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to listen on (lockstep)",
+    )
+    st.set_defaults(func=_cmd_sitl)
     return parser
 
 

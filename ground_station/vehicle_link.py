@@ -1,0 +1,239 @@
+"""Ground-station side of one MAVLink 2 vehicle link.
+
+Consumes: the vehicle's telemetry (every message is kept as the latest of its type), its
+COMMAND_ACKs, PARAM_VALUEs and STATUSTEXTs.
+Publishes: GCS heartbeats, commands (COMMAND_LONG), setpoints (SET_POSITION_TARGET_LOCAL_NED
+with SET_ATTITUDE_TARGET), parameter requests.
+
+:meth:`VehicleLink.poll` never blocks; the ``wait_*`` helpers poll until a condition holds or
+a wall-clock deadline passes (sending heartbeats meanwhile), and raise ``TimeoutError`` naming
+what did not arrive.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from tiltswarm.mavlink import MavLink, mav
+from tiltswarm.rotation import quat_from_euler
+
+GCS_SYSID = 255
+GCS_COMPID = mav.MAV_COMP_ID_MISSIONPLANNER
+
+
+@dataclass
+class Ack:
+    command: int
+    result: int
+
+    @property
+    def accepted(self) -> bool:
+        return self.result == mav.MAV_RESULT_ACCEPTED
+
+
+@dataclass
+class VehicleState:
+    """Latest telemetry by message type, plus what came in since the link opened."""
+
+    latest: dict[str, object] = field(default_factory=dict)
+    acks: list[Ack] = field(default_factory=list)
+    texts: list[tuple[int, str]] = field(default_factory=list)
+    params: dict[str, float] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
+    heartbeat_wall_s: float = -math.inf
+
+
+class VehicleLink:
+    """A link to vehicle ``target_sysid`` over a pymavlink-style URL (udpout to its udpin)."""
+
+    def __init__(
+        self,
+        url: str,
+        target_sysid: int,
+        *,
+        sysid: int = GCS_SYSID,
+        compid: int = GCS_COMPID,
+        signing_key: bytes | None = None,
+        heartbeat_period_s: float = 0.2,
+    ) -> None:
+        self.link = MavLink(url, sysid, compid, signing_key)
+        self.target = target_sysid
+        self.state = VehicleState()
+        self.heartbeat_period_s = heartbeat_period_s
+        self._last_hb = -math.inf
+        self.send_heartbeats = True
+
+    def close(self) -> None:
+        self.link.close()
+
+    def __enter__(self) -> VehicleLink:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ receive
+    def poll(self) -> int:
+        """Take in everything waiting; send a heartbeat if one is due. Returns messages read."""
+        now = time.monotonic()
+        if self.send_heartbeats and now - self._last_hb >= self.heartbeat_period_s:
+            self.heartbeat()
+            self._last_hb = now
+        n = 0
+        st = self.state
+        for m in self.link.recv():
+            if m.get_srcSystem() != self.target:
+                continue
+            n += 1
+            t = m.get_type()
+            st.latest[t] = m
+            st.counts[t] = st.counts.get(t, 0) + 1
+            if t == "HEARTBEAT":
+                st.heartbeat_wall_s = now
+            elif t == "COMMAND_ACK":
+                st.acks.append(Ack(m.command, m.result))
+            elif t == "STATUSTEXT":
+                st.texts.append((m.severity, m.text))
+            elif t == "PARAM_VALUE":
+                st.params[m.param_id] = m.param_value
+        return n
+
+    def wait_for(
+        self, what: str, pred: Callable[[VehicleState], bool], timeout_s: float = 10.0
+    ) -> VehicleState:
+        """Poll until ``pred(state)`` holds; ``TimeoutError`` names ``what`` otherwise."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.poll()
+            if pred(self.state):
+                return self.state
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"vehicle {self.target}: {what} within {timeout_s} s")
+            select.select([self.link.sock], [], [], min(left, 0.02))
+
+    def wait_message(self, mtype: str, pred: Callable | None = None, timeout_s: float = 10.0):
+        """Wait for a new message of ``mtype`` (arriving after this call) matching ``pred``."""
+        start = self.state.counts.get(mtype, 0)
+
+        def ok(st: VehicleState) -> bool:
+            if st.counts.get(mtype, 0) <= start:
+                return False
+            m = st.latest[mtype]
+            return pred is None or bool(pred(m))
+
+        self.wait_for(f"no {mtype}", ok, timeout_s)
+        return self.state.latest[mtype]
+
+    # ------------------------------------------------------------------ send
+    def send(self, msg) -> None:
+        self.link.send(msg)
+
+    def heartbeat(self) -> None:
+        self.link.send(
+            mav.MAVLink_heartbeat_message(
+                mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3
+            )
+        )
+
+    def command(self, command: int, *params: float, confirmation: int = 0) -> None:
+        p = [*params, *([0.0] * (7 - len(params)))]
+        self.link.send(mav.MAVLink_command_long_message(self.target, 1, command, confirmation, *p))
+
+    def command_ack(self, command: int, *params: float, timeout_s: float = 5.0) -> Ack:
+        """Send a command and wait for its COMMAND_ACK."""
+        n0 = len(self.state.acks)
+        self.command(command, *params)
+        self.wait_for(
+            f"no COMMAND_ACK for command {command}",
+            lambda st: any(a.command == command for a in st.acks[n0:]),
+            timeout_s,
+        )
+        return next(a for a in self.state.acks[n0:] if a.command == command)
+
+    def arm(self, force: bool = False) -> Ack:
+        return self.command_ack(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 21196.0 if force else 0.0)
+
+    def disarm(self, force: bool = False) -> Ack:
+        return self.command_ack(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 21196.0 if force else 0.0)
+
+    def takeoff(self, altitude_m: float) -> Ack:
+        return self.command_ack(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
+                                altitude_m)  # fmt: skip
+
+    def land(self) -> Ack:
+        return self.command_ack(mav.MAV_CMD_NAV_LAND)
+
+    def set_mode(self, custom_mode: int) -> Ack:
+        return self.command_ack(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                custom_mode)  # fmt: skip
+
+    def set_message_interval(self, msg_id: int, interval_us: float) -> Ack:
+        return self.command_ack(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
+
+    def setpoint(
+        self,
+        north_m: float,
+        east_m: float,
+        down_m: float,
+        roll_rad: float = 0.0,
+        pitch_rad: float = 0.0,
+        yaw_rad: float = 0.0,
+        vel_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        time_boot_ms: int = 0,
+    ) -> None:
+        """One 6-DOF setpoint: position + yaw (+ velocity) and roll / pitch."""
+        mask = (
+            mav.POSITION_TARGET_TYPEMASK_AX_IGNORE | mav.POSITION_TARGET_TYPEMASK_AY_IGNORE
+            | mav.POSITION_TARGET_TYPEMASK_AZ_IGNORE | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+        )  # fmt: skip
+        self.link.send(
+            mav.MAVLink_set_position_target_local_ned_message(
+                time_boot_ms,
+                self.target,
+                1,
+                mav.MAV_FRAME_LOCAL_NED,
+                mask,
+                north_m,
+                east_m,
+                down_m,
+                *vel_ned_m_s,
+                0.0,
+                0.0,
+                0.0,
+                yaw_rad,
+                0.0,
+            )  # fmt: skip
+        )
+        q = quat_from_euler(roll_rad, pitch_rad, yaw_rad)
+        amask = (
+            mav.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+            | mav.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+            | mav.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+            | mav.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+        )
+        self.link.send(
+            mav.MAVLink_set_attitude_target_message(
+                time_boot_ms, self.target, 1, amask, q, 0.0, 0.0, 0.0, 0.0
+            )
+        )
+
+    # ------------------------------------------------------------------ telemetry helpers
+    @property
+    def mode(self) -> int | None:
+        hb = self.state.latest.get("HEARTBEAT")
+        return None if hb is None else hb.custom_mode
+
+    @property
+    def armed(self) -> bool:
+        hb = self.state.latest.get("HEARTBEAT")
+        return hb is not None and bool(hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def position_ned(self) -> tuple[float, float, float] | None:
+        m = self.state.latest.get("LOCAL_POSITION_NED")
+        return None if m is None else (m.x, m.y, m.z)

@@ -1,0 +1,424 @@
+"""``tiltswarm sitl``: one simulated vehicle process speaking MAVLink 2.
+
+Consumes: MAVLink 2 over UDP on every ``--mavlink`` link (commands, setpoints, parameters,
+ground-station heartbeats); clock grants over zenoh under ``--clock lockstep``.
+Publishes: the MAVLink telemetry streams and replies on every link; an MCAP flight log
+(``DIR/vehicle<N>.mcap``, topics of :data:`tiltswarm.flightlog.VEHICLE_TOPICS`).
+
+Inside, one loop on one clock: the physics (``sitl.physics``) steps at ``SIM_RATE_HZ``; every
+``SIM_RATE_HZ / SMC_RATE_HZ`` steps a control tick reads the links, runs the commander
+(modes, failsafes, fault detection), the SMC and the allocator, streams what is due and logs.
+All timestamps are simulation time.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from onboard.commander import SEV_WARNING, Commander, Reply, Result
+from onboard.flight_controller import ActuatorCommand, FlightController
+from onboard.mavlink_server import MavlinkServer, Telemetry
+from onboard.params import vehicle_params
+from sitl.battery import Battery
+from sitl.params import SENS_SPECS, SIM_SPECS, sensor_params, sim_params
+from sitl.physics import RigidBodyState, TricopterPhysics
+from sitl.sensors import SensorModel
+from tiltswarm.flightlog import VEHICLE_TOPICS, FlightLogWriter
+from tiltswarm.mavlink import MavLink, mav
+from tiltswarm.params import ParamError, ParamTable
+from tiltswarm.rotation import euler_from_quat
+
+DEFAULT_HOME = (47.397742, 8.545594, 488.0)
+
+FAULT_KINDS = ("rotor", "tilt", "sensor", "link")
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """A fault scheduled from the command line: ``KIND[:INSTANCE]@T[:DURATION]``.
+
+    ``rotor:2@10`` rotor 2 dead from t = 10 s; ``tilt:1@5`` tilt servo 1 stuck from 5 s;
+    ``sensor@8`` state estimate frozen from 8 s; ``link@12:3`` every MAVLink link cut from
+    12 s for 3 s.
+    """
+
+    kind: str
+    instance: int
+    at_s: float
+    duration_s: float = 0.0
+
+    @classmethod
+    def parse(cls, text: str) -> FaultSpec:
+        try:
+            what, when = text.split("@")
+            kind, _, inst = what.partition(":")
+            at, _, dur = when.partition(":")
+            spec = cls(kind, int(inst) if inst else 1, float(at), float(dur) if dur else 0.0)
+        except ValueError:
+            raise ValueError(
+                f"bad --fault {text!r}: expected KIND[:INSTANCE]@T[:DURATION], "
+                f"KIND one of {', '.join(FAULT_KINDS)}"
+            ) from None
+        if spec.kind not in FAULT_KINDS:
+            raise ValueError(f"bad --fault {text!r}: kind must be one of {', '.join(FAULT_KINDS)}")
+        if spec.kind in ("rotor", "tilt") and not 1 <= spec.instance <= 3:
+            raise ValueError(f"bad --fault {text!r}: instance must be 1, 2 or 3")
+        if not (math.isfinite(spec.at_s) and spec.at_s >= 0 and spec.duration_s >= 0):
+            raise ValueError(f"bad --fault {text!r}: times must be finite and non-negative")
+        return spec
+
+
+@dataclass
+class VehicleConfig:
+    """Everything ``tiltswarm sitl`` takes from its command line."""
+
+    sysid: int
+    mavlink_urls: list[str]
+    clock: str = "realtime"
+    log_dir: Path | None = Path("logs")
+    home: tuple[float, float, float] = DEFAULT_HOME
+    start_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    start_yaw_rad: float = 0.0
+    seed: int = 0
+    signing_key: bytes | None = None
+    params: dict[str, float] = field(default_factory=dict)
+    faults: list[FaultSpec] = field(default_factory=list)
+    duration_s: float = math.inf
+    swarm: str = "tiltswarm"
+    zenoh_connect: list[str] = field(default_factory=list)
+    zenoh_listen: list[str] = field(default_factory=list)
+
+
+def parse_clock(text: str) -> tuple[str, float]:
+    """``("realtime", 1)``, ``("speedup", F)`` or ``("lockstep", 0)``."""
+    if text == "realtime":
+        return "realtime", 1.0
+    if text == "lockstep":
+        return "lockstep", 0.0
+    if text.startswith("speedup:"):
+        try:
+            f = float(text.split(":", 1)[1])
+        except ValueError:
+            f = math.nan
+        if math.isfinite(f) and 0.0 < f <= 1000.0:
+            return "speedup", f
+        raise ValueError(f"bad --clock {text!r}: speedup factor must be in (0, 1000]")
+    raise ValueError(f"bad --clock {text!r}: expected realtime, speedup:F or lockstep")
+
+
+def split_params(
+    overrides: dict[str, float],
+) -> tuple[ParamTable, ParamTable, ParamTable]:
+    """Route ``--param NAME=VALUE`` overrides to the simulator, sensor and vehicle tables."""
+    sim_names = {s.name for s in SIM_SPECS}
+    sens_names = {s.name for s in SENS_SPECS}
+    veh = vehicle_params()
+    sim_o = {k: v for k, v in overrides.items() if k in sim_names}
+    sens_o = {k: v for k, v in overrides.items() if k in sens_names}
+    veh_o = {k: v for k, v in overrides.items() if k not in sim_names and k not in sens_names}
+    veh.update(veh_o)
+    return sim_params(**sim_o), sensor_params(**sens_o), veh
+
+
+class SitlVehicle:
+    """The vehicle: simulated hardware, flight software, MAVLink links and flight log."""
+
+    def __init__(self, cfg: VehicleConfig) -> None:
+        self.cfg = cfg
+        sim_p, sens_p, veh_p = split_params(cfg.params)
+        n, e, d = cfg.start_ned
+        self.physics = TricopterPhysics(
+            sim_p, RigidBodyState.at(n, e, d, yaw_rad=cfg.start_yaw_rad)
+        )
+        self.sensors = SensorModel(sens_p, seed=cfg.seed)
+        self.battery = Battery(sim_p)
+        self.params = veh_p
+        self.fc = FlightController(veh_p)
+        if self.physics.rate_hz % self.fc.rate_hz:
+            raise ParamError(
+                f"SMC_RATE_HZ = {self.fc.rate_hz} must divide SIM_RATE_HZ = {self.physics.rate_hz}"
+            )
+        self.divisor = self.physics.rate_hz // self.fc.rate_hz
+        self.commander = Commander(veh_p)
+        self.server = MavlinkServer(
+            cfg.sysid, veh_p, self.commander, self.fc, cfg.home, self.inject_failure,
+            self._param_changed,
+        )  # fmt: skip
+        self.links = [
+            MavLink(url, cfg.sysid, mav.MAV_COMP_ID_AUTOPILOT1, cfg.signing_key, link_id=i)
+            for i, url in enumerate(cfg.mavlink_urls)
+        ]
+        self.command: ActuatorCommand | None = None
+        self._cmd_w: tuple[float, ...] | None = None
+        self._cmd_a: tuple[float, ...] | None = None
+        self._faults = sorted(cfg.faults, key=lambda f: f.at_s)
+        self._link_cut_until = -math.inf
+        self._log_every = max(1, round(self.fc.rate_hz / veh_p["LOG_RATE_HZ"]))
+        self._ticks = 0
+        self.log: FlightLogWriter | None = None
+        if cfg.log_dir is not None:
+            self.log = FlightLogWriter(
+                _unique(Path(cfg.log_dir) / f"vehicle{cfg.sysid}.mcap"),
+                VEHICLE_TOPICS,
+                metadata={"sysid": cfg.sysid, "seed": cfg.seed, "clock": cfg.clock,
+                          "home": ",".join(map(str, cfg.home)), "sim_rate_hz": self.physics.rate_hz,
+                          "smc_rate_hz": self.fc.rate_hz},
+                flush_clock=(lambda: self.physics.time_s) if cfg.clock == "lockstep" else None,
+            )  # fmt: skip
+        self.running = True
+
+    # ------------------------------------------------------------------ faults
+    def inject_failure(self, unit: int, ftype: int, instance: int, duration_s: float) -> Reply:
+        """``MAV_CMD_INJECT_FAILURE`` (and ``--fault``): break simulated hardware."""
+        ph = self.physics
+        ok = ftype in (mav.FAILURE_TYPE_OK, mav.FAILURE_TYPE_OFF, mav.FAILURE_TYPE_STUCK)
+        if not ok:
+            return Reply(Result.UNSUPPORTED, f"failure type {ftype} not simulated")
+        clear = ftype == mav.FAILURE_TYPE_OK
+        if unit == mav.FAILURE_UNIT_SYSTEM_MOTOR:
+            if not 1 <= instance <= 3:
+                return Reply(Result.DENIED, f"rotor instance {instance} (1..3)")
+            ph.rotor_dead[instance - 1] = not clear
+            what = f"rotor {instance} {'restored' if clear else 'dead'}"
+        elif unit == mav.FAILURE_UNIT_SYSTEM_SERVO:
+            if not 1 <= instance <= 3:
+                return Reply(Result.DENIED, f"servo instance {instance} (1..3)")
+            ph.tilt_stuck[instance - 1] = not clear
+            what = f"tilt servo {instance} {'restored' if clear else 'stuck'}"
+        elif unit == mav.FAILURE_UNIT_SENSOR_GPS:
+            self.sensors.frozen = None if clear else self.sensors.estimate(ph.time_s, ph._s)
+            what = f"state estimate {'restored' if clear else 'frozen'}"
+        elif unit == mav.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL:
+            if clear:
+                self._link_cut_until = -math.inf
+            else:
+                dur = duration_s if duration_s > 0 else math.inf
+                self._link_cut_until = ph.time_s + dur
+            what = "MAVLink restored" if clear else f"MAVLink cut for {duration_s:g} s"
+        else:
+            return Reply(Result.UNSUPPORTED, f"failure unit {unit} not simulated")
+        self._log_event("fault", f"injected: {what}", SEV_WARNING)
+        return Reply(Result.ACCEPTED)
+
+    def _apply_scheduled_faults(self) -> None:
+        t = self.physics.time_s
+        units = {"rotor": mav.FAILURE_UNIT_SYSTEM_MOTOR, "tilt": mav.FAILURE_UNIT_SYSTEM_SERVO,
+                 "sensor": mav.FAILURE_UNIT_SENSOR_GPS,
+                 "link": mav.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL}  # fmt: skip
+        while self._faults and self._faults[0].at_s <= t + 1e-9:
+            f = self._faults.pop(0)
+            ftype = mav.FAILURE_TYPE_OFF if f.kind in ("rotor", "link") else mav.FAILURE_TYPE_STUCK
+            self.inject_failure(units[f.kind], ftype, f.instance, f.duration_s)
+
+    def _param_changed(self, name: str, value: float) -> None:
+        if name == "LOG_RATE_HZ":
+            self._log_every = max(1, round(self.fc.rate_hz / value))
+
+    # ------------------------------------------------------------------ links
+    @property
+    def link_cut(self) -> bool:
+        return self.physics.time_s < self._link_cut_until
+
+    def poll_links(self) -> int:
+        """Read and handle every message waiting on the links; returns how many."""
+        cut = self.link_cut
+        n = 0
+        now = self.physics.time_s
+        for link in self.links:
+            link.cut = cut
+            for msg in link.recv():
+                n += 1
+                self.server.handle(msg, link.send, now)
+        return n
+
+    def _broadcast(self, msg) -> None:
+        for link in self.links:
+            link.send(msg)
+
+    # ------------------------------------------------------------------ the loop
+    def step(self) -> None:
+        """One physics step, preceded by a control tick when one is due."""
+        ph = self.physics
+        if ph.steps % self.divisor == 0:
+            self._control_tick()
+        if self.command is not None:
+            ph.step(self.command.rotor_speed_rad_s, self.command.tilt_rad)
+        else:
+            ph.step((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        self.battery.step(ph.dt, ph.actuators.rotor_speed_rad_s)
+
+    def _control_tick(self) -> None:
+        ph, c = self.physics, self.commander
+        t = ph.time_s
+        if self._faults:
+            self._apply_scheduled_faults()
+        self.poll_links()
+        est = self.sensors.estimate(t, ph._s)
+        act = ph.actuators
+        sp = c.tick(t, est, self._cmd_w, tuple(act.rotor_speed_rad_s), self._cmd_a,
+                    tuple(act.tilt_rad), self.battery.remaining_pct)  # fmt: skip
+        ph.armed = c.armed
+        if c.blind_descent:
+            self.command = self.fc.blind_descent()
+        elif sp is None:
+            self.command = None
+        else:
+            self.fc.setpoint = sp
+            self.command = self.fc.update(c.est if c.est is not None else est)
+        if self.command is None:
+            self._cmd_w = self._cmd_a = None
+        else:
+            self._cmd_w = self.command.rotor_speed_rad_s
+            self._cmd_a = self.command.tilt_rad
+        for ev in c.drain_events():
+            self._log_event(ev.kind, ev.text, ev.severity, ev.mode.name)
+        if self.log is not None:
+            if self._ticks % self._log_every == 0:
+                self._log_tick(est, sp)
+            if self._ticks % self.fc.rate_hz == 0:
+                self._log_slow()
+        self._ticks += 1
+        if t >= self.server.next_due_s() - 1e-9 or self.server._text_queue:
+            self.server.send_due(self._telemetry(est), self._broadcast)
+
+    def _telemetry(self, est) -> Telemetry:
+        s = self.physics._s
+        bad = sum(link.stats.bad_frames for link in self.links)
+        return Telemetry(
+            est.time_s, est.north_m, est.east_m, est.down_m, est.vn_m_s, est.ve_m_s,
+            est.vd_m_s, (s[6], s[7], s[8], s[9]), est.roll_rad, est.pitch_rad, est.yaw_rad,
+            est.p_rad_s, est.q_rad_s, est.r_rad_s, self.battery.voltage_v,
+            self.battery.current_a, self.battery.remaining_pct, bad,
+        )  # fmt: skip
+
+    # ------------------------------------------------------------------ logging
+    def _log_event(self, kind: str, text: str, severity: int, mode: str | None = None) -> None:
+        self.server.statustext(severity, text)
+        if self.log is not None:
+            self.log.write("/vehicle/events", self._now_ns(), {
+                "kind": kind, "text": text, "severity": severity,
+                "mode": mode or self.commander.mode.name})  # fmt: skip
+
+    def _now_ns(self) -> int:
+        return self.physics.steps * round(1e9 / self.physics.rate_hz)
+
+    def _log_tick(self, est, sp) -> None:
+        log, ph = self.log, self.physics
+        assert log is not None
+        t = self._now_ns()
+        s = ph._s
+        if sp is not None:
+            log.write("/vehicle/setpoint", t, {
+                "x_m": sp.north_m, "y_m": sp.east_m, "z_m": sp.down_m, "roll_rad": sp.roll_rad,
+                "pitch_rad": sp.pitch_rad, "yaw_rad": sp.yaw_rad,
+                "vel_ned_m_s": list(sp.vel_ned_m_s), "acc_ned_m_s2": list(sp.acc_ned_m_s2),
+                "mode": self.commander.mode.name})  # fmt: skip
+        log.write("/vehicle/output", t, {
+            "x_m": est.north_m, "y_m": est.east_m, "z_m": est.down_m, "roll_rad": est.roll_rad,
+            "pitch_rad": est.pitch_rad, "yaw_rad": est.yaw_rad,
+            "vel_ned_m_s": [est.vn_m_s, est.ve_m_s, est.vd_m_s],
+            "euler_rate_rad_s": [est.roll_rate_rad_s, est.pitch_rate_rad_s,
+                                 est.yaw_rate_rad_s]})  # fmt: skip
+        log.write("/vehicle/state", t, {
+            "position_ned_m": s[0:3], "velocity_ned_m_s": s[3:6], "q_wxyz": s[6:10],
+            "body_rate_rad_s": s[10:13], "euler_rad": list(euler_from_quat(*s[6:10])),
+            "on_ground": ph.on_ground})  # fmt: skip
+        cmd = self.command
+        log.write("/vehicle/actuators", t, {
+            "rotor_speed_rad_s": list(ph.actuators.rotor_speed_rad_s),
+            "tilt_rad": list(ph.actuators.tilt_rad),
+            "rotor_cmd_rad_s": list(cmd.rotor_speed_rad_s) if cmd else [0.0, 0.0, 0.0],
+            "tilt_cmd_rad": list(cmd.tilt_rad) if cmd else list(ph.actuators.tilt_rad),
+            "wrench_cmd": list(cmd.smc.wrench) if cmd else [0.0] * 6,
+            "saturated": bool(cmd.allocation.saturated) if cmd else False})  # fmt: skip
+
+    def _log_slow(self) -> None:
+        log = self.log
+        assert log is not None
+        t = self._now_ns()
+        b = self.battery
+        log.write("/vehicle/battery", t, {
+            "voltage_v": b.voltage_v, "current_a": b.current_a,
+            "remaining_pct": b.remaining_pct, "consumed_mah": b.consumed_mah})  # fmt: skip
+        by_reason: dict[str, int] = dict(self.server.rejected)
+        for link in self.links:
+            for k, v in link.stats.by_reason.items():
+                by_reason[k] = by_reason.get(k, 0) + v
+        log.write("/vehicle/link", t, {
+            "rx_messages": sum(lk.stats.rx_messages for lk in self.links),
+            "tx_messages": sum(lk.stats.tx_messages for lk in self.links),
+            "bad_frames": sum(lk.stats.bad_frames for lk in self.links),
+            "bad_signature": sum(lk.stats.bad_signature for lk in self.links),
+            "rejected": self.server.rejected_total,
+            "ignored_other_target": self.server.ignored_other_target,
+            "by_reason": by_reason})  # fmt: skip
+
+    # ------------------------------------------------------------------ clocks
+    def run(self) -> None:
+        kind, factor = parse_clock(self.cfg.clock)
+        try:
+            if kind == "lockstep":
+                from sitl.lockstep_vehicle import run_lockstep
+
+                run_lockstep(self)
+            else:
+                self._run_free(factor)
+        finally:
+            self.close()
+
+    def _run_free(self, factor: float) -> None:
+        """Realtime (factor 1) or speedup: simulation time follows the wall clock x factor."""
+        ph = self.physics
+        dt = ph.dt
+        tick_dt = dt * self.divisor
+        wall0 = time.monotonic()
+        sim0 = ph.time_s
+        socks = [lk.sock for lk in self.links]
+        while self.running and ph.time_s < self.cfg.duration_s:
+            target = sim0 + (time.monotonic() - wall0) * factor
+            if target - ph.time_s > 0.5 * max(1.0, factor):  # fell far behind: do not spiral
+                wall0 = time.monotonic()
+                sim0 = ph.time_s
+                target = ph.time_s + tick_dt
+            n = 0
+            while ph.time_s + 0.5 * dt < target and n < 4000:
+                self.step()
+                n += 1
+            next_tick_sim = (ph.steps // self.divisor + 1) * self.divisor * dt
+            wait = (next_tick_sim - sim0) / factor - (time.monotonic() - wall0)
+            if wait > 0:
+                select.select(socks, [], [], wait)
+
+    def close(self) -> None:
+        self.running = False
+        if self.log is not None:
+            self.log.close()
+        for link in self.links:
+            link.close()
+
+
+def _unique(path: Path) -> Path:
+    if not path.exists():
+        return path
+    for i in range(1, 10000):
+        p = path.with_name(f"{path.stem}-{i}{path.suffix}")
+        if not p.exists():
+            return p
+    raise FileExistsError(path)
+
+
+def main(cfg: VehicleConfig) -> int:
+    vehicle = SitlVehicle(cfg)
+
+    def stop(signum, frame):
+        vehicle.running = False
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    vehicle.run()
+    return 0

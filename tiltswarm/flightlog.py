@@ -1,0 +1,322 @@
+"""MCAP flight logs: topics and schemas (defined once, with units), writer and reader.
+
+Every vehicle writes one MCAP file (the ground station writes its own). Channels carry JSON
+messages with a JSON Schema each; every numeric property states its unit in ``unit`` (and in
+its description), so Foxglove shows the fields and a script knows what they mean. Message
+``log_time`` and ``publish_time`` are simulation time in nanoseconds.
+
+Crash safety: the writer closes a chunk and flushes it to the file at least every
+``flush_interval_s`` of wall time (of simulation time under the lockstep clock, so that the
+file's bytes do not depend on machine load), so a ``kill -9`` loses at most that much. The reader reads
+whatever a crash left behind and says how far it got.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+SCHEMA_ENCODING = "jsonschema"
+MESSAGE_ENCODING = "json"
+
+
+def _num(unit: str, description: str) -> dict:
+    return {"type": "number", "unit": unit, "description": f"{description} [{unit}]"}
+
+
+def _vec(unit: str, description: str, n: int = 3) -> dict:
+    return {
+        "type": "array",
+        "items": {"type": "number"},
+        "minItems": n,
+        "maxItems": n,
+        "unit": unit,
+        "description": f"{description} [{unit}]",
+    }
+
+
+def _obj(title: str, props: dict[str, dict]) -> dict:
+    return {"title": title, "type": "object", "properties": props, "required": list(props)}
+
+
+#: Vehicle log topics: name -> (schema name, JSON schema). DESIGN.md contract topics:
+#: the received 6-DOF setpoint, the measured 6-DOF output, rotor speeds and tilt angles,
+#: mode / failsafe events; plus the full true state, battery and link statistics.
+VEHICLE_TOPICS: dict[str, tuple[str, dict]] = {
+    "/vehicle/setpoint": (
+        "tiltswarm.Setpoint6",
+        _obj(
+            "6-DOF setpoint the inner loop tracks",
+            {
+                "x_m": _num("m", "north position setpoint"),
+                "y_m": _num("m", "east position setpoint"),
+                "z_m": _num("m", "down position setpoint"),
+                "roll_rad": _num("rad", "roll setpoint"),
+                "pitch_rad": _num("rad", "pitch setpoint"),
+                "yaw_rad": _num("rad", "yaw setpoint"),
+                "vel_ned_m_s": _vec("m/s", "velocity feed-forward, NED"),
+                "acc_ned_m_s2": _vec("m/s^2", "acceleration feed-forward, NED"),
+                "mode": {"type": "string", "description": "flight mode that produced the setpoint"},
+            },
+        ),
+    ),
+    "/vehicle/output": (
+        "tiltswarm.Output6",
+        _obj(
+            "measured 6-DOF output (state estimate)",
+            {
+                "x_m": _num("m", "north position"),
+                "y_m": _num("m", "east position"),
+                "z_m": _num("m", "down position"),
+                "roll_rad": _num("rad", "roll"),
+                "pitch_rad": _num("rad", "pitch"),
+                "yaw_rad": _num("rad", "yaw"),
+                "vel_ned_m_s": _vec("m/s", "velocity, NED"),
+                "euler_rate_rad_s": _vec("rad/s", "Euler-angle rates"),
+            },
+        ),
+    ),
+    "/vehicle/state": (
+        "tiltswarm.TrueState",
+        _obj(
+            "true rigid-body state (simulator)",
+            {
+                "position_ned_m": _vec("m", "position, NED"),
+                "velocity_ned_m_s": _vec("m/s", "velocity, NED"),
+                "q_wxyz": _vec("1", "attitude quaternion body to NED", 4),
+                "body_rate_rad_s": _vec("rad/s", "body rates p, q, r"),
+                "euler_rad": _vec("rad", "roll, pitch, yaw"),
+                "on_ground": {"type": "boolean", "description": "resting on the ground plane"},
+            },
+        ),
+    ),
+    "/vehicle/actuators": (
+        "tiltswarm.Actuators",
+        _obj(
+            "rotor speeds and tilt angles",
+            {
+                "rotor_speed_rad_s": _vec("rad/s", "measured rotor speeds 1..3"),
+                "tilt_rad": _vec("rad", "measured tilt angles 1..3"),
+                "rotor_cmd_rad_s": _vec("rad/s", "commanded rotor speeds"),
+                "tilt_cmd_rad": _vec("rad", "commanded tilt angles"),
+                "wrench_cmd": _vec("N|N m", "commanded body wrench Fx, Fy, Fz, Mx, My, Mz", 6),
+                "saturated": {"type": "boolean", "description": "allocator gave something up"},
+            },
+        ),
+    ),
+    "/vehicle/battery": (
+        "tiltswarm.Battery",
+        _obj(
+            "simulated battery",
+            {
+                "voltage_v": _num("V", "pack voltage"),
+                "current_a": _num("A", "pack current"),
+                "remaining_pct": _num("%", "remaining capacity"),
+                "consumed_mah": _num("mAh", "charge used"),
+            },
+        ),
+    ),
+    "/vehicle/events": (
+        "tiltswarm.Event",
+        _obj(
+            "mode, failsafe and fault events",
+            {
+                "kind": {
+                    "type": "string",
+                    "description": "mode | failsafe | fault | command | text",
+                },
+                "text": {"type": "string", "description": "what happened"},
+                "mode": {"type": "string", "description": "flight mode after the event"},
+                "severity": {"type": "integer", "description": "MAV_SEVERITY of the STATUSTEXT"},
+            },
+        ),
+    ),
+    "/vehicle/link": (
+        "tiltswarm.LinkStats",
+        _obj(
+            "MAVLink statistics, cumulative",
+            {
+                "rx_messages": {"type": "integer", "description": "messages accepted"},
+                "tx_messages": {"type": "integer", "description": "messages sent"},
+                "bad_frames": {
+                    "type": "integer",
+                    "description": "frames refused (CRC, length, ...)",
+                },
+                "bad_signature": {"type": "integer", "description": "frames refused for signing"},
+                "rejected": {"type": "integer", "description": "messages refused by the vehicle"},
+                "ignored_other_target": {"type": "integer", "description": "addressed elsewhere"},
+                "by_reason": {"type": "object", "description": "refusals per reason"},
+            },
+        ),
+    ),
+}
+
+
+class FlightLogWriter:
+    """Writes JSON messages to an MCAP file, crash-safe to ``flush_interval_s``.
+
+    Use as a context manager, or call :meth:`close`. Topics are registered on first use from
+    ``topics`` (a mapping like :data:`VEHICLE_TOPICS`).
+    """
+
+    def __init__(
+        self,
+        path: Path | str,
+        topics: dict[str, tuple[str, dict]],
+        *,
+        metadata: dict[str, str] | None = None,
+        flush_interval_s: float = 0.5,
+        chunk_size: int = 256 * 1024,
+        flush_clock: Callable[[], float] | None = None,
+    ) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="tiltswarm")
+        self._topics = topics
+        self._channels: dict[str, int] = {}
+        self._flush_interval = flush_interval_s
+        self._clock = flush_clock if flush_clock is not None else time.monotonic
+        self._last_flush = self._clock()
+        self._seq: dict[str, int] = {}
+        self.messages = 0
+        self._closed = False
+        if metadata:
+            self._w.add_metadata("tiltswarm", {k: str(v) for k, v in metadata.items()})
+
+    def _channel(self, topic: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            schema_name, schema = self._topics[topic]
+            sid = self._w.register_schema(schema_name, SCHEMA_ENCODING, json.dumps(schema).encode())
+            cid = self._w.register_channel(topic, MESSAGE_ENCODING, sid)
+            self._channels[topic] = cid
+            self._seq[topic] = 0
+        return cid
+
+    def write(self, topic: str, time_ns: int, record: dict[str, Any]) -> None:
+        """Append one message stamped with simulation time ``time_ns``."""
+        cid = self._channel(topic)
+        seq = self._seq[topic]
+        self._seq[topic] = seq + 1
+        self._w.add_message(
+            cid,
+            log_time=time_ns,
+            publish_time=time_ns,
+            sequence=seq,
+            data=json.dumps(record, separators=(",", ":")).encode(),
+        )
+        self.messages += 1
+        now = self._clock()
+        if now - self._last_flush >= self._flush_interval:
+            self.flush()
+            self._last_flush = now
+
+    def flush(self) -> None:
+        """Close the chunk in progress and push it to the file."""
+        if not self._closed:
+            self._w.flush()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._w.finish()
+        self._fh.close()
+        self._closed = True
+
+    def __enter__(self) -> FlightLogWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@dataclass
+class LogMessage:
+    topic: str
+    time_ns: int
+    data: dict
+
+    @property
+    def time_s(self) -> float:
+        return self.time_ns * 1e-9
+
+
+@dataclass
+class FlightLog:
+    """What :func:`read_flight_log` found in a file."""
+
+    path: Path
+    messages: list[LogMessage] = field(default_factory=list)
+    schemas: dict[str, dict] = field(default_factory=dict)
+    metadata: dict[str, str] = field(default_factory=dict)
+    complete: bool = True
+    problem: str = ""
+
+    def topic(self, name: str) -> list[LogMessage]:
+        return [m for m in self.messages if m.topic == name]
+
+    @property
+    def topics(self) -> set[str]:
+        return {m.topic for m in self.messages}
+
+    @property
+    def last_time_s(self) -> float:
+        return max((m.time_s for m in self.messages), default=0.0)
+
+
+def _iter_stream(fh) -> Iterator:
+    from mcap.stream_reader import StreamReader
+
+    yield from StreamReader(fh, skip_magic=False, emit_chunks=False).records
+
+
+def read_flight_log(path: Path | str) -> FlightLog:
+    """Read every message of an MCAP flight log, in file order.
+
+    A file cut short by a crash (no footer, a torn last chunk) is read up to the last whole
+    chunk; ``complete`` is then False and ``problem`` says what stopped the reader.
+    """
+    from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
+
+    path = Path(path)
+    log = FlightLog(path)
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    seen_end = False
+    with open(path, "rb") as fh:
+        try:
+            for rec in _iter_stream(fh):
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                    sch = schemas.get(rec.schema_id)
+                    if sch is not None and sch.encoding == SCHEMA_ENCODING:
+                        log.schemas[rec.topic] = json.loads(sch.data)
+                elif isinstance(rec, Message):
+                    ch = channels.get(rec.channel_id)
+                    if ch is None:
+                        continue
+                    log.messages.append(LogMessage(ch.topic, rec.log_time, json.loads(rec.data)))
+                elif isinstance(rec, Metadata):
+                    log.metadata.update(rec.metadata)
+                elif isinstance(rec, (DataEnd, Footer)):
+                    seen_end = True
+        except Exception as exc:  # truncated or corrupt tail
+            log.complete = False
+            if type(exc).__name__ == "EndOfFile":
+                log.problem = "truncated: the file ends inside a record (writer did not finish)"
+            else:
+                log.problem = f"corrupt record: {type(exc).__name__}: {exc}"
+    if not seen_end and log.complete:
+        log.complete = False
+        log.problem = "file ends without an MCAP footer (writer did not finish)"
+    return log

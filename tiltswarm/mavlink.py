@@ -1,0 +1,202 @@
+"""MAVLink 2 links over UDP, chosen by pymavlink connection strings.
+
+``udpin:HOST:PORT`` binds and answers every peer that has talked to it (several ground
+stations at once); ``udpout:HOST:PORT`` sends to that address and listens on the same socket
+for replies. The MAVLink 2 dialect is chosen here, in code: pymavlink's ``mavutil`` would pick
+MAVLink 1 unless an environment variable says otherwise.
+
+Each datagram is parsed on its own: bytes of a malformed or truncated frame never leak into the
+next datagram. Everything refused is counted in :class:`LinkStats`.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+#: The MAVLink 2 ``common`` dialect module every part of tiltswarm uses.
+mav = mavlink2
+
+_MAX_PEERS = 16
+_SIGNING_EPOCH_S = 1420070400  # 2015-01-01, the MAVLink signing timestamp origin
+
+
+class LinkUrlError(ValueError):
+    """A connection string that is not ``udpin:HOST:PORT`` or ``udpout:HOST:PORT``."""
+
+
+def parse_url(url: str) -> tuple[str, str, int]:
+    """``(mode, host, port)`` of a pymavlink UDP connection string.
+
+    >>> parse_url("udpin:127.0.0.1:14541")
+    ('udpin', '127.0.0.1', 14541)
+    """
+    parts = url.split(":")
+    if len(parts) != 3 or parts[0] not in ("udpin", "udpout", "udp"):
+        raise LinkUrlError(f"bad MAVLink URL {url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+    mode, host, port_s = parts
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise LinkUrlError(f"bad MAVLink URL {url!r}: port {port_s!r} is not a number") from None
+    if not 0 < port < 65536:
+        raise LinkUrlError(f"bad MAVLink URL {url!r}: port {port} out of range")
+    return ("udpin" if mode == "udp" else mode), host, port
+
+
+def signing_timestamp(now_s: float | None = None) -> int:
+    """MAVLink signing timestamp (10 us units since 2015-01-01) for a wall time."""
+    t = time.time() if now_s is None else now_s
+    return int((t - _SIGNING_EPOCH_S) * 1e5)
+
+
+@dataclass
+class LinkStats:
+    """Counters of one link (cumulative)."""
+
+    rx_datagrams: int = 0
+    rx_messages: int = 0
+    rx_bytes: int = 0
+    tx_messages: int = 0
+    tx_bytes: int = 0
+    bad_frames: int = 0
+    bad_signature: int = 0
+    last_error: str = ""
+    by_reason: dict[str, int] = field(default_factory=dict)
+
+    def count_bad(self, reason: str) -> None:
+        self.bad_frames += 1
+        key = reason.split(" in msgID")[0].split(" Got ")[0][:60]
+        self.by_reason[key] = self.by_reason.get(key, 0) + 1
+        self.last_error = reason
+        if "signature" in reason.lower():
+            self.bad_signature += 1
+
+
+class MavLink:
+    """One UDP MAVLink 2 endpoint.
+
+    Parameters
+    ----------
+    url: ``udpin:HOST:PORT`` or ``udpout:HOST:PORT``.
+    source_system, source_component: our MAVLink address.
+    signing_key: 32-byte secret; when set, outgoing frames are signed and incoming frames
+        without a valid signature are refused (counted as ``bad_signature``).
+    link_id: signing link id.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        source_system: int,
+        source_component: int,
+        signing_key: bytes | None = None,
+        link_id: int = 0,
+    ) -> None:
+        self.url = url
+        self.mode, host, port = parse_url(url)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        if self.mode == "udpin":
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self.sock.bind((host, port))
+            self.peers: list[tuple[str, int]] = []
+        else:
+            self.sock.bind(("127.0.0.1" if host.startswith("127.") else "0.0.0.0", 0))
+            self.peers = [(host, port)]
+        self.sock.setblocking(False)
+        self.mav = mavlink2.MAVLink(None, source_system, source_component)
+        self.mav.robust_parsing = True
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise ValueError(f"signing key must be 32 bytes, got {len(signing_key)}")
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = link_id
+            self.mav.signing.timestamp = signing_timestamp()
+        self.stats = LinkStats()
+        self.cut = False  # link-cut fault: drop everything both ways
+
+    @property
+    def signing(self) -> bool:
+        return self.mav.signing.secret_key is not None
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    @property
+    def local_port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def close(self) -> None:
+        self.sock.close()
+
+    # ------------------------------------------------------------------------------------
+    def send(self, msg) -> None:
+        """Encode and send one message to every peer (no peer yet: dropped)."""
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.mav.total_packets_sent += 1
+        self.mav.total_bytes_sent += len(buf)
+        if self.cut:
+            return
+        for peer in self.peers:
+            try:
+                self.sock.sendto(buf, peer)
+            except OSError:  # peer gone (ICMP unreachable) or buffer full: like a lost frame
+                continue
+            self.stats.tx_messages += 1
+            self.stats.tx_bytes += len(buf)
+
+    def send_raw(self, data: bytes) -> None:
+        """Send bytes as they are (for tests that must send malformed frames)."""
+        for peer in self.peers:
+            self.sock.sendto(data, peer)
+
+    def recv(self, max_datagrams: int = 256) -> list:
+        """All messages that have arrived, decoded; malformed frames are counted, not returned."""
+        out = []
+        for _ in range(max_datagrams):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # ICMP port unreachable from an earlier send
+                continue
+            if self.cut:
+                continue
+            self.stats.rx_datagrams += 1
+            self.stats.rx_bytes += len(data)
+            if self.mode == "udpin" and addr not in self.peers:
+                if len(self.peers) >= _MAX_PEERS:
+                    self.peers.pop(0)
+                self.peers.append(addr)
+            out.extend(self._parse(data))
+        return out
+
+    def _parse(self, data: bytes) -> list:
+        mav = self.mav
+        msgs = []
+        try:
+            m = mav.parse_char(data)
+            while m is not None:
+                if isinstance(m, mavlink2.MAVLink_bad_data):
+                    self.stats.count_bad(str(m.reason))
+                elif isinstance(m, mavlink2.MAVLink_unknown):
+                    self.stats.count_bad(f"unknown message id {m.get_msgId()}")
+                else:
+                    msgs.append(m)
+                    self.stats.rx_messages += 1
+                m = mav.parse_char(b"")
+        except Exception as exc:  # pymavlink raises on some corrupt input even when robust
+            self.stats.count_bad(f"{type(exc).__name__}: {exc}")
+        if mav.buf_len() > 0:  # a truncated frame: never let it prefix the next datagram
+            self.stats.count_bad("truncated frame")
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
+        return msgs
