@@ -18,9 +18,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench._common import write_result  # noqa: E402
-from sitl.trajectories import Spiral  # noqa: E402
-from sitl.vehicle import VehicleSim  # noqa: E402
+from bench._common import write_result
+from sitl.trajectories import Spiral
+from sitl.vehicle import VehicleSim
 
 
 def _time_steps(seconds: float) -> tuple[float, float, float]:
@@ -67,10 +67,15 @@ def main(argv: list[str] | None = None) -> int:
         "us_per_step_min": round(min(r[0] for r in runs), 2),
         "us_per_step_max": round(max(r[0] for r in runs), 2),
     }
-    path = write_result("vehicle_step", metrics,
-                        {"rate_hz": rate_hz, "seconds": args.seconds, "repeats": args.repeats})  # fmt: skip
-    print(f"physics + onboard step: {whole:.2f} us  ->  {metrics['realtime_factor']}x real time "
-          f"at {rate_hz} Hz (one core)")  # fmt: skip
+    path = write_result(
+        "vehicle_step",
+        metrics,
+        {"rate_hz": rate_hz, "seconds": args.seconds, "repeats": args.repeats},
+    )
+    print(
+        f"physics + onboard step: {whole:.2f} us  ->  {metrics['realtime_factor']}x real time "
+        f"at {rate_hz} Hz (one core)"
+    )
     print(f"  physics alone {physics:.2f} us, flight software alone {onboard:.2f} us")
     print(f"wrote {path}")
     return 0

@@ -162,15 +162,17 @@ class VehicleLink:
         return self.command_ack(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 21196.0 if force else 0.0)
 
     def takeoff(self, altitude_m: float) -> Ack:
-        return self.command_ack(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
-                                altitude_m)  # fmt: skip
+        return self.command_ack(
+            mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, altitude_m
+        )
 
     def land(self) -> Ack:
         return self.command_ack(mav.MAV_CMD_NAV_LAND)
 
     def set_mode(self, custom_mode: int) -> Ack:
-        return self.command_ack(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                custom_mode)  # fmt: skip
+        return self.command_ack(
+            mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode
+        )
 
     def set_message_interval(self, msg_id: int, interval_us: float) -> Ack:
         return self.command_ack(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
@@ -188,9 +190,11 @@ class VehicleLink:
     ) -> None:
         """One 6-DOF setpoint: position + yaw (+ velocity) and roll / pitch."""
         mask = (
-            mav.POSITION_TARGET_TYPEMASK_AX_IGNORE | mav.POSITION_TARGET_TYPEMASK_AY_IGNORE
-            | mav.POSITION_TARGET_TYPEMASK_AZ_IGNORE | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
-        )  # fmt: skip
+            mav.POSITION_TARGET_TYPEMASK_AX_IGNORE
+            | mav.POSITION_TARGET_TYPEMASK_AY_IGNORE
+            | mav.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+            | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+        )
         self.link.send(
             mav.MAVLink_set_position_target_local_ned_message(
                 time_boot_ms,
@@ -207,7 +211,7 @@ class VehicleLink:
                 0.0,
                 yaw_rad,
                 0.0,
-            )  # fmt: skip
+            )
         )
         q = quat_from_euler(roll_rad, pitch_rad, yaw_rad)
         amask = (

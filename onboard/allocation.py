@@ -46,11 +46,15 @@ def effectiveness_matrix(geo: TricopterGeometry) -> np.ndarray:
         m = cross(r, d)
         spin = geo.spin[i]
         cols.append(
-            [geo.k_t * d[0], geo.k_t * d[1], geo.k_t * d[2],
-             geo.k_t * m[0] + geo.k_d * spin * d[0],
-             geo.k_t * m[1] + geo.k_d * spin * d[1],
-             geo.k_t * m[2] + geo.k_d * spin * d[2]]
-        )  # fmt: skip
+            [
+                geo.k_t * d[0],
+                geo.k_t * d[1],
+                geo.k_t * d[2],
+                geo.k_t * m[0] + geo.k_d * spin * d[0],
+                geo.k_t * m[1] + geo.k_d * spin * d[1],
+                geo.k_t * m[2] + geo.k_d * spin * d[2],
+            ]
+        )
     return np.array(cols).T
 
 
@@ -142,9 +146,13 @@ class Allocator:
         w1, w2, w3 = hypot(om[0], om[3]), hypot(om[1], om[4]), hypot(om[2], om[5])
         a1, a2, a3 = atan2(om[0], om[3]), atan2(om[1], om[4]), atan2(om[2], om[5])
         if (
-            w2min <= w1 <= w2max and w2min <= w2 <= w2max and w2min <= w3 <= w2max
-            and -tmax <= a1 <= tmax and -tmax <= a2 <= tmax and -tmax <= a3 <= tmax
-        ):  # fmt: skip
+            w2min <= w1 <= w2max
+            and w2min <= w2 <= w2max
+            and w2min <= w3 <= w2max
+            and -tmax <= a1 <= tmax
+            and -tmax <= a2 <= tmax
+            and -tmax <= a3 <= tmax
+        ):
             sq = math.sqrt
             return AllocationResult((sq(w1), sq(w2), sq(w3)), (a1, a2, a3))
         # Split the wrench into parts of falling priority and rebuild it part by part.
@@ -174,9 +182,13 @@ class Allocator:
         return -(lo if mag < lo else (hi if mag > hi else mag))
 
     def _commands(
-        self, om: list[float], lat: float = 1.0, yaw: float = 1.0, tilt: float = 1.0,
+        self,
+        om: list[float],
+        lat: float = 1.0,
+        yaw: float = 1.0,
+        tilt: float = 1.0,
         clip: bool = False,
-    ) -> AllocationResult:  # fmt: skip
+    ) -> AllocationResult:
         speeds = [0.0, 0.0, 0.0]
         tilts = [0.0, 0.0, 0.0]
         clipped = False

@@ -32,9 +32,10 @@ def _channel_specs() -> list[ParamSpec]:
         specs += [
             ParamSpec(f"SMC_{ch}_LAM", lam, 0.01, 100.0, "1/s", f"{name} sliding-surface slope"),
             ParamSpec(f"SMC_{ch}_K", k, 0.0, 1000.0, f"{unit}/s^2", f"{name} reaching gain"),
-            ParamSpec(f"SMC_{ch}_BL", bl, 0.0, 100.0, f"{unit}/s",
-                      f"{name} boundary-layer width (0: sgn)"),
-        ]  # fmt: skip
+            ParamSpec(
+                f"SMC_{ch}_BL", bl, 0.0, 100.0, f"{unit}/s", f"{name} boundary-layer width (0: sgn)"
+            ),
+        ]
     return specs
 
 
@@ -45,8 +46,15 @@ ONBOARD_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SMC_JYY", 0.031, 1e-5, 10.0, "kg m^2", "pitch inertia the controller assumes"),
     ParamSpec("SMC_JZZ", 0.059, 1e-5, 10.0, "kg m^2", "yaw inertia the controller assumes"),
     ParamSpec("SMC_ATT_MAX", 0.6, 0.0, 1.2, "rad", "roll / pitch setpoint limit"),
-    ParamSpec("SMC_FORCE_LAW", 0, 0, 1, "",
-              "0: exact force inversion of eq. 7; 1: eq. 21-23 as printed", integer=True),
+    ParamSpec(
+        "SMC_FORCE_LAW",
+        0,
+        0,
+        1,
+        "",
+        "0: exact force inversion of eq. 7; 1: eq. 21-23 as printed",
+        integer=True,
+    ),
     ParamSpec("SMC_RATE_HZ", 400, 50, 2000, "Hz", "onboard control-loop rate", integer=True),
     ParamSpec("MIX_ARM", 0.30, 0.02, 5.0, "m", "arm length l0 the allocator assumes"),
     ParamSpec("MIX_KT", 1.2e-5, 1e-9, 1e-2, "N/(rad/s)^2", "thrust constant k_t"),
@@ -54,7 +62,7 @@ ONBOARD_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MIX_W_MIN", 150.0, 0.0, 10000.0, "rad/s", "lowest rotor speed commanded"),
     ParamSpec("MIX_W_MAX", 1100.0, 1.0, 10000.0, "rad/s", "highest rotor speed commanded"),
     ParamSpec("MIX_TILT_MAX", 0.785, 0.01, 1.57, "rad", "largest tilt commanded"),
-)  # fmt: skip
+)
 
 ONBOARD_ORDERINGS = (Ordering("MIX_W_MIN", "MIX_W_MAX"),)
 
@@ -66,13 +74,18 @@ def onboard_params(**overrides: float) -> ParamTable:
 
 #: Commander (modes, failsafes, fault detection), battery and logging parameters.
 COMMANDER_SPECS: tuple[ParamSpec, ...] = (
-    ParamSpec("FS_GCS_TIMEOUT", 3.0, 0.2, 120.0, "s",
-              "ground-station heartbeat lost this long -> failsafe hold"),
+    ParamSpec(
+        "FS_GCS_TIMEOUT",
+        3.0,
+        0.2,
+        120.0,
+        "s",
+        "ground-station heartbeat lost this long -> failsafe hold",
+    ),
     ParamSpec("FS_GCS_LAND_T", 5.0, 0.0, 600.0, "s", "failsafe hold this long -> land"),
     ParamSpec("FS_SP_TIMEOUT", 1.0, 0.05, 60.0, "s", "offboard setpoint lost this long -> hold"),
     ParamSpec("FS_BAT_LOW_PCT", 15.0, 0.0, 90.0, "%", "battery below this -> land"),
-    ParamSpec("FENCE_ENABLE", 1, 0, 1, "", "1: clamp setpoints to the geofence box",
-              integer=True),
+    ParamSpec("FENCE_ENABLE", 1, 0, 1, "", "1: clamp setpoints to the geofence box", integer=True),
     ParamSpec("FENCE_N_MIN", -200.0, -1e4, 1e4, "m", "geofence, lowest north"),
     ParamSpec("FENCE_N_MAX", 200.0, -1e4, 1e4, "m", "geofence, highest north"),
     ParamSpec("FENCE_E_MIN", -200.0, -1e4, 1e4, "m", "geofence, lowest east"),
@@ -81,15 +94,29 @@ COMMANDER_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("TKO_ALT", 2.0, 0.3, 100.0, "m", "takeoff altitude when the command gives none"),
     ParamSpec("TKO_SPEED", 0.5, 0.05, 5.0, "m/s", "takeoff climb rate"),
     ParamSpec("LND_SPEED", 0.4, 0.05, 3.0, "m/s", "landing descent rate"),
-    ParamSpec("FD_ROTOR_TOL", 150.0, 10.0, 5000.0, "rad/s",
-              "rotor-speed feedback error that counts as a rotor failure"),
-    ParamSpec("FD_TILT_TOL", 0.15, 0.01, 1.5, "rad",
-              "tilt feedback error that counts as a stuck servo"),
+    ParamSpec(
+        "FD_ROTOR_TOL",
+        150.0,
+        10.0,
+        5000.0,
+        "rad/s",
+        "rotor-speed feedback error that counts as a rotor failure",
+    ),
+    ParamSpec(
+        "FD_TILT_TOL", 0.15, 0.01, 1.5, "rad", "tilt feedback error that counts as a stuck servo"
+    ),
     ParamSpec("FD_TIME", 0.3, 0.02, 10.0, "s", "how long an actuator error must last"),
     ParamSpec("FD_EST_TIMEOUT", 0.2, 0.01, 10.0, "s", "estimate not updated -> sensor fault"),
-    ParamSpec("LOG_RATE_HZ", 100, 1, 400, "Hz", "flight-log rate of setpoint / output / state",
-              integer=True),
-)  # fmt: skip
+    ParamSpec(
+        "LOG_RATE_HZ",
+        100,
+        1,
+        400,
+        "Hz",
+        "flight-log rate of setpoint / output / state",
+        integer=True,
+    ),
+)
 
 COMMANDER_ORDERINGS = (
     Ordering("FENCE_N_MIN", "FENCE_N_MAX"),

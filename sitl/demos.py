@@ -73,17 +73,26 @@ def fly_spiral(
         "seed": seed,
         "sensor_noise": noise,
         "trajectory": {
-            "radius_m": traj.radius_m, "period_s": traj.period_s, "climb_m_s": traj.climb_m_s,
-            "start_ned_m": list(traj.start), "ramp_s": traj.ramp_s,
+            "radius_m": traj.radius_m,
+            "period_s": traj.period_s,
+            "climb_m_s": traj.climb_m_s,
+            "start_ned_m": list(traj.start),
+            "ramp_s": traj.ramp_s,
         },
         "metrics": spiral_metrics(rec),
         "series": _series(rec),
-    }  # fmt: skip
+    }
     plt = _pyplot()
     fig = plt.figure(figsize=(11, 4.5))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
-    ax.plot(rec.reference[:, 1], rec.reference[:, 0], -rec.reference[:, 2], "k--", lw=1,
-            label="reference")  # fmt: skip
+    ax.plot(
+        rec.reference[:, 1],
+        rec.reference[:, 0],
+        -rec.reference[:, 2],
+        "k--",
+        lw=1,
+        label="reference",
+    )
     ax.plot(rec.output[:, 1], rec.output[:, 0], -rec.output[:, 2], "C0", lw=1.5, label="vehicle")
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")

@@ -34,11 +34,20 @@ from tiltswarm.rotation import Vec3, body_to_ned, euler_from_quat, quat_from_eul
 
 #: Index map of the 13-element rigid-body state vector used by :func:`dynamics`.
 STATE_INDEX: dict[str, int] = {
-    "north_m": 0, "east_m": 1, "down_m": 2,
-    "vn_m_s": 3, "ve_m_s": 4, "vd_m_s": 5,
-    "qw": 6, "qx": 7, "qy": 8, "qz": 9,
-    "p_rad_s": 10, "q_rad_s": 11, "r_rad_s": 12,
-}  # fmt: skip
+    "north_m": 0,
+    "east_m": 1,
+    "down_m": 2,
+    "vn_m_s": 3,
+    "ve_m_s": 4,
+    "vd_m_s": 5,
+    "qw": 6,
+    "qx": 7,
+    "qy": 8,
+    "qz": 9,
+    "p_rad_s": 10,
+    "q_rad_s": 11,
+    "r_rad_s": 12,
+}
 STATE_SIZE = len(STATE_INDEX)
 
 
@@ -65,26 +74,42 @@ class RigidBodyState:
 
     @classmethod
     def at(
-        cls, north_m: float = 0.0, east_m: float = 0.0, down_m: float = 0.0,
-        roll_rad: float = 0.0, pitch_rad: float = 0.0, yaw_rad: float = 0.0,
-    ) -> RigidBodyState:  # fmt: skip
+        cls,
+        north_m: float = 0.0,
+        east_m: float = 0.0,
+        down_m: float = 0.0,
+        roll_rad: float = 0.0,
+        pitch_rad: float = 0.0,
+        yaw_rad: float = 0.0,
+    ) -> RigidBodyState:
         """A state at rest at the given position and attitude."""
         return cls(north_m, east_m, down_m, q_wxyz=quat_from_euler(roll_rad, pitch_rad, yaw_rad))
 
     def to_array(self) -> np.ndarray:
         """The 13-vector of :data:`STATE_INDEX`."""
         return np.array(
-            [self.north_m, self.east_m, self.down_m, self.vn_m_s, self.ve_m_s, self.vd_m_s,
-             *self.q_wxyz, self.p_rad_s, self.q_rad_s, self.r_rad_s]
-        )  # fmt: skip
+            [
+                self.north_m,
+                self.east_m,
+                self.down_m,
+                self.vn_m_s,
+                self.ve_m_s,
+                self.vd_m_s,
+                *self.q_wxyz,
+                self.p_rad_s,
+                self.q_rad_s,
+                self.r_rad_s,
+            ]
+        )
 
     @classmethod
     def from_array(cls, x: Sequence[float]) -> RigidBodyState:
         x = [float(v) for v in x]
         if len(x) != STATE_SIZE:
             raise ValueError(f"state must have {STATE_SIZE} elements, got {len(x)}")
-        return cls(*x[0:6], q_wxyz=(x[6], x[7], x[8], x[9]), p_rad_s=x[10], q_rad_s=x[11],
-                   r_rad_s=x[12])  # fmt: skip
+        return cls(
+            *x[0:6], q_wxyz=(x[6], x[7], x[8], x[9]), p_rad_s=x[10], q_rad_s=x[11], r_rad_s=x[12]
+        )
 
 
 @dataclass(frozen=True)
@@ -110,12 +135,19 @@ class _Constants:
         pos = geo.rotor_positions_m
         dirs = geo.tilt_directions
         return cls(
-            mass=p["SIM_MASS"], jx=p["SIM_JXX"], jy=p["SIM_JYY"], jz=p["SIM_JZZ"],
-            drag=p["SIM_DRAG"], wind=(p["SIM_WIND_N"], p["SIM_WIND_E"], p["SIM_WIND_D"]),
-            k_t=geo.k_t, k_d=geo.k_d, spin=geo.spin, tilt_dirs=dirs,
+            mass=p["SIM_MASS"],
+            jx=p["SIM_JXX"],
+            jy=p["SIM_JYY"],
+            jz=p["SIM_JZZ"],
+            drag=p["SIM_DRAG"],
+            wind=(p["SIM_WIND_N"], p["SIM_WIND_E"], p["SIM_WIND_D"]),
+            k_t=geo.k_t,
+            k_d=geo.k_d,
+            spin=geo.spin,
+            tilt_dirs=dirs,
             r_x_axis=tuple(cross(r, THRUST_AXIS_UNTILTED) for r in pos),
             r_x_tilt=tuple(cross(r, t) for r, t in zip(pos, dirs, strict=True)),
-        )  # fmt: skip
+        )
 
     @property
     def packed(self) -> tuple[float, ...]:
@@ -162,9 +194,19 @@ def _derivative(k: tuple[float, ...], s: Sequence[float], wr: Sequence[float]) -
 
 
 def _rates(
-    k: tuple[float, ...], wr: Sequence[float], vn: float, ve: float, vd: float,
-    qw: float, qx: float, qy: float, qz: float, p: float, q: float, r: float,
-) -> tuple[float, ...]:  # fmt: skip
+    k: tuple[float, ...],
+    wr: Sequence[float],
+    vn: float,
+    ve: float,
+    vd: float,
+    qw: float,
+    qx: float,
+    qy: float,
+    qz: float,
+    p: float,
+    q: float,
+    r: float,
+) -> tuple[float, ...]:
     """The last ten entries of :func:`_derivative` (velocity, quaternion, rates)."""
     fx, fy, fz, mx, my, mz = wr
     inv_m, d, wn, we, wd, jx, jy, jz = k
@@ -330,15 +372,48 @@ class TricopterPhysics:
         f = _rates
         h2 = 0.5 * h
         a1 = f(k, wr, vn, ve, vd, qw, qx, qy, qz, p, q, r)
-        a2 = f(k, wr, vn + h2 * a1[0], ve + h2 * a1[1], vd + h2 * a1[2], qw + h2 * a1[3],
-               qx + h2 * a1[4], qy + h2 * a1[5], qz + h2 * a1[6], p + h2 * a1[7],
-               q + h2 * a1[8], r + h2 * a1[9])  # fmt: skip
-        a3 = f(k, wr, vn + h2 * a2[0], ve + h2 * a2[1], vd + h2 * a2[2], qw + h2 * a2[3],
-               qx + h2 * a2[4], qy + h2 * a2[5], qz + h2 * a2[6], p + h2 * a2[7],
-               q + h2 * a2[8], r + h2 * a2[9])  # fmt: skip
-        a4 = f(k, wr, vn + h * a3[0], ve + h * a3[1], vd + h * a3[2], qw + h * a3[3],
-               qx + h * a3[4], qy + h * a3[5], qz + h * a3[6], p + h * a3[7],
-               q + h * a3[8], r + h * a3[9])  # fmt: skip
+        a2 = f(
+            k,
+            wr,
+            vn + h2 * a1[0],
+            ve + h2 * a1[1],
+            vd + h2 * a1[2],
+            qw + h2 * a1[3],
+            qx + h2 * a1[4],
+            qy + h2 * a1[5],
+            qz + h2 * a1[6],
+            p + h2 * a1[7],
+            q + h2 * a1[8],
+            r + h2 * a1[9],
+        )
+        a3 = f(
+            k,
+            wr,
+            vn + h2 * a2[0],
+            ve + h2 * a2[1],
+            vd + h2 * a2[2],
+            qw + h2 * a2[3],
+            qx + h2 * a2[4],
+            qy + h2 * a2[5],
+            qz + h2 * a2[6],
+            p + h2 * a2[7],
+            q + h2 * a2[8],
+            r + h2 * a2[9],
+        )
+        a4 = f(
+            k,
+            wr,
+            vn + h * a3[0],
+            ve + h * a3[1],
+            vd + h * a3[2],
+            qw + h * a3[3],
+            qx + h * a3[4],
+            qy + h * a3[5],
+            qz + h * a3[6],
+            p + h * a3[7],
+            q + h * a3[8],
+            r + h * a3[9],
+        )
         h6 = h / 6.0
         # position: the derivative at each stage is that stage's velocity
         n += h6 * (6.0 * vn + h * (a1[0] + a2[0] + a3[0]))

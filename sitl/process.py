@@ -146,9 +146,14 @@ class SitlVehicle:
         self.divisor = self.physics.rate_hz // self.fc.rate_hz
         self.commander = Commander(veh_p)
         self.server = MavlinkServer(
-            cfg.sysid, veh_p, self.commander, self.fc, cfg.home, self.inject_failure,
+            cfg.sysid,
+            veh_p,
+            self.commander,
+            self.fc,
+            cfg.home,
+            self.inject_failure,
             self._param_changed,
-        )  # fmt: skip
+        )
         self.links = [
             MavLink(url, cfg.sysid, mav.MAV_COMP_ID_AUTOPILOT1, cfg.signing_key, link_id=i)
             for i, url in enumerate(cfg.mavlink_urls)
@@ -165,11 +170,16 @@ class SitlVehicle:
             self.log = FlightLogWriter(
                 _unique(Path(cfg.log_dir) / f"vehicle{cfg.sysid}.mcap"),
                 VEHICLE_TOPICS,
-                metadata={"sysid": cfg.sysid, "seed": cfg.seed, "clock": cfg.clock,
-                          "home": ",".join(map(str, cfg.home)), "sim_rate_hz": self.physics.rate_hz,
-                          "smc_rate_hz": self.fc.rate_hz},
+                metadata={
+                    "sysid": cfg.sysid,
+                    "seed": cfg.seed,
+                    "clock": cfg.clock,
+                    "home": ",".join(map(str, cfg.home)),
+                    "sim_rate_hz": self.physics.rate_hz,
+                    "smc_rate_hz": self.fc.rate_hz,
+                },
                 flush_clock=(lambda: self.physics.time_s) if cfg.clock == "lockstep" else None,
-            )  # fmt: skip
+            )
         self.running = True
 
     # ------------------------------------------------------------------ faults
@@ -207,9 +217,12 @@ class SitlVehicle:
 
     def _apply_scheduled_faults(self) -> None:
         t = self.physics.time_s
-        units = {"rotor": mav.FAILURE_UNIT_SYSTEM_MOTOR, "tilt": mav.FAILURE_UNIT_SYSTEM_SERVO,
-                 "sensor": mav.FAILURE_UNIT_SENSOR_GPS,
-                 "link": mav.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL}  # fmt: skip
+        units = {
+            "rotor": mav.FAILURE_UNIT_SYSTEM_MOTOR,
+            "tilt": mav.FAILURE_UNIT_SYSTEM_SERVO,
+            "sensor": mav.FAILURE_UNIT_SENSOR_GPS,
+            "link": mav.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL,
+        }
         while self._faults and self._faults[0].at_s <= t + 1e-9:
             f = self._faults.pop(0)
             ftype = mav.FAILURE_TYPE_OFF if f.kind in ("rotor", "link") else mav.FAILURE_TYPE_STUCK
@@ -260,8 +273,15 @@ class SitlVehicle:
         self.poll_links()
         est = self.sensors.estimate(t, ph._s)
         act = ph.actuators
-        sp = c.tick(t, est, self._cmd_w, tuple(act.rotor_speed_rad_s), self._cmd_a,
-                    tuple(act.tilt_rad), self.battery.remaining_pct)  # fmt: skip
+        sp = c.tick(
+            t,
+            est,
+            self._cmd_w,
+            tuple(act.rotor_speed_rad_s),
+            self._cmd_a,
+            tuple(act.tilt_rad),
+            self.battery.remaining_pct,
+        )
         ph.armed = c.armed
         if c.blind_descent:
             self.command = self.fc.blind_descent()
@@ -290,19 +310,40 @@ class SitlVehicle:
         s = self.physics._s
         bad = sum(link.stats.bad_frames for link in self.links)
         return Telemetry(
-            est.time_s, est.north_m, est.east_m, est.down_m, est.vn_m_s, est.ve_m_s,
-            est.vd_m_s, (s[6], s[7], s[8], s[9]), est.roll_rad, est.pitch_rad, est.yaw_rad,
-            est.p_rad_s, est.q_rad_s, est.r_rad_s, self.battery.voltage_v,
-            self.battery.current_a, self.battery.remaining_pct, bad,
-        )  # fmt: skip
+            est.time_s,
+            est.north_m,
+            est.east_m,
+            est.down_m,
+            est.vn_m_s,
+            est.ve_m_s,
+            est.vd_m_s,
+            (s[6], s[7], s[8], s[9]),
+            est.roll_rad,
+            est.pitch_rad,
+            est.yaw_rad,
+            est.p_rad_s,
+            est.q_rad_s,
+            est.r_rad_s,
+            self.battery.voltage_v,
+            self.battery.current_a,
+            self.battery.remaining_pct,
+            bad,
+        )
 
     # ------------------------------------------------------------------ logging
     def _log_event(self, kind: str, text: str, severity: int, mode: str | None = None) -> None:
         self.server.statustext(severity, text)
         if self.log is not None:
-            self.log.write("/vehicle/events", self._now_ns(), {
-                "kind": kind, "text": text, "severity": severity,
-                "mode": mode or self.commander.mode.name})  # fmt: skip
+            self.log.write(
+                "/vehicle/events",
+                self._now_ns(),
+                {
+                    "kind": kind,
+                    "text": text,
+                    "severity": severity,
+                    "mode": mode or self.commander.mode.name,
+                },
+            )
 
     def _now_ns(self) -> int:
         return self.physics.steps * round(1e9 / self.physics.rate_hz)
@@ -313,50 +354,93 @@ class SitlVehicle:
         t = self._now_ns()
         s = ph._s
         if sp is not None:
-            log.write("/vehicle/setpoint", t, {
-                "x_m": sp.north_m, "y_m": sp.east_m, "z_m": sp.down_m, "roll_rad": sp.roll_rad,
-                "pitch_rad": sp.pitch_rad, "yaw_rad": sp.yaw_rad,
-                "vel_ned_m_s": list(sp.vel_ned_m_s), "acc_ned_m_s2": list(sp.acc_ned_m_s2),
-                "mode": self.commander.mode.name})  # fmt: skip
-        log.write("/vehicle/output", t, {
-            "x_m": est.north_m, "y_m": est.east_m, "z_m": est.down_m, "roll_rad": est.roll_rad,
-            "pitch_rad": est.pitch_rad, "yaw_rad": est.yaw_rad,
-            "vel_ned_m_s": [est.vn_m_s, est.ve_m_s, est.vd_m_s],
-            "euler_rate_rad_s": [est.roll_rate_rad_s, est.pitch_rate_rad_s,
-                                 est.yaw_rate_rad_s]})  # fmt: skip
-        log.write("/vehicle/state", t, {
-            "position_ned_m": s[0:3], "velocity_ned_m_s": s[3:6], "q_wxyz": s[6:10],
-            "body_rate_rad_s": s[10:13], "euler_rad": list(euler_from_quat(*s[6:10])),
-            "on_ground": ph.on_ground})  # fmt: skip
+            log.write(
+                "/vehicle/setpoint",
+                t,
+                {
+                    "x_m": sp.north_m,
+                    "y_m": sp.east_m,
+                    "z_m": sp.down_m,
+                    "roll_rad": sp.roll_rad,
+                    "pitch_rad": sp.pitch_rad,
+                    "yaw_rad": sp.yaw_rad,
+                    "vel_ned_m_s": list(sp.vel_ned_m_s),
+                    "acc_ned_m_s2": list(sp.acc_ned_m_s2),
+                    "mode": self.commander.mode.name,
+                },
+            )
+        log.write(
+            "/vehicle/output",
+            t,
+            {
+                "x_m": est.north_m,
+                "y_m": est.east_m,
+                "z_m": est.down_m,
+                "roll_rad": est.roll_rad,
+                "pitch_rad": est.pitch_rad,
+                "yaw_rad": est.yaw_rad,
+                "vel_ned_m_s": [est.vn_m_s, est.ve_m_s, est.vd_m_s],
+                "euler_rate_rad_s": [est.roll_rate_rad_s, est.pitch_rate_rad_s, est.yaw_rate_rad_s],
+            },
+        )
+        log.write(
+            "/vehicle/state",
+            t,
+            {
+                "position_ned_m": s[0:3],
+                "velocity_ned_m_s": s[3:6],
+                "q_wxyz": s[6:10],
+                "body_rate_rad_s": s[10:13],
+                "euler_rad": list(euler_from_quat(*s[6:10])),
+                "on_ground": ph.on_ground,
+            },
+        )
         cmd = self.command
-        log.write("/vehicle/actuators", t, {
-            "rotor_speed_rad_s": list(ph.actuators.rotor_speed_rad_s),
-            "tilt_rad": list(ph.actuators.tilt_rad),
-            "rotor_cmd_rad_s": list(cmd.rotor_speed_rad_s) if cmd else [0.0, 0.0, 0.0],
-            "tilt_cmd_rad": list(cmd.tilt_rad) if cmd else list(ph.actuators.tilt_rad),
-            "wrench_cmd": list(cmd.smc.wrench) if cmd else [0.0] * 6,
-            "saturated": bool(cmd.allocation.saturated) if cmd else False})  # fmt: skip
+        log.write(
+            "/vehicle/actuators",
+            t,
+            {
+                "rotor_speed_rad_s": list(ph.actuators.rotor_speed_rad_s),
+                "tilt_rad": list(ph.actuators.tilt_rad),
+                "rotor_cmd_rad_s": list(cmd.rotor_speed_rad_s) if cmd else [0.0, 0.0, 0.0],
+                "tilt_cmd_rad": list(cmd.tilt_rad) if cmd else list(ph.actuators.tilt_rad),
+                "wrench_cmd": list(cmd.smc.wrench) if cmd else [0.0] * 6,
+                "saturated": bool(cmd.allocation.saturated) if cmd else False,
+            },
+        )
 
     def _log_slow(self) -> None:
         log = self.log
         assert log is not None
         t = self._now_ns()
         b = self.battery
-        log.write("/vehicle/battery", t, {
-            "voltage_v": b.voltage_v, "current_a": b.current_a,
-            "remaining_pct": b.remaining_pct, "consumed_mah": b.consumed_mah})  # fmt: skip
+        log.write(
+            "/vehicle/battery",
+            t,
+            {
+                "voltage_v": b.voltage_v,
+                "current_a": b.current_a,
+                "remaining_pct": b.remaining_pct,
+                "consumed_mah": b.consumed_mah,
+            },
+        )
         by_reason: dict[str, int] = dict(self.server.rejected)
         for link in self.links:
             for k, v in link.stats.by_reason.items():
                 by_reason[k] = by_reason.get(k, 0) + v
-        log.write("/vehicle/link", t, {
-            "rx_messages": sum(lk.stats.rx_messages for lk in self.links),
-            "tx_messages": sum(lk.stats.tx_messages for lk in self.links),
-            "bad_frames": sum(lk.stats.bad_frames for lk in self.links),
-            "bad_signature": sum(lk.stats.bad_signature for lk in self.links),
-            "rejected": self.server.rejected_total,
-            "ignored_other_target": self.server.ignored_other_target,
-            "by_reason": by_reason})  # fmt: skip
+        log.write(
+            "/vehicle/link",
+            t,
+            {
+                "rx_messages": sum(lk.stats.rx_messages for lk in self.links),
+                "tx_messages": sum(lk.stats.tx_messages for lk in self.links),
+                "bad_frames": sum(lk.stats.bad_frames for lk in self.links),
+                "bad_signature": sum(lk.stats.bad_signature for lk in self.links),
+                "rejected": self.server.rejected_total,
+                "ignored_other_target": self.server.ignored_other_target,
+                "by_reason": by_reason,
+            },
+        )
 
     # ------------------------------------------------------------------ clocks
     def run(self) -> None:

@@ -124,7 +124,10 @@ class VehicleSim:
                 sat.append(self.command.allocation.saturated)
             ph.step(self.command.rotor_speed_rad_s, self.command.tilt_rad)
         return FlightRecord(
-            np.array(t), np.array(out).reshape(-1, 6), np.array(ref).reshape(-1, 6),
-            np.array(rotor).reshape(-1, 3), np.array(tilt).reshape(-1, 3),
+            np.array(t),
+            np.array(out).reshape(-1, 6),
+            np.array(ref).reshape(-1, 6),
+            np.array(rotor).reshape(-1, 3),
+            np.array(tilt).reshape(-1, 3),
             np.array(sat, dtype=bool),
-        )  # fmt: skip
+        )

@@ -35,20 +35,37 @@ def tiltswarm_cmd() -> list[str]:
 class Sitl:
     """One ``tiltswarm sitl`` child process with a GCS link to it."""
 
-    def __init__(self, tmp: Path, sysid: int = 1, clock: str = "speedup:5", extra=(),
-                 signing_key: bytes | None = None, log: bool = True) -> None:  # fmt: skip
+    def __init__(
+        self,
+        tmp: Path,
+        sysid: int = 1,
+        clock: str = "speedup:5",
+        extra=(),
+        signing_key: bytes | None = None,
+        log: bool = True,
+    ) -> None:
         self.port = free_udp_port()
         self.sysid = sysid
         self.log_dir = tmp / f"logs{sysid}-{self.port}"
-        args = [*tiltswarm_cmd(), "sitl", "--sysid", str(sysid), "--clock", clock,
-                "--mavlink", f"udpin:127.0.0.1:{self.port}", *extra]  # fmt: skip
+        args = [
+            *tiltswarm_cmd(),
+            "sitl",
+            "--sysid",
+            str(sysid),
+            "--clock",
+            clock,
+            "--mavlink",
+            f"udpin:127.0.0.1:{self.port}",
+            *extra,
+        ]
         args += ["--log", str(self.log_dir)] if log else ["--no-log"]
         if signing_key is not None:
             args += ["--signing-key", signing_key.hex()]
         self.stderr_path = tmp / f"sitl{sysid}-{self.port}.stderr"
         self._stderr = open(self.stderr_path, "wb")  # noqa: SIM115
-        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=self._stderr,
-                                     start_new_session=True)  # fmt: skip
+        self.proc = subprocess.Popen(
+            args, stdout=subprocess.DEVNULL, stderr=self._stderr, start_new_session=True
+        )
         self.gcs = VehicleLink(f"udpout:127.0.0.1:{self.port}", sysid)
 
     @property

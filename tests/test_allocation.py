@@ -18,14 +18,16 @@ GEO = TricopterGeometry(arm_m=P["MIX_ARM"], k_t=P["MIX_KT"], k_d=P["MIX_KD"])
 def paper_M(kt: float, kd: float, l0: float) -> np.ndarray:
     """The matrix M as printed in Section 3.1."""
     r3 = math.sqrt(3) / 2
-    return np.array([
-        [-r3 * kt, r3 * kt, 0, 0, 0, 0],
-        [0.5 * kt, 0.5 * kt, -kt, 0, 0, 0],
-        [0, 0, 0, -kt, -kt, -kt],
-        [-r3 * kd, r3 * kd, 0, -r3 * kt * l0, r3 * kt * l0, 0],
-        [0.5 * kd, 0.5 * kd, -kd, 0.5 * kt * l0, 0.5 * kt * l0, -kt * l0],
-        [kt * l0, kt * l0, kt * l0, -kd, -kd, -kd],
-    ])  # fmt: skip
+    return np.array(
+        [
+            [-r3 * kt, r3 * kt, 0, 0, 0, 0],
+            [0.5 * kt, 0.5 * kt, -kt, 0, 0, 0],
+            [0, 0, 0, -kt, -kt, -kt],
+            [-r3 * kd, r3 * kd, 0, -r3 * kt * l0, r3 * kt * l0, 0],
+            [0.5 * kd, 0.5 * kd, -kd, 0.5 * kt * l0, 0.5 * kt * l0, -kt * l0],
+            [kt * l0, kt * l0, kt * l0, -kd, -kd, -kd],
+        ]
+    )
 
 
 def test_effectiveness_from_geometry_is_the_papers_M():

@@ -105,8 +105,9 @@ def test_boundary_layer_default_removes_chattering(hovering):
 
 
 def _estimate(roll=0.0, pitch=0.0, yaw=0.0):
-    return StateEstimate(0.0, 0.1, -0.2, -2.0, 0.05, 0.0, 0.1, roll, pitch, yaw, 0.0, 0.0, 0.0,
-                         0.0, 0.0, 0.0)  # fmt: skip
+    return StateEstimate(
+        0.0, 0.1, -0.2, -2.0, 0.05, 0.0, 0.1, roll, pitch, yaw, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    )
 
 
 @pytest.mark.parametrize("sp", [Setpoint6(0.3, 0.2, -2.5), Setpoint6(-2.0, 1.0, -1.0)])
@@ -140,11 +141,21 @@ def test_exact_force_law_gives_the_commanded_acceleration_when_tilted():
 def test_reference_derivatives_are_used():
     """Feed-forward: on the surface (zero error) the command is the reference acceleration."""
     smc = SlidingModeController(onboard_params())
-    est = StateEstimate(0.0, 1.0, 2.0, -3.0, 0.5, -0.2, 0.1, 0.0, 0.0, 0.3, 0.0, 0.0, 0.1, 0.0,
-                        0.0, 0.1)  # fmt: skip
-    sp = Setpoint6(1.0, 2.0, -3.0, 0.0, 0.0, 0.3, vel_ned_m_s=(0.5, -0.2, 0.1),
-                   acc_ned_m_s2=(0.7, -0.4, 0.2), euler_rate_rad_s=(0.0, 0.0, 0.1),
-                   euler_acc_rad_s2=(0.0, 0.0, -0.3))  # fmt: skip
+    est = StateEstimate(
+        0.0, 1.0, 2.0, -3.0, 0.5, -0.2, 0.1, 0.0, 0.0, 0.3, 0.0, 0.0, 0.1, 0.0, 0.0, 0.1
+    )
+    sp = Setpoint6(
+        1.0,
+        2.0,
+        -3.0,
+        0.0,
+        0.0,
+        0.3,
+        vel_ned_m_s=(0.5, -0.2, 0.1),
+        acc_ned_m_s2=(0.7, -0.4, 0.2),
+        euler_rate_rad_s=(0.0, 0.0, 0.1),
+        euler_acc_rad_s2=(0.0, 0.0, -0.3),
+    )
     out = smc.update(est, sp)
     assert np.allclose(out.sliding, 0.0, atol=1e-12)
     assert np.allclose(out.accel_cmd, (0.7, -0.4, 0.2, 0.0, 0.0, -0.3), atol=1e-12)

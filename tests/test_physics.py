@@ -81,8 +81,7 @@ def test_rk4_converges_at_fourth_order():
 
     def run(rate):
         ph = TricopterPhysics(sim_params(SIM_RATE_HZ=rate, SIM_DRAG=0.3))
-        ph.state = RigidBodyState(down_m=-50, vn_m_s=1.0, p_rad_s=2.0, q_rad_s=-1.0,
-                                  r_rad_s=3.0)  # fmt: skip
+        ph.state = RigidBodyState(down_m=-50, vn_m_s=1.0, p_rad_s=2.0, q_rad_s=-1.0, r_rad_s=3.0)
         wr = (0.5, -0.3, -10.0, 0.02, -0.01, 0.03)
         for _ in range(rate // 2):
             ph._rk4(wr)

@@ -40,8 +40,14 @@ def test_euler_rates_match_numerical_derivative_of_attitude():
     h = 1e-6
     qw, qx, qy, qz = q
     p, qq, r = omega
-    dq = 0.5 * np.array([-(qx * p + qy * qq + qz * r), qw * p + qy * r - qz * qq,
-                         qw * qq + qz * p - qx * r, qw * r + qx * qq - qy * p])  # fmt: skip
+    dq = 0.5 * np.array(
+        [
+            -(qx * p + qy * qq + qz * r),
+            qw * p + qy * r - qz * qq,
+            qw * qq + qz * p - qx * r,
+            qw * r + qx * qq - qy * p,
+        ]
+    )
     eta2 = euler_from_quat(*(q + h * dq))
     num = (np.array(eta2) - np.array(eta)) / h
     assert np.allclose(euler_rates(eta[0], eta[1], *omega), num, atol=1e-5)

@@ -24,8 +24,9 @@ def _cmd_demo_spiral(args: argparse.Namespace) -> int:
 
     if not args.duration > 0:
         raise CliError(f"--duration must be positive, got {args.duration}")
-    summary = fly_spiral(args.out, duration_s=args.duration, seed=args.seed,
-                         noise=not args.no_noise)  # fmt: skip
+    summary = fly_spiral(
+        args.out, duration_s=args.duration, seed=args.seed, noise=not args.no_noise
+    )
     print(format_spiral(summary))
     print(f"wrote {args.out}/spiral.png, spiral_attitude.png, spiral.json")
     return 0
@@ -36,8 +37,10 @@ def _cmd_demo_boundary_layer(args: argparse.Namespace) -> int:
 
     summary = boundary_layer_comparison(args.out)
     for label, r in summary["runs"].items():
-        print(f"{label:>15}: tilt command variation {r['tilt_variation_rad_s']:.4f} rad/s, "
-              f"rotor {r['rotor_variation_rad_s2']:.2f} rad/s^2")  # fmt: skip
+        print(
+            f"{label:>15}: tilt command variation {r['tilt_variation_rad_s']:.4f} rad/s, "
+            f"rotor {r['rotor_variation_rad_s2']:.2f} rad/s^2"
+        )
     print(f"wrote {args.out}/boundary_layer.png, boundary_layer.json")
     return 0
 

@@ -7,8 +7,8 @@ its description), so Foxglove shows the fields and a script knows what they mean
 
 Crash safety: the writer closes a chunk and flushes it to the file at least every
 ``flush_interval_s`` of wall time (of simulation time under the lockstep clock, so that the
-file's bytes do not depend on machine load), so a ``kill -9`` loses at most that much. The reader reads
-whatever a crash left behind and says how far it got.
+file's bytes do not depend on machine load), so a ``kill -9`` loses at most that much. The
+reader reads whatever a crash left behind and says how far it got.
 """
 
 from __future__ import annotations
