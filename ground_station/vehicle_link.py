@@ -84,23 +84,26 @@ class VehicleLink:
             self.heartbeat()
             self._last_hb = now
         n = 0
-        st = self.state
         for m in self.link.recv():
-            if m.get_srcSystem() != self.target:
-                continue
-            n += 1
-            t = m.get_type()
-            st.latest[t] = m
-            st.counts[t] = st.counts.get(t, 0) + 1
-            if t == "HEARTBEAT":
-                st.heartbeat_wall_s = now
-            elif t == "COMMAND_ACK":
-                st.acks.append(Ack(m.command, m.result))
-            elif t == "STATUSTEXT":
-                st.texts.append((m.severity, m.text))
-            elif t == "PARAM_VALUE":
-                st.params[m.param_id] = m.param_value
+            if m.get_srcSystem() == self.target:
+                self.absorb(m, now)
+                n += 1
         return n
+
+    def absorb(self, m, wall_s: float | None = None) -> None:
+        """Take one message from the vehicle into :attr:`state`."""
+        st = self.state
+        t = m.get_type()
+        st.latest[t] = m
+        st.counts[t] = st.counts.get(t, 0) + 1
+        if t == "HEARTBEAT":
+            st.heartbeat_wall_s = time.monotonic() if wall_s is None else wall_s
+        elif t == "COMMAND_ACK":
+            st.acks.append(Ack(m.command, m.result))
+        elif t == "STATUSTEXT":
+            st.texts.append((m.severity, m.text))
+        elif t == "PARAM_VALUE":
+            st.params[m.param_id] = m.param_value
 
     def wait_for(
         self, what: str, pred: Callable[[VehicleState], bool], timeout_s: float = 10.0

@@ -181,6 +181,8 @@ class SitlVehicle:
                 flush_clock=(lambda: self.physics.time_s) if cfg.clock == "lockstep" else None,
             )
         self.running = True
+        self.poll_in_ticks = True  # the lockstep clock reads the links at step boundaries
+        self._reply_link: dict[int, MavLink] = {}
 
     # ------------------------------------------------------------------ faults
     def inject_failure(self, unit: int, ftype: int, instance: int, duration_s: float) -> Reply:
@@ -246,8 +248,13 @@ class SitlVehicle:
             link.cut = cut
             for msg in link.recv():
                 n += 1
+                self._reply_link[msg.get_srcSystem()] = link
                 self.server.handle(msg, link.send, now)
         return n
+
+    def link_for(self, msg) -> MavLink:
+        """The link a message's sender talks to us on (the first link if unknown)."""
+        return self._reply_link.get(msg.get_srcSystem(), self.links[0])
 
     def _broadcast(self, msg) -> None:
         for link in self.links:
@@ -270,7 +277,12 @@ class SitlVehicle:
         t = ph.time_s
         if self._faults:
             self._apply_scheduled_faults()
-        self.poll_links()
+        if self.poll_in_ticks:
+            self.poll_links()
+        else:
+            cut = self.link_cut
+            for link in self.links:
+                link.cut = cut
         est = self.sensors.estimate(t, ph._s)
         act = ph.actuators
         sp = c.tick(

@@ -1,0 +1,71 @@
+"""The vehicle's side of the lockstep clock (``tiltswarm sitl --clock lockstep``).
+
+Consumes: grants on ``S/clock`` (phase 0); MAVLink messages and the senders' end-of-step
+markers. Publishes: acknowledgements on ``S/clock/ack/vehicle/<sysid>``; telemetry and its own
+marker on every link after each step. See :mod:`tiltswarm.lockstep` for the protocol.
+"""
+
+from __future__ import annotations
+
+import select
+import sys
+import time
+
+from tiltswarm.lockstep import ClockParticipant, MarkerTracker, marker
+from tiltswarm.zenoh_util import open_session
+
+#: How long a vehicle waits for an expected sender's marker before going on without it.
+MARKER_TIMEOUT_S = 5.0
+#: How long a vehicle waits for the master's first and every later grant.
+GRANT_TIMEOUT_S = 30.0
+
+
+def run_lockstep(vehicle) -> None:
+    cfg = vehicle.cfg
+    if not cfg.zenoh_connect and not cfg.zenoh_listen:
+        raise ValueError("--clock lockstep needs --zenoh-connect or --zenoh-listen")
+    session = open_session(cfg.zenoh_listen, cfg.zenoh_connect)
+    name = f"vehicle/{cfg.sysid}"
+    part = ClockParticipant(session, cfg.swarm, name, phase=0)
+    tracker = MarkerTracker()
+    vehicle.poll_in_ticks = False
+    ph = vehicle.physics
+    socks = [lk.sock for lk in vehicle.links]
+    try:
+        part.hello()
+        while vehicle.running and ph.time_s < cfg.duration_s:
+            grant = part.next_grant(GRANT_TIMEOUT_S)
+            if grant is None:
+                break
+            senders = grant.expect.get(name, [])
+            deadline = time.monotonic() + MARKER_TIMEOUT_S
+            while True:
+                for link in vehicle.links:
+                    for msg in link.recv():
+                        vehicle._reply_link[msg.get_srcSystem()] = link
+                        tracker.add(msg)
+                if tracker.complete(senders, grant.step - 1):
+                    break
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    missing = [s for s in senders if tracker.latest.get(s, -1) < grant.step - 1]
+                    print(
+                        f"tiltswarm sitl {cfg.sysid}: step {grant.step}: no marker from "
+                        f"{missing} in {MARKER_TIMEOUT_S} s, going on",
+                        file=sys.stderr,
+                    )
+                    break
+                select.select(socks, [], [], min(left, 0.05))
+            now = ph.time_s
+            for msg in tracker.take():
+                vehicle.server.handle(msg, vehicle.link_for(msg).send, now)
+            target = grant.time_s
+            while ph.time_s + 0.5 * ph.dt < target:
+                vehicle.step()
+            ms = round(grant.time_s * 1000)
+            for link in vehicle.links:
+                link.send(marker(grant.step, ms))
+            part.ack(grant)
+    finally:
+        part.close()
+        session.close()

@@ -1,0 +1,262 @@
+"""Lockstep clock across processes: a master grants steps over zenoh, participants acknowledge.
+
+Keys (under swarm name ``S``): ``S/clock`` carries grants, ``S/clock/ack/<participant>`` the
+acknowledgements. A participant is named ``<role>/<mavlink sysid>`` (``vehicle/3``,
+``gcs/255``) and belongs to one phase.
+
+One step ``k`` of ``step_s`` simulation seconds:
+
+1. phase 0 (vehicles): each vehicle first takes every MAVLink message that its expected
+   senders (the grant's ``expect`` list) sent in step ``k - 1`` - it knows it has them all when
+   each sender's end-of-step marker for ``k - 1`` has arrived - then integrates to
+   ``t_k = k step_s``, streams its telemetry stamped ``t_k``, sends its marker ``k`` and acks;
+2. phase 1 (ground station): each node waits for the markers ``k`` of the vehicles it expects,
+   computes, sends setpoints and its marker ``k``, and acks.
+
+Markers are MAVLink ``NAMED_VALUE_INT`` messages named ``lockstep`` with ``value = k`` and
+``time_boot_ms = t_k``, sent on the same link after the step's other messages; UDP on
+loopback keeps one sender's datagrams in order. Messages are applied in (sender, arrival)
+order, so a run does not depend on how the machine schedules processes.
+
+A participant that has not acknowledged within ``ack_timeout_s`` of wall time is dead: the
+master drops it from every later grant and its ``expect`` entries, and goes on without it.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+from tiltswarm.mavlink import mav
+
+MARKER_NAME = b"lockstep"
+
+
+def grant_key(swarm: str) -> str:
+    return f"{swarm}/clock"
+
+
+def ack_key(swarm: str, participant: str) -> str:
+    return f"{swarm}/clock/ack/{participant}"
+
+
+def sysid_of(participant: str) -> int:
+    return int(participant.rsplit("/", 1)[1])
+
+
+def marker(step: int, time_ms: int):
+    """The end-of-step marker message."""
+    return mav.MAVLink_named_value_int_message(time_ms & 0xFFFFFFFF, MARKER_NAME, step)
+
+
+def is_marker(msg) -> bool:
+    return msg.get_type() == "NAMED_VALUE_INT" and msg.name == "lockstep"
+
+
+@dataclass(frozen=True)
+class Grant:
+    step: int
+    phase: int
+    time_ns: int
+    expect: dict[str, list[int]]
+
+    @property
+    def time_s(self) -> float:
+        return self.time_ns * 1e-9
+
+
+class ClockParticipant:
+    """Receives grants for one participant and sends its acknowledgements."""
+
+    def __init__(self, session, swarm: str, name: str, phase: int) -> None:
+        self.session = session
+        self.swarm = swarm
+        self.name = name
+        self.phase = phase
+        self._q: queue.Queue[Grant | None] = queue.Queue()
+        self._sub = session.declare_subscriber(grant_key(swarm), self._on_grant)
+        self._pub = session.declare_publisher(ack_key(swarm, name), express=True)
+        self.last_step = -1
+
+    def _on_grant(self, sample) -> None:
+        try:
+            d = json.loads(sample.payload.to_bytes())
+            g = Grant(
+                int(d["step"]),
+                int(d["phase"]),
+                int(d["time_ns"]),
+                {k: list(v) for k, v in d.get("expect", {}).items()},
+            )
+        except (ValueError, KeyError, TypeError):
+            return
+        if d.get("stop"):
+            self._q.put(None)
+        elif g.phase == self.phase and (self.name in d.get("participants", [self.name])):
+            self._q.put(g)
+
+    def hello(self) -> None:
+        """Announce readiness (an ack of step -1); repeat until the first grant arrives."""
+        self._pub.put(json.dumps({"step": -1, "phase": self.phase}))
+
+    def next_grant(self, timeout_s: float) -> Grant | None:
+        """The next grant for this participant; None when the master says stop.
+
+        Raises ``TimeoutError`` if none arrives in ``timeout_s`` of wall time.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                g = self._q.get(
+                    timeout=0.1 if self.last_step < 0 else max(0.0, deadline - time.monotonic())
+                )
+            except queue.Empty:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"{self.name}: no clock grant in {timeout_s} s") from None
+                if self.last_step < 0:
+                    self.hello()
+                continue
+            if g is None:
+                return None
+            if g.step <= self.last_step:
+                continue
+            self.last_step = g.step
+            return g
+
+    def ack(self, grant: Grant) -> None:
+        self._pub.put(json.dumps({"step": grant.step, "phase": grant.phase}))
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._pub.undeclare()
+
+
+class MarkerTracker:
+    """Collects MAVLink messages per sender until each expected sender's marker arrives."""
+
+    def __init__(self) -> None:
+        self.latest: dict[int, int] = {}  # sysid -> last marker step
+        self.pending: dict[int, list] = {}
+
+    def add(self, msg) -> None:
+        src = msg.get_srcSystem()
+        if is_marker(msg):
+            self.latest[src] = max(self.latest.get(src, -1), int(msg.value))
+        else:
+            self.latest.setdefault(src, -1)  # heard from
+            self.pending.setdefault(src, []).append(msg)
+
+    def complete(self, senders, step: int) -> bool:
+        """Every sender's marker ``step`` is in; ``step = -1``: every sender has been heard
+        from (before step 0, when a udpin link learns its peers)."""
+        return all(self.latest.get(s, -2) >= step for s in senders)
+
+    def take(self) -> list:
+        """Every pending message in (sender, arrival) order."""
+        out = []
+        for src in sorted(self.pending):
+            out.extend(self.pending[src])
+        self.pending.clear()
+        return out
+
+
+@dataclass
+class ClockMaster:
+    """Grants steps to a fixed set of participants; runs in its own thread or inline.
+
+    ``participants``: name -> phase. ``expect``: name -> the participants whose markers it
+    waits for before each of its steps.
+    """
+
+    session: object
+    swarm: str
+    participants: dict[str, int]
+    expect: dict[str, list[str]]
+    step_s: float = 0.02
+    ack_timeout_s: float = 5.0
+    start_timeout_s: float = 20.0
+    dead: set[str] = field(default_factory=set)
+    step: int = 0
+
+    def __post_init__(self) -> None:
+        self._acks: dict[str, int] = {}
+        self._cv = threading.Condition()
+        self._sub = self.session.declare_subscriber(f"{self.swarm}/clock/ack/**", self._on_ack)
+        self._pub = self.session.declare_publisher(grant_key(self.swarm), express=True)
+        self.events: list[tuple[int, str]] = []
+
+    def _on_ack(self, sample) -> None:
+        name = str(sample.key_expr)[len(f"{self.swarm}/clock/ack/") :]
+        try:
+            step = int(json.loads(sample.payload.to_bytes())["step"])
+        except (ValueError, KeyError, TypeError):
+            return
+        with self._cv:
+            if step > self._acks.get(name, -2):
+                self._acks[name] = step
+            self._cv.notify_all()
+
+    def _wait(self, names, step: int, timeout_s: float) -> list[str]:
+        """Wait until every name acked ``step``; returns those that did not."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while True:
+                missing = [n for n in names if self._acks.get(n, -2) < step]
+                left = deadline - time.monotonic()
+                if not missing or left <= 0:
+                    return missing
+                self._cv.wait(min(left, 0.05))
+
+    def wait_ready(self) -> None:
+        """Wait for every participant's hello (participants that never come are dead)."""
+        missing = self._wait(list(self.participants), -1, self.start_timeout_s)
+        for n in missing:
+            self._declare_dead(n, "never started")
+
+    def _declare_dead(self, name: str, why: str) -> None:
+        if name not in self.dead:
+            self.dead.add(name)
+            self.events.append((self.step, f"{name} dead: {why}"))
+
+    def alive(self) -> list[str]:
+        return [n for n in self.participants if n not in self.dead]
+
+    def grant(self) -> None:
+        """Run one whole step: every phase, in order."""
+        k = self.step
+        t_ns = round(k * self.step_s * 1e9)
+        for phase in sorted(set(self.participants.values())):
+            names = [n for n in self.alive() if self.participants[n] == phase]
+            if not names:
+                continue
+            expect = {
+                n: [sysid_of(s) for s in self.expect.get(n, []) if s not in self.dead]
+                for n in names
+            }
+            self._pub.put(
+                json.dumps(
+                    {
+                        "step": k,
+                        "phase": phase,
+                        "time_ns": t_ns,
+                        "expect": expect,
+                        "participants": names,
+                    }
+                )
+            )
+            for n in self._wait(names, k, self.ack_timeout_s):
+                self._declare_dead(n, f"no ack of step {k} in {self.ack_timeout_s} s")
+        self.step += 1
+
+    def run(self, steps: int) -> None:
+        for _ in range(steps):
+            self.grant()
+
+    def stop(self) -> None:
+        self._pub.put(json.dumps({"step": self.step, "phase": 0, "time_ns": 0, "stop": True}))
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._pub.undeclare()
