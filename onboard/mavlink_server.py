@@ -212,7 +212,11 @@ class MavlinkServer:
             p5, p6, p7 = float(msg.x), float(msg.y), float(msg.z)
         else:
             p5, p6, p7 = msg.param5, msg.param6, msg.param7
-        self._ack(reply, msg, cmd, self._run_command(cmd, (*params, p5, p6, p7), reply))
+        try:
+            r = self._run_command(cmd, (*params, p5, p6, p7), reply)
+        except Exception as exc:  # a bug must still answer, and must not stop the vehicle
+            r = Reply(Result.FAILED, f"{type(exc).__name__}: {exc}")
+        self._ack(reply, msg, cmd, r)
 
     def _run_command(self, cmd: int, p: tuple[float, ...], reply: Send) -> Reply:
         c = self.commander
@@ -267,7 +271,9 @@ class MavlinkServer:
             return Reply(Result.DENIED, f"interval {interval_us} us outside [1000, 6e7]")
         else:
             self.intervals_s[mid] = interval_us * 1e-6
-        self._next_due[mid] = 0.0
+        iv = self.intervals_s[mid]
+        now = self.telemetry.time_s
+        self._next_due[mid] = math.ceil(now / iv - 1e-9) * iv if iv > 0 else 0.0
         return Reply(Result.ACCEPTED)
 
     def _set_mode_msg(self, msg, reply: Send, now_s: float) -> None:
@@ -448,7 +454,7 @@ class MavlinkServer:
 
     def _build(self, mid: int):
         t = self.telemetry
-        ms = round(t.time_s * 1000)
+        ms = int(t.time_s * 1000.0 + 1e-6)
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
             return self.heartbeat()
         if mid == mav.MAVLINK_MSG_ID_ATTITUDE:
@@ -526,7 +532,7 @@ class MavlinkServer:
                 0,
                 0,
                 0,
-                b"tiltswm",
+                b"tiltswrm",
                 b"\0" * 8,
                 b"\0" * 8,
                 0,
