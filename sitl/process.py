@@ -322,7 +322,7 @@ class SitlVehicle:
         s = self.physics._s
         bad = sum(link.stats.bad_frames for link in self.links)
         return Telemetry(
-            est.time_s,
+            self.physics.time_s,
             est.north_m,
             est.east_m,
             est.down_m,

@@ -35,8 +35,16 @@ def test_heartbeat_identifies_a_tricopter_in_standby(sitl):
 def test_default_streams_and_their_rates(sitl):
     g = sitl.gcs
     sitl.wait_heartbeat()
-    for mtype in ("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
-                  "SYS_STATUS", "EXTENDED_SYS_STATE", "HOME_POSITION", "SYSTEM_TIME"):
+    for mtype in (
+        "ATTITUDE",
+        "ATTITUDE_QUATERNION",
+        "LOCAL_POSITION_NED",
+        "GLOBAL_POSITION_INT",
+        "SYS_STATUS",
+        "EXTENDED_SYS_STATE",
+        "HOME_POSITION",
+        "SYSTEM_TIME",
+    ):
         g.wait_message(mtype, timeout_s=10)
     a = g.wait_message("ATTITUDE")
     b = g.wait_message("ATTITUDE")
@@ -80,15 +88,21 @@ def test_every_command_is_answered(sitl):
     assert g.set_mode(FlightMode.OFFBOARD).result == mav.MAV_RESULT_DENIED
     # COMMAND_INT is answered too
     n0 = len(g.state.acks)
-    g.send(mav.MAVLink_command_int_message(1, 1, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_LAND, 0, 0,
-                                           0, 0, 0, 0, 0, 0, 0))
+    g.send(
+        mav.MAVLink_command_int_message(
+            1, 1, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+    )
     g.wait_for("COMMAND_INT ack", lambda st: len(st.acks) > n0)
     assert g.state.acks[-1].command == mav.MAV_CMD_NAV_LAND
     assert g.state.acks[-1].result == mav.MAV_RESULT_DENIED  # not armed
     # a command for another system is ignored, not acked
     n0 = len(g.state.acks)
-    g.send(mav.MAVLink_command_long_message(7, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0,
-                                            0, 0, 0, 0))
+    g.send(
+        mav.MAVLink_command_long_message(
+            7, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+        )
+    )
     g.wait_message("ATTITUDE")
     g.wait_message("ATTITUDE")
     assert len(g.state.acks) == n0 and not g.armed
@@ -135,8 +149,11 @@ def test_takeoff_offboard_hold_on_setpoint_loss_and_land(sitl):
     g.wait_for("offboard target reached", at_target, 30)
     assert g.mode == FlightMode.OFFBOARD
     # setpoints stop: the vehicle falls back to HOLD where it is
-    g.wait_for("hold after setpoint loss", lambda st: st.latest["HEARTBEAT"].custom_mode
-               == FlightMode.HOLD, 10)
+    g.wait_for(
+        "hold after setpoint loss",
+        lambda st: st.latest["HEARTBEAT"].custom_mode == FlightMode.HOLD,
+        10,
+    )
     assert any("offboard setpoints lost" in t for _, t in g.state.texts)
     p = g.wait_message("LOCAL_POSITION_NED")
     assert math.dist((p.x, p.y, p.z), (1.0, -0.5, -2.5)) < 0.05
