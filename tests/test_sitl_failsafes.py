@@ -1,6 +1,6 @@
 """Failsafes and hardware faults of a real ``tiltswarm sitl`` process."""
 
-import math
+import itertools
 
 import pytest
 
@@ -150,7 +150,7 @@ def test_link_cut_window(tmp_path):
         g.wait_for("telemetry after the cut",
                    lambda st: times.append(st.latest["ATTITUDE"].time_boot_ms) or times[-1] > 7000,
                    20)  # fmt: skip
-        gaps = [b - a for a, b in zip(times, times[1:], strict=False) if b > a]
+        gaps = [b - a for a, b in itertools.pairwise(times) if b > a]
         assert max(gaps) >= 1900  # nothing for about 2 s of simulation time
         assert max(gaps) <= 2100
         assert s.alive()
@@ -174,4 +174,3 @@ def test_bad_command_line_is_a_one_line_error(tmp_path):
                            capture_output=True, text=True, timeout=60)  # fmt: skip
         assert r.returncode == 2, (args, r.stderr)
         assert needle in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
-    assert math.isfinite(1.0)

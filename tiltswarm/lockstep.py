@@ -35,6 +35,19 @@ from tiltswarm.mavlink import mav
 MARKER_NAME = b"lockstep"
 
 
+def _reliable_publisher(session, key: str):
+    """Clock traffic must never be dropped: zenoh's default congestion control drops samples
+    when a queue is full (it did, under CPU load); block instead, and send at once."""
+    import zenoh
+
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        express=True,
+    )
+
+
 def grant_key(swarm: str) -> str:
     return f"{swarm}/clock"
 
@@ -78,7 +91,7 @@ class ClockParticipant:
         self.phase = phase
         self._q: queue.Queue[Grant | None] = queue.Queue()
         self._sub = session.declare_subscriber(grant_key(swarm), self._on_grant)
-        self._pub = session.declare_publisher(ack_key(swarm, name), express=True)
+        self._pub = _reliable_publisher(session, ack_key(swarm, name))
         self.last_step = -1
 
     def _on_grant(self, sample) -> None:
@@ -184,7 +197,7 @@ class ClockMaster:
         self._acks: dict[str, int] = {}
         self._cv = threading.Condition()
         self._sub = self.session.declare_subscriber(f"{self.swarm}/clock/ack/**", self._on_ack)
-        self._pub = self.session.declare_publisher(grant_key(self.swarm), express=True)
+        self._pub = _reliable_publisher(self.session, grant_key(self.swarm))
         self.events: list[tuple[int, str]] = []
 
     def _on_ack(self, sample) -> None:

@@ -1,0 +1,135 @@
+"""Lockstep determinism, crash-safe flight logs and MAVLink 2 signing, on real processes."""
+
+import hashlib
+import math
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from onboard.commander import FlightMode
+from tests.lockstep_gcs import run_lockstep_flight
+from tests.sitl_helpers import Sitl, free_tcp_port, free_udp_port, tiltswarm_cmd
+from tiltswarm.flightlog import read_flight_log
+from tiltswarm.mavlink import mav
+
+pytestmark = pytest.mark.slow
+
+STEPS = 900  # 18 s of simulation at 20 ms a step
+
+
+def _script(step: int, link) -> None:
+    """Arm, take off, fly an offboard ramp, land: all at fixed steps of the clock."""
+    if step % 25 == 0:
+        link.heartbeat()
+    if step == 10:
+        link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    if step == 12:
+        link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0)
+    if 300 <= step < 550:
+        link.setpoint(0.6 * (step - 300) / 250, 0.2, -2.0, yaw_rad=0.1)
+    if step == 305:
+        link.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                     FlightMode.OFFBOARD)  # fmt: skip
+    if step == 550:
+        link.command(mav.MAV_CMD_NAV_LAND)
+
+
+def _lockstep_run(tmp_path, tag: str):
+    tcp, udp = free_tcp_port(), free_udp_port()
+    ep = f"tcp/127.0.0.1:{tcp}"
+    log_dir = tmp_path / tag
+    proc = subprocess.Popen(
+        [*tiltswarm_cmd(), "sitl", "--sysid", "1", "--clock", "lockstep", "--seed", "7",
+         "--mavlink", f"udpin:127.0.0.1:{udp}", "--zenoh-connect", ep, "--log", str(log_dir),
+         "--swarm", f"ls-{tag}"],
+    )  # fmt: skip
+    try:
+        result = run_lockstep_flight(f"ls-{tag}", ep, udp, 1, STEPS, _script)
+        assert proc.wait(30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert result["dead"] == [], result["events"]
+    return log_dir / "vehicle1.mcap", result
+
+
+def test_lockstep_same_seed_same_log_under_cpu_load(tmp_path):
+    quiet, _r1 = _lockstep_run(tmp_path, "quiet")
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+               for _ in range(os.cpu_count() or 2)]  # fmt: skip
+    try:
+        loaded, _r2 = _lockstep_run(tmp_path, "loaded")
+    finally:
+        for b in burners:
+            b.kill()
+    a, b = read_flight_log(quiet), read_flight_log(loaded)
+    assert a.complete and b.complete
+    assert len(a.messages) > 5000
+    # the flight really happened: took off, moved offboard, landed and disarmed
+    texts = [m.data["text"] for m in a.topic("/vehicle/events")]
+    assert any("mode OFFBOARD" in t for t in texts) and "disarmed: landed" in texts
+    assert max(-m.data["position_ned_m"][2] for m in a.topic("/vehicle/state")) > 1.9
+    assert [(m.topic, m.time_ns, m.data) for m in a.messages] == [
+        (m.topic, m.time_ns, m.data) for m in b.messages
+    ]
+    assert (
+        hashlib.sha256(quiet.read_bytes()).digest() == hashlib.sha256(loaded.read_bytes()).digest()
+    )
+
+
+def test_kill_9_loses_at_most_about_a_second_of_log(tmp_path):
+    s = Sitl(tmp_path, clock="realtime")
+    try:
+        s.fly_to_hover(1.5)
+        hb = s.gcs.wait_message("ATTITUDE")
+        time.sleep(2.0)
+        last = s.gcs.wait_message("ATTITUDE")
+        killed_at_s = last.time_boot_ms / 1000.0
+        s.kill()
+        assert hb.time_boot_ms < last.time_boot_ms
+    finally:
+        s.stop()
+    log = read_flight_log(s.log_path)
+    assert not log.complete and log.problem  # no footer: it says so
+    topics = log.topics
+    for t in ("/vehicle/setpoint", "/vehicle/output", "/vehicle/state", "/vehicle/actuators",
+              "/vehicle/events"):  # fmt: skip
+        assert t in topics
+    assert killed_at_s - log.last_time_s < 1.2, (killed_at_s, log.last_time_s)
+    assert any(m.data["text"] == "armed" for m in log.topic("/vehicle/events"))
+
+
+def test_signing_rejects_unsigned_and_wrongly_signed_accepts_signed(tmp_path):
+    key = bytes(range(32))
+    s = Sitl(tmp_path, signing_key=key)
+    try:
+        s.gcs.close()
+        from ground_station.vehicle_link import VehicleLink
+
+        url = f"udpout:127.0.0.1:{s.port}"
+        stranger = VehicleLink(url, 1)  # unsigned
+        wrong = VehicleLink(url, 1, signing_key=bytes(32), sysid=254)
+        good = VehicleLink(url, 1, signing_key=key, sysid=253)
+        good.wait_message("HEARTBEAT")  # the vehicle answers everyone on its link (streams)
+        for bad in (stranger, wrong):
+            for _ in range(5):
+                bad.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        with pytest.raises(TimeoutError):
+            stranger.wait_for("ack", lambda st: bool(st.acks), timeout_s=1.0)
+        assert not good.armed
+        # the one with the key flies
+        good.wait_for("estimate", lambda st: "LOCAL_POSITION_NED" in st.latest)
+        assert good.arm().accepted
+        assert good.takeoff(1.0).accepted
+        good.wait_for("airborne", lambda st: st.latest["LOCAL_POSITION_NED"].z < -0.5, 20)
+        assert good.state.latest["HEARTBEAT"]._signed  # the vehicle signs what it sends
+        stranger.close()
+        wrong.close()
+        good.close()
+    finally:
+        s.stop()
+    links = read_flight_log(s.log_path).topic("/vehicle/link")
+    assert links[-1].data["bad_signature"] >= 10  # every refused frame is counted
