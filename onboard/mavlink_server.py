@@ -145,6 +145,7 @@ class MavlinkServer:
         }
         self._next_due: dict[int, float] = dict.fromkeys(self.intervals_s, 0.0)
         self.rejected: dict[str, int] = {}
+        self.last_rejection = ""
         self.ignored_other_target = 0
         self.accepted_setpoints = 0
         self._pos_target: Setpoint6 | None = None
@@ -154,8 +155,10 @@ class MavlinkServer:
         self.telemetry = Telemetry()
 
     # ------------------------------------------------------------------------ bookkeeping
-    def reject(self, reason: str) -> None:
+    def reject(self, reason: str, detail: str = "") -> None:
+        """Count a refusal under ``reason`` (a fixed category); ``detail`` is kept as the last."""
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        self.last_rejection = f"{reason}: {detail}" if detail else reason
 
     @property
     def rejected_total(self) -> int:
@@ -189,7 +192,7 @@ class MavlinkServer:
         try:
             handler(self, msg, reply, now_s)
         except Exception as exc:  # never let a message take the vehicle down
-            self.reject(f"{mtype}: {type(exc).__name__}")
+            self.reject(f"{mtype}: internal error", f"{type(exc).__name__}: {exc}")
             self.statustext(mav.MAV_SEVERITY_ERROR, f"{mtype} refused: {exc}"[:100])
 
     def _ack(self, reply: Send, msg, command: int, r: Reply) -> None:
@@ -199,7 +202,7 @@ class MavlinkServer:
             )
         )
         if r.result != Result.ACCEPTED:
-            self.reject(f"command {command}: {r.result.name}")
+            self.reject(f"command {r.result.name}", f"command {command}: {r.reason}")
             if r.reason:
                 self.statustext(
                     mav.MAV_SEVERITY_WARNING, f"cmd {command} {r.result.name}: {r.reason}"
@@ -285,18 +288,21 @@ class MavlinkServer:
             self.reject(f"SET_MODE: {r.result.name}")
 
     # ------------------------------------------------------------------------ setpoints
-    def _bad_setpoint(self, what: str) -> None:
-        self.reject(f"setpoint: {what}")
+    def _bad_setpoint(self, what: str, reason: str = "setpoint refused") -> None:
+        self.reject(reason, what)
         self.fc.rejected_setpoints += 1
         self.fc.last_rejection = f"setpoint rejected: {what}"
 
     def _position_target(self, msg, reply: Send, now_s: float) -> None:
         if msg.coordinate_frame != mav.MAV_FRAME_LOCAL_NED:
-            self._bad_setpoint(f"frame {msg.coordinate_frame} (only MAV_FRAME_LOCAL_NED)")
+            self._bad_setpoint(
+                f"frame {msg.coordinate_frame} (only MAV_FRAME_LOCAL_NED)",
+                "setpoint: unsupported frame",
+            )
             return
         mask = msg.type_mask
         if mask & mav.POSITION_TARGET_TYPEMASK_FORCE_SET:
-            self._bad_setpoint("force setpoints are not supported")
+            self._bad_setpoint("force setpoints are not supported", "setpoint: unsupported mask")
             return
         pos = (msg.x, msg.y, msg.z)
         vel = (msg.vx, msg.vy, msg.vz)
@@ -307,11 +313,15 @@ class MavlinkServer:
         ):
             for v, bit, n in zip(vals, bits, nm, strict=True):
                 if not mask & bit and not math.isfinite(v):
-                    self._bad_setpoint(f"SET_POSITION_TARGET_LOCAL_NED.{n} is not finite")
+                    self._bad_setpoint(
+                        f"SET_POSITION_TARGET_LOCAL_NED.{n} is not finite", "setpoint: not finite"
+                    )
                     return
         yaw_ignored = bool(mask & mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
         if not yaw_ignored and not math.isfinite(msg.yaw):
-            self._bad_setpoint("SET_POSITION_TARGET_LOCAL_NED.yaw is not finite")
+            self._bad_setpoint(
+                "SET_POSITION_TARGET_LOCAL_NED.yaw is not finite", "setpoint: not finite"
+            )
             return
         follow = tuple(bool(mask & b) for b in _POS_IGNORE)
         pos = tuple(0.0 if f else v for v, f in zip(pos, follow, strict=True))
@@ -334,11 +344,13 @@ class MavlinkServer:
             return
         q = msg.q
         if not all(math.isfinite(x) for x in q):
-            self._bad_setpoint("SET_ATTITUDE_TARGET.q is not finite")
+            self._bad_setpoint("SET_ATTITUDE_TARGET.q is not finite", "setpoint: not finite")
             return
         n = math.sqrt(sum(x * x for x in q))
         if not 0.9 < n < 1.1:
-            self._bad_setpoint(f"SET_ATTITUDE_TARGET.q has norm {n:.3f}, not 1")
+            self._bad_setpoint(
+                f"SET_ATTITUDE_TARGET.q has norm {n:.3g}, not 1", "setpoint: quaternion not unit"
+            )
             return
         self._att_target = euler_from_quat(*(x / n for x in q))
         self._publish_setpoint()
@@ -364,7 +376,7 @@ class MavlinkServer:
         sp = Setpoint6(n, e, d, roll, pitch, yaw, base.vel_ned_m_s, base.acc_ned_m_s2)
         reason = sp.invalid_field()
         if reason is not None:
-            self._bad_setpoint(f"{reason} is not finite")
+            self._bad_setpoint(f"{reason} is not finite", "setpoint: not finite")
             return
         self.accepted_setpoints += 1
         self.commander.offboard_setpoint(sp, follow[:3])
@@ -410,7 +422,7 @@ class MavlinkServer:
             if self._on_param_change is not None:
                 self._on_param_change(name, self.params[name])
         except ParamError as exc:
-            self.reject("PARAM_SET: refused")
+            self.reject("PARAM_SET: refused", str(exc))
             self.statustext(mav.MAV_SEVERITY_WARNING, str(exc)[:100])
         reply(self._param_value(name))  # the value in force, new or old
 

@@ -68,12 +68,32 @@ class LinkStats:
     by_reason: dict[str, int] = field(default_factory=dict)
 
     def count_bad(self, reason: str) -> None:
+        """Count a refused frame under its category; keep the full reason as the last error."""
         self.bad_frames += 1
-        key = reason.split(" in msgID")[0].split(" Got ")[0][:60]
+        key = _category(reason)
         self.by_reason[key] = self.by_reason.get(key, 0) + 1
         self.last_error = reason
-        if "signature" in reason.lower():
+        if key == "bad signature":
             self.bad_signature += 1
+
+
+_CATEGORIES = (
+    ("signature", "bad signature"),
+    ("crc", "bad CRC"),
+    ("incompat", "bad incompat flags"),
+    ("prefix", "bad prefix"),
+    ("length", "bad length"),
+    ("unknown message", "unknown message id"),
+    ("truncated", "truncated frame"),
+)
+
+
+def _category(reason: str) -> str:
+    low = reason.lower()
+    for needle, cat in _CATEGORIES:
+        if needle in low:
+            return cat
+    return "malformed frame"
 
 
 class MavLink:
