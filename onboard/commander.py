@@ -377,12 +377,19 @@ class Commander:
         p = self.params
         if not p["FENCE_ENABLE"]:
             return sp
-        n = min(max(sp.north_m, p["FENCE_N_MIN"]), p["FENCE_N_MAX"])
-        e = min(max(sp.east_m, p["FENCE_E_MIN"]), p["FENCE_E_MAX"])
-        d = max(sp.down_m, -p["FENCE_ALT_MAX"])
-        if (n, e, d) == (sp.north_m, sp.east_m, sp.down_m):
+        n_lo, n_hi, e_lo, e_hi = (
+            p["FENCE_N_MIN"],
+            p["FENCE_N_MAX"],
+            p["FENCE_E_MIN"],
+            p["FENCE_E_MAX"],
+        )
+        d_lo = -p["FENCE_ALT_MAX"]
+        if n_lo <= sp.north_m <= n_hi and e_lo <= sp.east_m <= e_hi and sp.down_m >= d_lo:
             self._fence_breach = False
             return sp
+        n = min(max(sp.north_m, n_lo), n_hi)
+        e = min(max(sp.east_m, e_lo), e_hi)
+        d = max(sp.down_m, d_lo)
         self.fence_clamps += 1
         if not self._fence_breach:
             self._fence_breach = True
@@ -408,7 +415,8 @@ class Commander:
     def _check_failsafes(self) -> None:
         p = self.params
         if (
-            self.gcs_seen
+            p["FS_GCS_ENABLE"]
+            and self.gcs_seen
             and not self.landed
             and self.failsafe is None
             and self.mode not in (FlightMode.LAND, FlightMode.FAILSAFE)
@@ -440,9 +448,9 @@ class Commander:
                 self._set_mode(FlightMode.LAND, f"hardware fault: {what}")
 
     def _check_actuators(self, rotor_cmd, rotor_meas, tilt_cmd, tilt_meas) -> None:
-        p = self.params
         if rotor_cmd is None or tilt_cmd is None:
             return
+        p = self.params
         tol_w, tol_a, dwell = p["FD_ROTOR_TOL"], p["FD_TILT_TOL"], p["FD_TIME"]
         for i in range(3):
             if abs(rotor_cmd[i] - rotor_meas[i]) > tol_w:

@@ -144,6 +144,7 @@ class MavlinkServer:
             k: (1.0 / v if v > 0 else 0.0) for k, v in DEFAULT_RATES_HZ.items()
         }
         self._next_due: dict[int, float] = dict.fromkeys(self.intervals_s, 0.0)
+        self._earliest_due = 0.0
         self.rejected: dict[str, int] = {}
         self.last_rejection = ""
         self.ignored_other_target = 0
@@ -277,6 +278,7 @@ class MavlinkServer:
         iv = self.intervals_s[mid]
         now = self.telemetry.time_s
         self._next_due[mid] = math.ceil(now / iv - 1e-9) * iv if iv > 0 else 0.0
+        self._update_earliest()
         return Reply(Result.ACCEPTED)
 
     def _set_mode_msg(self, msg, reply: Send, now_s: float) -> None:
@@ -563,8 +565,11 @@ class MavlinkServer:
 
     def next_due_s(self) -> float:
         """Simulation time at which the next stream message falls due."""
+        return self._earliest_due
+
+    def _update_earliest(self) -> None:
         due = [self._next_due[m] for m, iv in self.intervals_s.items() if iv > 0.0]
-        return min(due) if due else math.inf
+        self._earliest_due = min(due) if due else math.inf
 
     def send_due(self, t: Telemetry, broadcast: Send) -> None:
         """Send queued STATUSTEXT and every stream whose interval has elapsed at ``t.time_s``."""
@@ -581,6 +586,7 @@ class MavlinkServer:
                 broadcast(self._build(mid))
                 nxt = self._next_due[mid] + interval
                 self._next_due[mid] = nxt if nxt > now else now + interval
+        self._update_earliest()
 
 
 def _cm_s(v: float) -> int:

@@ -75,6 +75,9 @@ def onboard_params(**overrides: float) -> ParamTable:
 #: Commander (modes, failsafes, fault detection), battery and logging parameters.
 COMMANDER_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec(
+        "FS_GCS_ENABLE", 1, 0, 1, "", "1: ground-station heartbeat loss is a failsafe", integer=True
+    ),
+    ParamSpec(
         "FS_GCS_TIMEOUT",
         3.0,
         0.2,
@@ -109,7 +112,7 @@ COMMANDER_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("FD_EST_TIMEOUT", 0.2, 0.01, 10.0, "s", "estimate not updated -> sensor fault"),
     ParamSpec(
         "LOG_RATE_HZ",
-        100,
+        50,
         1,
         400,
         "Hz",

@@ -43,8 +43,8 @@ class Battery:
         return self._cells * (_V_EMPTY + (_V_FULL - _V_EMPTY) * soc)
 
     def step(self, dt_s: float, rotor_speed_rad_s) -> None:
-        kd = self._kd
-        shaft = sum(kd * w * w * w for w in rotor_speed_rad_s)
+        w1, w2, w3 = rotor_speed_rad_s
+        shaft = self._kd * (w1 * w1 * w1 + w2 * w2 * w2 + w3 * w3 * w3)
         power = shaft / self._eff + self._avionics
         v_oc = self.open_circuit_v
         # V = V_oc - I R and P = V I  ->  I = (V_oc - sqrt(V_oc^2 - 4 R P)) / (2 R)

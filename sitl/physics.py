@@ -419,12 +419,12 @@ class TricopterPhysics:
         n += h6 * (6.0 * vn + h * (a1[0] + a2[0] + a3[0]))
         e += h6 * (6.0 * ve + h * (a1[1] + a2[1] + a3[1]))
         d += h6 * (6.0 * vd + h * (a1[2] + a2[2] + a3[2]))
-        vn, ve, vd, qw, qx, qy, qz, p, q, r = (
+        vn, ve, vd, qw, qx, qy, qz, p, q, r = [
             x + h6 * (b1 + 2.0 * (b2 + b3) + b4)
             for x, b1, b2, b3, b4 in zip(
                 (vn, ve, vd, qw, qx, qy, qz, p, q, r), a1, a2, a3, a4, strict=True
             )
-        )
+        ]
         inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         self._s = [n, e, d, vn, ve, vd, qw * inv, qx * inv, qy * inv, qz * inv, p, q, r]
 

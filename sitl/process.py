@@ -36,6 +36,13 @@ from tiltswarm.rotation import euler_from_quat
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 
 FAULT_KINDS = ("rotor", "tilt", "sensor", "link")
+#: Rate of the commander and the battery model; the inner loop runs at SMC_RATE_HZ.
+COMMANDER_RATE_HZ = 100
+#: How often a control tick reads the MAVLink links (the free-running loop also reads them
+#: when a message wakes it).
+LINK_POLL_HZ = 200
+#: Longest wall-clock sleep of the free-running loop between batches of steps.
+WAKE_PERIOD_S = 0.02
 
 
 @dataclass(frozen=True)
@@ -164,6 +171,12 @@ class SitlVehicle:
         self._faults = sorted(cfg.faults, key=lambda f: f.at_s)
         self._link_cut_until = -math.inf
         self._log_every = max(1, round(self.fc.rate_hz / veh_p["LOG_RATE_HZ"]))
+        #: the commander (modes, failsafes, fault detection) and the battery run at
+        #: COMMANDER_RATE_HZ; the SMC and allocator at every control tick
+        self._commander_every = max(1, self.fc.rate_hz // COMMANDER_RATE_HZ)
+        self._commander_dt = self._commander_every * self.divisor * self.physics.dt
+        self._sp = None
+        self._poll_every = max(1, self.fc.rate_hz // LINK_POLL_HZ)
         self._ticks = 0
         self.log: FlightLogWriter | None = None
         if cfg.log_dir is not None:
@@ -246,10 +259,13 @@ class SitlVehicle:
         now = self.physics.time_s
         for link in self.links:
             link.cut = cut
+            peers = len(link.peers)
             for msg in link.recv():
                 n += 1
                 self._reply_link[msg.get_srcSystem()] = link
                 self.server.handle(msg, link.send, now)
+            if len(link.peers) > peers:  # a new ground station: say who we are at once
+                link.send(self.server.heartbeat())
         return n
 
     def link_for(self, msg) -> MavLink:
@@ -270,7 +286,6 @@ class SitlVehicle:
             ph.step(self.command.rotor_speed_rad_s, self.command.tilt_rad)
         else:
             ph.step((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-        self.battery.step(ph.dt, ph.actuators.rotor_speed_rad_s)
 
     def _control_tick(self) -> None:
         ph, c = self.physics, self.commander
@@ -278,23 +293,27 @@ class SitlVehicle:
         if self._faults:
             self._apply_scheduled_faults()
         if self.poll_in_ticks:
-            self.poll_links()
+            if self._ticks % self._poll_every == 0:
+                self.poll_links()
         else:
             cut = self.link_cut
             for link in self.links:
                 link.cut = cut
         est = self.sensors.estimate(t, ph._s)
-        act = ph.actuators
-        sp = c.tick(
-            t,
-            est,
-            self._cmd_w,
-            tuple(act.rotor_speed_rad_s),
-            self._cmd_a,
-            tuple(act.tilt_rad),
-            self.battery.remaining_pct,
-        )
-        ph.armed = c.armed
+        if self._ticks % self._commander_every == 0:
+            act = ph.actuators
+            self.battery.step(self._commander_dt, act.rotor_speed_rad_s)
+            self._sp = c.tick(
+                t,
+                est,
+                self._cmd_w,
+                tuple(act.rotor_speed_rad_s),
+                self._cmd_a,
+                tuple(act.tilt_rad),
+                self.battery.remaining_pct,
+            )
+            ph.armed = c.armed
+        sp = self._sp
         if c.blind_descent:
             self.command = self.fc.blind_descent()
         elif sp is None:
@@ -364,7 +383,6 @@ class SitlVehicle:
         log, ph = self.log, self.physics
         assert log is not None
         t = self._now_ns()
-        s = ph._s
         if sp is not None:
             log.write(
                 "/vehicle/setpoint",
@@ -395,18 +413,8 @@ class SitlVehicle:
                 "euler_rate_rad_s": [est.roll_rate_rad_s, est.pitch_rate_rad_s, est.yaw_rate_rad_s],
             },
         )
-        log.write(
-            "/vehicle/state",
-            t,
-            {
-                "position_ned_m": s[0:3],
-                "velocity_ned_m_s": s[3:6],
-                "q_wxyz": s[6:10],
-                "body_rate_rad_s": s[10:13],
-                "euler_rad": list(euler_from_quat(*s[6:10])),
-                "on_ground": ph.on_ground,
-            },
-        )
+        if self._ticks % (5 * self._log_every) == 0:  # the full state at a fifth of the rate
+            self._log_state(t)
         cmd = self.command
         log.write(
             "/vehicle/actuators",
@@ -418,6 +426,22 @@ class SitlVehicle:
                 "tilt_cmd_rad": list(cmd.tilt_rad) if cmd else list(ph.actuators.tilt_rad),
                 "wrench_cmd": list(cmd.smc.wrench) if cmd else [0.0] * 6,
                 "saturated": bool(cmd.allocation.saturated) if cmd else False,
+            },
+        )
+
+    def _log_state(self, t: int) -> None:
+        ph = self.physics
+        s = ph._s
+        self.log.write(
+            "/vehicle/state",
+            t,
+            {
+                "position_ned_m": s[0:3],
+                "velocity_ned_m_s": s[3:6],
+                "q_wxyz": s[6:10],
+                "body_rate_rad_s": s[10:13],
+                "euler_rad": list(euler_from_quat(*s[6:10])),
+                "on_ground": ph.on_ground,
             },
         )
 
@@ -468,27 +492,42 @@ class SitlVehicle:
             self.close()
 
     def _run_free(self, factor: float) -> None:
-        """Realtime (factor 1) or speedup: simulation time follows the wall clock x factor."""
+        """Realtime (factor 1) or speedup: simulation time follows the wall clock x factor.
+
+        The loop sleeps in ``WAKE_PERIOD_S`` batches of wall time: each wake-up costs about
+        0.1 ms of CPU on the project's machine, with cold caches on top, so waking at every
+        2.5 ms control tick would cost more than the simulation itself. A message wakes the
+        loop at once; the simulation catches up to the present and the message is handled at
+        the first control tick on the way.
+        """
         ph = self.physics
         dt = ph.dt
-        tick_dt = dt * self.divisor
         wall0 = time.monotonic()
         sim0 = ph.time_s
         socks = [lk.sock for lk in self.links]
         while self.running and ph.time_s < self.cfg.duration_s:
-            target = sim0 + (time.monotonic() - wall0) * factor
+            now = time.monotonic()
+            target = min(sim0 + (now - wall0) * factor, self.cfg.duration_s)
             if target - ph.time_s > 0.5 * max(1.0, factor):  # fell far behind: do not spiral
-                wall0 = time.monotonic()
-                sim0 = ph.time_s
-                target = ph.time_s + tick_dt
+                wall0, sim0 = now, ph.time_s
+                target = ph.time_s + dt * self.divisor
             n = 0
             while ph.time_s + 0.5 * dt < target and n < 4000:
                 self.step()
                 n += 1
+            if ph.time_s + 0.5 * dt < target:
+                continue  # behind the clock: no sleep
             next_tick_sim = (ph.steps // self.divisor + 1) * self.divisor * dt
-            wait = (next_tick_sim - sim0) / factor - (time.monotonic() - wall0)
-            if wait > 0:
-                select.select(socks, [], [], wait)
+            wake = max(wall0 + (next_tick_sim - sim0) / factor, now + WAKE_PERIOD_S)
+            timeout = wake - time.monotonic()
+            if timeout > 0:
+                readable, _, _ = select.select(socks, [], [], timeout)
+                # a message: catch the simulation up to now first (the next pass), and read
+                # it here only if no step is due by then (else the loop would spin on it)
+                if readable and self.poll_in_ticks:
+                    now = time.monotonic()
+                    if sim0 + (now - wall0) * factor < ph.time_s + dt:
+                        self.poll_links()
 
     def close(self) -> None:
         self.running = False

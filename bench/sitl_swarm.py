@@ -1,0 +1,199 @@
+"""SITL swarm cost: real-time factor flat out, CPU in realtime, memory and start-up per vehicle.
+
+For N = 1, 6, 12 vehicles (real ``tiltswarm sitl`` processes, streams on, each armed and
+hovering at 2 m with a ground-station link from this script):
+
+* ``realtime_factor_per_vehicle``: simulation seconds per wall second of each vehicle with
+  ``--clock speedup:1000`` (as fast as it can go), median over the vehicles;
+* ``cpu_pct_of_machine`` / ``cpu_pct_per_vehicle``: CPU time of the vehicle processes per wall
+  second in ``--clock realtime``, as a share of the whole machine (all cores) and of one core;
+* ``rss_mb_per_vehicle``: resident memory of a vehicle process (median, max);
+* ``start_to_heartbeat_s``: from process launch to its first HEARTBEAT here (median, max).
+
+    python bench/sitl_swarm.py [--counts 1,6,12] [--window 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench._common import write_result
+from ground_station.vehicle_link import VehicleLink
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def _rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _cmd() -> list[str]:
+    exe = shutil.which("tiltswarm")
+    return [exe] if exe else [sys.executable, "-m", "tiltswarm"]
+
+
+class Swarm:
+    def __init__(self, n: int, clock: str, log_dir: Path, extra: tuple[str, ...] = ()) -> None:
+        self.procs, self.links, self.t_launch = [], [], []
+        for i in range(n):
+            port = _free_port()
+            sysid = i + 1
+            self.t_launch.append(time.monotonic())
+            self.procs.append(subprocess.Popen(
+                [*_cmd(), "sitl", "--sysid", str(sysid), "--clock", clock,
+                 "--mavlink", f"udpin:127.0.0.1:{port}", "--log", str(log_dir),
+                 "--start", f"{3 * i},0", *extra],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))  # fmt: skip
+            self.links.append(VehicleLink(f"udpout:127.0.0.1:{port}", sysid))
+
+    def first_heartbeats(self, timeout_s: float = 30.0) -> list[float]:
+        got: dict[int, float] = {}
+        deadline = time.monotonic() + timeout_s
+        while len(got) < len(self.links) and time.monotonic() < deadline:
+            for i, lk in enumerate(self.links):
+                if i not in got and lk.poll() and "HEARTBEAT" in lk.state.latest:
+                    got[i] = time.monotonic() - self.t_launch[i]
+            time.sleep(0.001)
+        return [got[i] for i in sorted(got)]
+
+    def _wait_all(self, what: str, pred, timeout_s: float) -> None:
+        """Poll every link (so every vehicle keeps hearing us) until ``pred`` holds for all."""
+        deadline = time.monotonic() + timeout_s
+        while not all(pred(lk.state) for lk in self.links):
+            for lk in self.links:
+                lk.poll()
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{what} within {timeout_s} s")
+            time.sleep(0.002)
+
+    def hover(self) -> None:
+        self._wait_all("estimates", lambda st: "LOCAL_POSITION_NED" in st.latest, 30)
+        for lk in self.links:
+            assert lk.arm().accepted
+            assert lk.takeoff(2.0).accepted
+        self._wait_all("hover", lambda st: st.latest["LOCAL_POSITION_NED"].z < -1.9, 60)
+
+    def poll_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            for lk in self.links:
+                lk.poll()
+            time.sleep(0.002)
+
+    def sim_times(self) -> list[float]:
+        return [lk.state.latest["ATTITUDE"].time_boot_ms / 1000.0 for lk in self.links]
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for lk in self.links:
+            lk.close()
+
+
+def flat_out(n: int, window_s: float, tmp: Path) -> dict:
+    # this script's heartbeats are wall-clock paced: 1000x makes them look lost
+    sw = Swarm(n, "speedup:1000", tmp / f"flat{n}", ("--param", "FS_GCS_ENABLE=0"))
+    try:
+        sw.first_heartbeats()
+        sw.hover()
+        sw.poll_for(0.5)
+        t0, s0 = time.monotonic(), sw.sim_times()
+        sw.poll_for(window_s)
+        t1, s1 = time.monotonic(), sw.sim_times()
+    finally:
+        sw.close()
+    rtf = [(b - a) / (t1 - t0) for a, b in zip(s0, s1, strict=True)]
+    return {"median": round(statistics.median(rtf), 1), "min": round(min(rtf), 1)}
+
+
+def realtime(n: int, window_s: float, tmp: Path) -> dict:
+    sw = Swarm(n, "realtime", tmp / f"rt{n}")
+    try:
+        starts = sw.first_heartbeats()
+        sw.hover()
+        sw.poll_for(1.0)
+        c0 = [_cpu_s(p.pid) for p in sw.procs]
+        t0, s0 = time.monotonic(), sw.sim_times()
+        sw.poll_for(window_s)
+        c1 = [_cpu_s(p.pid) for p in sw.procs]
+        t1, s1 = time.monotonic(), sw.sim_times()
+        rss = [_rss_mb(p.pid) for p in sw.procs]
+    finally:
+        sw.close()
+    wall = t1 - t0
+    cpu = [(b - a) / wall for a, b in zip(c0, c1, strict=True)]
+    rtf = [(b - a) / wall for a, b in zip(s0, s1, strict=True)]
+    ncpu = os.cpu_count() or 1
+    return {
+        "cpu_pct_of_machine": round(100 * sum(cpu) / ncpu, 1),
+        "cpu_pct_per_vehicle": round(100 * statistics.median(cpu), 2),
+        "realtime_factor_min": round(min(rtf), 3),
+        "rss_mb_per_vehicle": round(statistics.median(rss), 1),
+        "rss_mb_max": round(max(rss), 1),
+        "start_to_heartbeat_s": round(statistics.median(starts), 3),
+        "start_to_heartbeat_max_s": round(max(starts), 3),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--counts", default="1,6,12", help="swarm sizes")
+    ap.add_argument("--window", type=float, default=8.0, help="measurement window [s wall]")
+    args = ap.parse_args(argv)
+    counts = [int(c) for c in args.counts.split(",")]
+    metrics: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in counts:
+            fo = flat_out(n, args.window, Path(tmp))
+            rt = realtime(n, args.window, Path(tmp))
+            metrics[f"n{n}"] = {"realtime_factor_per_vehicle": fo["median"],
+                                "realtime_factor_per_vehicle_min": fo["min"], **rt}  # fmt: skip
+            m = metrics[f"n{n}"]
+            print(
+                f"N={n:2d}: flat out {m['realtime_factor_per_vehicle']:6.1f}x per vehicle | "
+                f"realtime: CPU {m['cpu_pct_of_machine']:5.1f} % of the machine "
+                f"({m['cpu_pct_per_vehicle']:.2f} % of a core per vehicle), "
+                f"RSS {m['rss_mb_per_vehicle']:.1f} MB, first HEARTBEAT after "
+                f"{m['start_to_heartbeat_s']:.3f} s (max {m['start_to_heartbeat_max_s']:.3f})"
+            )
+    path = write_result("sitl_swarm", metrics, {"counts": counts, "window_s": args.window})
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
