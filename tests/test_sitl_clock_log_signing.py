@@ -67,7 +67,7 @@ def test_lockstep_same_seed_same_log_under_cpu_load(tmp_path):
             b.kill()
     a, b = read_flight_log(quiet), read_flight_log(loaded)
     assert a.complete and b.complete
-    assert len(a.messages) > 5000
+    assert len(a.messages) > 2500  # 18 s at 50 Hz x 3 topics, plus state, battery, link
     # the flight really happened: took off, moved offboard, landed and disarmed
     texts = [m.data["text"] for m in a.topic("/vehicle/events")]
     assert any("mode OFFBOARD" in t for t in texts) and "disarmed: landed" in texts
