@@ -45,6 +45,8 @@ class VehicleState:
     params: dict[str, float] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
     heartbeat_wall_s: float = -math.inf
+    #: every message of the types named in ``VehicleLink(history=...)``, in arrival order
+    history: dict[str, list] = field(default_factory=dict)
 
 
 class VehicleLink:
@@ -59,10 +61,11 @@ class VehicleLink:
         compid: int = GCS_COMPID,
         signing_key: bytes | None = None,
         heartbeat_period_s: float = 0.2,
+        history: tuple[str, ...] = (),
     ) -> None:
         self.link = MavLink(url, sysid, compid, signing_key)
         self.target = target_sysid
-        self.state = VehicleState()
+        self.state = VehicleState(history={t: [] for t in history})
         self.heartbeat_period_s = heartbeat_period_s
         self._last_hb = -math.inf
         self.send_heartbeats = True
@@ -96,6 +99,8 @@ class VehicleLink:
         t = m.get_type()
         st.latest[t] = m
         st.counts[t] = st.counts.get(t, 0) + 1
+        if t in st.history:
+            st.history[t].append(m)
         if t == "HEARTBEAT":
             st.heartbeat_wall_s = time.monotonic() if wall_s is None else wall_s
         elif t == "COMMAND_ACK":

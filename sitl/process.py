@@ -320,7 +320,7 @@ class SitlVehicle:
             self.command = None
         else:
             self.fc.setpoint = sp
-            self.command = self.fc.update(c.est if c.est is not None else est)
+            self.command = self.fc.update(est)
         if self.command is None:
             self._cmd_w = self._cmd_a = None
         else:

@@ -113,7 +113,7 @@ class Sitl:
             lambda st: (
                 st.latest.get("HEARTBEAT") is not None
                 and st.latest["HEARTBEAT"].custom_mode == 2  # HOLD after takeoff
-                and abs(-st.latest["LOCAL_POSITION_NED"].z - altitude_m) < 0.05
+                and abs(-st.latest["LOCAL_POSITION_NED"].z - altitude_m) < 0.01  # settled
             ),
             timeout_s,
         )

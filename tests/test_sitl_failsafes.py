@@ -148,7 +148,8 @@ def test_link_cut_window(tmp_path):
         s.wait_heartbeat()
         times = []
         g.wait_for("telemetry after the cut",
-                   lambda st: times.append(st.latest["ATTITUDE"].time_boot_ms) or times[-1] > 7000,
+                   lambda st: "ATTITUDE" in st.latest
+                   and (times.append(st.latest["ATTITUDE"].time_boot_ms) or times[-1] > 7000),
                    20)  # fmt: skip
         gaps = [b - a for a, b in itertools.pairwise(times) if b > a]
         assert max(gaps) >= 1900  # nothing for about 2 s of simulation time

@@ -34,6 +34,7 @@ def test_fuzzed_vehicle_holds_position_and_obeys_land(tmp_path):
             p = g.wait_message("LOCAL_POSITION_NED")
             worst = max(worst, math.dist((p.x, p.y, p.z), hold))
         assert s.alive(), s.stderr()
+        print(f"worst drift under fuzzing: {worst:.4f} m")
         assert worst < 0.05, f"drifted {worst:.3f} m from the hold point"
         assert g.mode == FlightMode.HOLD and g.armed
         assert g.land().accepted

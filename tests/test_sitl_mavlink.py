@@ -1,5 +1,6 @@
 """The MAVLink 2 surface of a real ``tiltswarm sitl`` process (DESIGN.md contract)."""
 
+import itertools
 import math
 
 import pytest
@@ -46,9 +47,10 @@ def test_default_streams_and_their_rates(sitl):
         "SYSTEM_TIME",
     ):
         g.wait_message(mtype, timeout_s=10)
-    a = g.wait_message("ATTITUDE")
-    b = g.wait_message("ATTITUDE")
-    assert b.time_boot_ms - a.time_boot_ms == 20  # 50 Hz in simulation time
+    g.state.history["ATTITUDE"] = []
+    g.wait_for("ten ATTITUDE", lambda st: len(st.history["ATTITUDE"]) >= 10)
+    stamps = [m.time_boot_ms for m in g.state.history["ATTITUDE"]]
+    assert {b - a for a, b in itertools.pairwise(stamps)} == {20}  # 50 Hz, sim time
     sys_status = g.state.latest["SYS_STATUS"]
     assert 15_000 < sys_status.voltage_battery < 17_000 and sys_status.battery_remaining > 95
     assert g.state.latest["EXTENDED_SYS_STATE"].landed_state == mav.MAV_LANDED_STATE_ON_GROUND
@@ -60,9 +62,10 @@ def test_set_message_interval_and_request_message(sitl):
     g = sitl.gcs
     sitl.wait_heartbeat()
     assert g.set_message_interval(mav.MAVLINK_MSG_ID_ATTITUDE, 100_000).accepted
-    a = g.wait_message("ATTITUDE")
-    b = g.wait_message("ATTITUDE")
-    assert b.time_boot_ms - a.time_boot_ms == 100
+    g.state.history["ATTITUDE"] = []
+    g.wait_for("five ATTITUDE", lambda st: len(st.history["ATTITUDE"]) >= 5)
+    stamps = [m.time_boot_ms for m in g.state.history["ATTITUDE"]][1:]  # the first may be old
+    assert {b - a for a, b in itertools.pairwise(stamps)} == {100}
     assert g.set_message_interval(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1).accepted
     n0 = g.state.counts.get("LOCAL_POSITION_NED", 0)
     g.wait_message("ATTITUDE")
@@ -159,7 +162,9 @@ def test_takeoff_offboard_hold_on_setpoint_loss_and_land(sitl):
     assert math.dist((p.x, p.y, p.z), (1.0, -0.5, -2.5)) < 0.05
     assert g.land().accepted
     g.wait_for("landed and disarmed", lambda st: not g.armed, 30)
-    assert g.state.latest["EXTENDED_SYS_STATE"].landed_state == mav.MAV_LANDED_STATE_ON_GROUND
+    g.wait_message(
+        "EXTENDED_SYS_STATE", lambda m: m.landed_state == mav.MAV_LANDED_STATE_ON_GROUND, 5
+    )
     texts = [t for _, t in g.state.texts]
     for expected in ("mode TAKEOFF", "mode OFFBOARD", "mode HOLD", "mode LAND", "disarmed"):
         assert any(expected in t for t in texts), expected
