@@ -111,6 +111,27 @@ class Swarm:
     def sim_times(self) -> list[float]:
         return [lk.state.latest["ATTITUDE"].time_boot_ms / 1000.0 for lk in self.links]
 
+    def drain_for(self, seconds: float) -> None:
+        """Read everything the vehicles send but decode only their latest ATTITUDE: a flat-out
+        vehicle streams thousands of messages a second, and decoding them all here would take
+        a core the vehicle needs (the two cores of the machine share their caches)."""
+        end = time.monotonic() + seconds
+        socks = {lk.link.sock: lk for lk in self.links}
+        while time.monotonic() < end:
+            for sock, lk in socks.items():
+                last = None
+                while True:
+                    try:
+                        data = sock.recv(65535)
+                    except BlockingIOError:
+                        break
+                    if len(data) > 10 and data[0] == 0xFD and data[7:10] == b"\x1e\x00\x00":
+                        last = data
+                if last is not None:
+                    for m in lk.link._parse(last):
+                        lk.absorb(m)
+            time.sleep(0.005)
+
     def close(self) -> None:
         for p in self.procs:
             if p.poll() is None:
@@ -130,9 +151,9 @@ def flat_out(n: int, window_s: float, tmp: Path) -> dict:
     try:
         sw.first_heartbeats()
         sw.hover()
-        sw.poll_for(0.5)
+        sw.drain_for(0.5)
         t0, s0 = time.monotonic(), sw.sim_times()
-        sw.poll_for(window_s)
+        sw.drain_for(window_s)
         t1, s1 = time.monotonic(), sw.sim_times()
     finally:
         sw.close()

@@ -5,6 +5,9 @@ messages with a JSON Schema each; every numeric property states its unit in ``un
 its description), so Foxglove shows the fields and a script knows what they mean. Message
 ``log_time`` and ``publish_time`` are simulation time in nanoseconds.
 
+Messages are encoded with orjson (a non-finite float becomes ``null``); it is several times
+faster than the standard library's encoder, which mattered on the vehicle's hot path.
+
 Crash safety: the writer closes a chunk and flushes it to the file at least every
 ``flush_interval_s`` of wall time (of simulation time under the lockstep clock, so that the
 file's bytes do not depend on machine load), so a ``kill -9`` loses at most that much. The
@@ -19,6 +22,8 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import orjson
 
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
@@ -207,11 +212,7 @@ class FlightLogWriter:
         seq = self._seq[topic]
         self._seq[topic] = seq + 1
         self._w.add_message(
-            cid,
-            log_time=time_ns,
-            publish_time=time_ns,
-            sequence=seq,
-            data=json.dumps(record, separators=(",", ":")).encode(),
+            cid, log_time=time_ns, publish_time=time_ns, sequence=seq, data=orjson.dumps(record)
         )
         self.messages += 1
         now = self._clock()
