@@ -5,6 +5,7 @@ import math
 
 import pytest
 
+from ground_station.vehicle_link import VehicleLink
 from onboard.commander import FlightMode
 from tests.sitl_helpers import Sitl
 from tiltswarm.mavlink import mav
@@ -184,3 +185,50 @@ def test_nan_setpoint_rejected_and_vehicle_holds(sitl):
     p = g.wait_message("LOCAL_POSITION_NED")
     assert math.dist((p.x, p.y, p.z), (0.0, 0.0, -2.0)) < 0.05
     assert sitl.alive()
+
+
+def test_several_links_at_once(tmp_path):
+    """One vehicle, a udpin link and a udpout link to a second ground station."""
+    gs2 = VehicleLink("udpin:127.0.0.1:0", 1)  # bound to a free port, listening
+    port2 = gs2.link.local_port
+    s = Sitl(tmp_path, extra=["--mavlink", f"udpout:127.0.0.1:{port2}"])
+    try:
+        s.wait_heartbeat()
+        gs2.wait_message("HEARTBEAT")  # the vehicle talks first on udpout
+        assert gs2.arm().accepted  # commands work on either link
+        s.gcs.wait_for("armed seen on the other link", lambda st: s.gcs.armed, 5)
+        assert s.gcs.disarm().accepted
+        gs2.wait_for("disarmed seen", lambda st: not gs2.armed, 5)
+    finally:
+        gs2.close()
+        s.stop()
+
+
+def test_velocity_setpoint_with_position_ignored(sitl):
+    g = sitl.gcs
+    sitl.fly_to_hover(2.0)
+    mask = (mav.POSITION_TARGET_TYPEMASK_X_IGNORE | mav.POSITION_TARGET_TYPEMASK_Y_IGNORE
+            | mav.POSITION_TARGET_TYPEMASK_AX_IGNORE | mav.POSITION_TARGET_TYPEMASK_AY_IGNORE
+            | mav.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+            | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)  # fmt: skip
+
+    def send():
+        g.send(
+            mav.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, mav.MAV_FRAME_LOCAL_NED, mask, 0, 0, -2.0, 0.3, 0.0, 0.0, 0, 0, 0, 0.0, 0
+            )
+        )
+
+    for _ in range(5):
+        send()
+        g.wait_message("LOCAL_POSITION_NED")
+    assert g.set_mode(FlightMode.OFFBOARD).accepted
+
+    def cruising(st):
+        send()
+        m = st.latest["LOCAL_POSITION_NED"]
+        return m.x > 1.0 and abs(m.vx - 0.3) < 0.03
+
+    g.wait_for("north at 0.3 m/s", cruising, 30)
+    m = g.state.latest["LOCAL_POSITION_NED"]
+    assert abs(m.y) < 0.05 and abs(m.z + 2.0) < 0.05  # east held by position, down by z

@@ -29,7 +29,8 @@ class LinkUrlError(ValueError):
 
 
 def parse_url(url: str) -> tuple[str, str, int]:
-    """``(mode, host, port)`` of a pymavlink UDP connection string.
+    """``(mode, host, port)`` of a pymavlink UDP connection string (``udpin`` port 0: any free
+    port, see :attr:`MavLink.local_port`).
 
     >>> parse_url("udpin:127.0.0.1:14541")
     ('udpin', '127.0.0.1', 14541)
@@ -42,7 +43,7 @@ def parse_url(url: str) -> tuple[str, str, int]:
         port = int(port_s)
     except ValueError:
         raise LinkUrlError(f"bad MAVLink URL {url!r}: port {port_s!r} is not a number") from None
-    if not 0 < port < 65536:
+    if not 0 <= port < 65536 or (port == 0 and mode == "udpout"):
         raise LinkUrlError(f"bad MAVLink URL {url!r}: port {port} out of range")
     return ("udpin" if mode == "udp" else mode), host, port
 
