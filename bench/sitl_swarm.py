@@ -67,11 +67,27 @@ class Swarm:
             port = _free_port()
             sysid = i + 1
             self.t_launch.append(time.monotonic())
-            self.procs.append(subprocess.Popen(
-                [*_cmd(), "sitl", "--sysid", str(sysid), "--clock", clock,
-                 "--mavlink", f"udpin:127.0.0.1:{port}", "--log", str(log_dir),
-                 "--start", f"{3 * i},0", *extra],
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))  # fmt: skip
+            self.procs.append(
+                subprocess.Popen(
+                    [
+                        *_cmd(),
+                        "sitl",
+                        "--sysid",
+                        str(sysid),
+                        "--clock",
+                        clock,
+                        "--mavlink",
+                        f"udpin:127.0.0.1:{port}",
+                        "--log",
+                        str(log_dir),
+                        "--start",
+                        f"{3 * i},0",
+                        *extra,
+                    ],
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
+            )
             self.links.append(VehicleLink(f"udpout:127.0.0.1:{port}", sysid))
 
     def first_heartbeats(self, timeout_s: float = 30.0) -> list[float]:
@@ -201,8 +217,11 @@ def main(argv: list[str] | None = None) -> int:
         for n in counts:
             fo = flat_out(n, args.window, Path(tmp))
             rt = realtime(n, args.window, Path(tmp))
-            metrics[f"n{n}"] = {"realtime_factor_per_vehicle": fo["median"],
-                                "realtime_factor_per_vehicle_min": fo["min"], **rt}  # fmt: skip
+            metrics[f"n{n}"] = {
+                "realtime_factor_per_vehicle": fo["median"],
+                "realtime_factor_per_vehicle_min": fo["min"],
+                **rt,
+            }
             m = metrics[f"n{n}"]
             print(
                 f"N={n:2d}: flat out {m['realtime_factor_per_vehicle']:6.1f}x per vehicle | "

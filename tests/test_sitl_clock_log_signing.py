@@ -31,8 +31,9 @@ def _script(step: int, link) -> None:
     if 300 <= step < 550:
         link.setpoint(0.6 * (step - 300) / 250, 0.2, -2.0, yaw_rad=0.1)
     if step == 305:
-        link.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                     FlightMode.OFFBOARD)  # fmt: skip
+        link.command(
+            mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, FlightMode.OFFBOARD
+        )
     if step == 550:
         link.command(mav.MAV_CMD_NAV_LAND)
 
@@ -42,10 +43,25 @@ def _lockstep_run(tmp_path, tag: str):
     ep = f"tcp/127.0.0.1:{tcp}"
     log_dir = tmp_path / tag
     proc = subprocess.Popen(
-        [*tiltswarm_cmd(), "sitl", "--sysid", "1", "--clock", "lockstep", "--seed", "7",
-         "--mavlink", f"udpin:127.0.0.1:{udp}", "--zenoh-connect", ep, "--log", str(log_dir),
-         "--swarm", f"ls-{tag}"],
-    )  # fmt: skip
+        [
+            *tiltswarm_cmd(),
+            "sitl",
+            "--sysid",
+            "1",
+            "--clock",
+            "lockstep",
+            "--seed",
+            "7",
+            "--mavlink",
+            f"udpin:127.0.0.1:{udp}",
+            "--zenoh-connect",
+            ep,
+            "--log",
+            str(log_dir),
+            "--swarm",
+            f"ls-{tag}",
+        ],
+    )
     try:
         result = run_lockstep_flight(f"ls-{tag}", ep, udp, 1, STEPS, _script)
         assert proc.wait(30) == 0
@@ -58,8 +74,10 @@ def _lockstep_run(tmp_path, tag: str):
 
 def test_lockstep_same_seed_same_log_under_cpu_load(tmp_path):
     quiet, _r1 = _lockstep_run(tmp_path, "quiet")
-    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
-               for _ in range(os.cpu_count() or 2)]  # fmt: skip
+    burners = [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        for _ in range(os.cpu_count() or 2)
+    ]
     try:
         loaded, _r2 = _lockstep_run(tmp_path, "loaded")
     finally:
@@ -95,8 +113,13 @@ def test_kill_9_loses_at_most_about_a_second_of_log(tmp_path):
     log = read_flight_log(s.log_path)
     assert not log.complete and log.problem  # no footer: it says so
     topics = log.topics
-    for t in ("/vehicle/setpoint", "/vehicle/output", "/vehicle/state", "/vehicle/actuators",
-              "/vehicle/events"):  # fmt: skip
+    for t in (
+        "/vehicle/setpoint",
+        "/vehicle/output",
+        "/vehicle/state",
+        "/vehicle/actuators",
+        "/vehicle/events",
+    ):
         assert t in topics
     assert killed_at_s - log.last_time_s < 1.2, (killed_at_s, log.last_time_s)
     assert any(m.data["text"] == "armed" for m in log.topic("/vehicle/events"))

@@ -147,10 +147,14 @@ def test_link_cut_window(tmp_path):
         g = s.gcs
         s.wait_heartbeat()
         times = []
-        g.wait_for("telemetry after the cut",
-                   lambda st: "ATTITUDE" in st.latest
-                   and (times.append(st.latest["ATTITUDE"].time_boot_ms) or times[-1] > 7000),
-                   20)  # fmt: skip
+        g.wait_for(
+            "telemetry after the cut",
+            lambda st: (
+                "ATTITUDE" in st.latest
+                and (times.append(st.latest["ATTITUDE"].time_boot_ms) or times[-1] > 7000)
+            ),
+            20,
+        )
         gaps = [b - a for a, b in itertools.pairwise(times) if b > a]
         assert max(gaps) >= 1900  # nothing for about 2 s of simulation time
         assert max(gaps) <= 2100
@@ -166,12 +170,19 @@ def test_bad_command_line_is_a_one_line_error(tmp_path):
 
     from tests.sitl_helpers import tiltswarm_cmd
 
-    for args, needle in ((["--sysid", "0"], "--sysid"), (["--sysid", "1", "--clock", "fast"],
-                         "--clock"), (["--sysid", "1", "--mavlink", "tcp:1"], "MAVLink URL"),
-                         (["--sysid", "1", "--fault", "wing@3"], "--fault"),
-                         (["--sysid", "1", "--param", "SIM_MASS=-1"], "SIM_MASS"),
-                         (["--sysid", "1", "--signing-key", "abc"], "--signing-key")):  # fmt: skip
-        r = subprocess.run([*tiltswarm_cmd(), "sitl", *args, "--no-log", "--duration", "1"],
-                           capture_output=True, text=True, timeout=60)  # fmt: skip
+    for args, needle in (
+        (["--sysid", "0"], "--sysid"),
+        (["--sysid", "1", "--clock", "fast"], "--clock"),
+        (["--sysid", "1", "--mavlink", "tcp:1"], "MAVLink URL"),
+        (["--sysid", "1", "--fault", "wing@3"], "--fault"),
+        (["--sysid", "1", "--param", "SIM_MASS=-1"], "SIM_MASS"),
+        (["--sysid", "1", "--signing-key", "abc"], "--signing-key"),
+    ):
+        r = subprocess.run(
+            [*tiltswarm_cmd(), "sitl", *args, "--no-log", "--duration", "1"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert r.returncode == 2, (args, r.stderr)
         assert needle in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr

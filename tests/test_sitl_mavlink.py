@@ -207,10 +207,14 @@ def test_several_links_at_once(tmp_path):
 def test_velocity_setpoint_with_position_ignored(sitl):
     g = sitl.gcs
     sitl.fly_to_hover(2.0)
-    mask = (mav.POSITION_TARGET_TYPEMASK_X_IGNORE | mav.POSITION_TARGET_TYPEMASK_Y_IGNORE
-            | mav.POSITION_TARGET_TYPEMASK_AX_IGNORE | mav.POSITION_TARGET_TYPEMASK_AY_IGNORE
-            | mav.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-            | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)  # fmt: skip
+    mask = (
+        mav.POSITION_TARGET_TYPEMASK_X_IGNORE
+        | mav.POSITION_TARGET_TYPEMASK_Y_IGNORE
+        | mav.POSITION_TARGET_TYPEMASK_AX_IGNORE
+        | mav.POSITION_TARGET_TYPEMASK_AY_IGNORE
+        | mav.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+        | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+    )
 
     def send():
         g.send(

@@ -76,9 +76,16 @@ def test_mavproxy_arms_takes_off_and_lands(tmp_path):
     s = Sitl(tmp_path, clock="realtime")
     s.gcs.close()
     observer = VehicleLink(f"udpout:127.0.0.1:{s.port}", 1, sysid=250)
-    con = Console([MAVPROXY, f"--master=udpout:127.0.0.1:{s.port}", "--mav20",
-                   "--default-modules=cmdlong,arm,mode,link,param",
-                   f"--state-basedir={tmp_path}"], cwd=tmp_path)  # fmt: skip
+    con = Console(
+        [
+            MAVPROXY,
+            f"--master=udpout:127.0.0.1:{s.port}",
+            "--mav20",
+            "--default-modules=cmdlong,arm,mode,link,param",
+            f"--state-basedir={tmp_path}",
+        ],
+        cwd=tmp_path,
+    )
     try:
         con.expect(r"Detected vehicle 1:1")
         con.expect(r"Received \d+ parameters", 30)

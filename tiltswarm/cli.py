@@ -45,6 +45,44 @@ def _cmd_demo_boundary_layer(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_paper(args: argparse.Namespace) -> int:
+    import json
+
+    from ground_station.paper_case import reproduce
+
+    doc = reproduce(args.out)
+    if args.json is not None:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(
+            json.dumps({k: v for k, v in doc.items() if k != "series"}, indent=1)
+        )
+    ss = doc["sigma_star"]
+    print(
+        f"sigma* = {'unbounded (no negative real-axis crossing)' if ss is None else ss}, "
+        f"stable at sigma = 1: {doc['stable_at_sigma_1']}"
+    )
+    print(f"sigma* with delta = 1/(s^2+s+1): {doc['sigma_star_uncertain']:.3g}")
+    print("classes: " + ", ".join(f"{k} {v}" for k, v in doc["classes"].items()))
+    for case in ("ideal", "uncertain", "fault"):
+        worst = [r["settle_s"] for r in doc["records"] if r["case"] == case and r["peak_err"] > 0]
+        unsettled = sum(1 for w in worst if w is None)
+        fin = [w for w in worst if w is not None]
+        print(
+            f"{case:>9}: slowest 2 % settling {max(fin):.2f} s"
+            + (f", {unsettled} channel-phases not settled" if unsettled else "")
+        )
+    ev = doc["spr_gain_evidence"]
+    print(
+        "SPR gain reading: "
+        + "; ".join(
+            f"{k}: slowest pole {v['slowest_pole']:.3f}, settles within 5 s: {v['settles_within_5_s']}"
+            for k, v in ev.items()
+        )
+    )
+    print(f"wrote {args.out}/paper.json and PNG figures")
+    return 0
+
+
 def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
     try:
         vals = tuple(float(x) for x in text.split(","))
@@ -133,6 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--out", type=Path, default=Path("out/boundary_layer"), help="output folder")
     bl.set_defaults(func=_cmd_demo_boundary_layer)
     demo.set_defaults(func=lambda a: _usage(demo))
+
+    pp = sub.add_parser("paper", help="reproduce the paper's Section 7 linear case study")
+    pp.add_argument("--out", type=Path, default=Path("out/paper"), help="output folder")
+    pp.add_argument("--json", type=Path, help="also write the summary JSON (no time series) here")
+    pp.set_defaults(func=_cmd_paper)
 
     st = sub.add_parser(
         "sitl",
