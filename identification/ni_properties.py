@@ -325,10 +325,9 @@ def ni_lemma(A, B, C, D=None, eps: float = 1e-9) -> NiCertificate:
     Pfull = T @ Ps @ T.T  # state x = T xs  ->  P = T Ps T^T
     eq_res = np.abs(B + A @ Pfull @ C.T).max() / max(np.abs(B).max(), 1e-300)
     lyap = np.linalg.eigvalsh(A @ Pfull + Pfull @ A.T)
+    scale = np.linalg.norm(A, 2) * np.linalg.norm(Pfull, 2)  # solver accuracy is relative
     ok = bool(
-        np.all(np.linalg.eigvalsh(Pfull) > 0)
-        and eq_res < 1e-5
-        and lyap.max() <= 1e-7 * max(np.abs(lyap).max(), 1e-300)
+        np.all(np.linalg.eigvalsh(Pfull) > 0) and eq_res < 1e-5 and lyap.max() <= 1e-7 * scale
     )
     return NiCertificate(
         ok, Pfull, lyap, prob.status if ok else f"{prob.status}, residual {eq_res:.1e}"

@@ -75,7 +75,8 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     print(
         "SPR gain reading: "
         + "; ".join(
-            f"{k}: slowest pole {v['slowest_pole']:.3f}, settles within 5 s: {v['settles_within_5_s']}"
+            f"{k}: slowest pole {v['slowest_pole']:.3f}, "
+            f"settles within 5 s: {v['settles_within_5_s']}"
             for k, v in ev.items()
         )
     )
