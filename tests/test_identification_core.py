@@ -1,0 +1,103 @@
+"""Laguerre filter bank conventions and the NI-constrained fit of B (paper Section 4.1)."""
+
+import control
+import numpy as np
+import pytest
+
+from identification.laguerre import filter_bank, laguerre_ss
+from identification.ni_fit import (
+    InfeasibleNiError,
+    fit_b_least_squares,
+    fit_b_ni,
+    regressor,
+    stabilize,
+)
+from identification.ni_properties import siso_properties
+
+DT = 0.02
+T = np.arange(0.0, 60.0, DT)
+U = np.where(np.sin(2 * np.pi * T / 8) >= 0, 1.0, -1.0)  # square wave, as the paper excites
+s = control.tf("s")
+
+
+def zoh_response(sys, u):
+    return control.forced_response(control.c2d(sys, DT, "zoh"), T, u).outputs
+
+
+@pytest.mark.parametrize("pole", [0.3, 1.0, 4.0])
+def test_laguerre_bank_matches_its_transfer_functions(pole):
+    out = filter_bank(U, DT, pole, 3)
+    for k in range(4):
+        Lk = np.sqrt(2 * pole) / (s + pole) * ((s - pole) / (s + pole)) ** k
+        assert np.max(np.abs(out[:, k] - zoh_response(Lk, U))) < 1e-6
+
+
+def test_laguerre_bank_is_orthonormal():
+    """The impulse responses of L_0..L_K are orthonormal on [0, inf) (Laguerre functions)."""
+    A, B, C = laguerre_ss(1.5, 4)
+    dt = 1e-3
+    t = np.arange(0, 40, dt)
+    imp = np.array([control.impulse_response(control.ss(A, B, C[k : k + 1], 0), t).outputs
+                    for k in range(5)])  # fmt: skip
+    G = imp @ imp.T * dt
+    assert np.allclose(G, np.eye(5), atol=5e-3)
+
+
+def test_laguerre_bank_refuses_bad_input():
+    with pytest.raises(ValueError, match="pole"):
+        filter_bank(U, DT, -1.0, 2)
+    bad = U.copy()
+    bad[10] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        filter_bank(bad, DT, 1.0, 2)
+
+
+def test_regressor_is_the_exact_zoh_response():
+    A = np.array([[-3.0, -2.0], [1.0, 0.0]])
+    C = np.array([[0.5, 1.0]])
+    B = np.array([[1.0], [0.3]])
+    Phi = regressor(A, C, U, DT)
+    y = zoh_response(control.ss(A, B, C, 0), U)
+    assert np.max(np.abs(Phi @ B[:, 0] - y)) < 1e-10
+
+
+def test_constraint_repairs_a_least_squares_b_that_is_not_ni():
+    # the truth has a right-half-plane zero: not NI; with the same (A, C) the LS B reproduces it
+    A = np.array([[-3.0, -2.0], [1.0, 0.0]])
+    C = np.array([[-0.5, 1.0]])
+    B = np.array([[1.0], [0.0]])
+    truth = control.ss(A, B, C, 0)
+    assert not siso_properties(control.ss2tf(truth)).is_ni
+    y = zoh_response(truth, U) + 0.01 * np.random.default_rng(0).normal(size=T.size)
+    b_ls = fit_b_least_squares(A, C, U, y, DT)
+    assert not siso_properties(control.ss2tf(control.ss(A, b_ls, C, 0))).is_ni
+    fit = fit_b_ni(A, C, U, y, DT)
+    model = control.ss2tf(control.ss(A, fit.B, C, 0))
+    assert siso_properties(model).is_ni
+    assert np.all(np.linalg.eigvalsh(fit.P) > 0) and fit.lyapunov_eigs.max() < 1e-6
+    assert np.allclose(fit.B, -A @ fit.P @ C.T)
+    ls_res = np.linalg.norm(y - regressor(A, C, U, DT) @ b_ls[:, 0])
+    assert fit.residual_norm >= ls_res - 1e-9  # the constraint costs fit, never gains it
+
+
+def test_ni_fit_recovers_an_ni_truth_and_agrees_with_least_squares_when_inactive():
+    A = np.array([[-3.0, -2.0], [1.0, 0.0]])
+    C = np.array([[0.0, 1.0]])
+    from scipy.linalg import solve_continuous_lyapunov
+
+    P = solve_continuous_lyapunov(A, -np.eye(2))  # A P + P A^T = -I: strictly inside
+    B_true = -A @ P @ C.T
+    y = zoh_response(control.ss(A, B_true, C, 0), U)
+    fit = fit_b_ni(A, C, U, y, DT)
+    assert np.allclose(fit.B, B_true, rtol=1e-4, atol=1e-6)
+    assert np.allclose(fit_b_least_squares(A, C, U, y, DT), B_true, rtol=1e-6, atol=1e-9)
+
+
+def test_unstable_estimate_is_refused_and_the_repair_is_stable():
+    A = np.array([[0.2, -2.0], [1.0, 0.0]])
+    with pytest.raises(InfeasibleNiError, match="right half-plane"):
+        fit_b_ni(A, np.array([[0.0, 1.0]]), U, U, DT)
+    A2 = stabilize(A)
+    lam, lam2 = np.linalg.eigvals(A), np.linalg.eigvals(A2)
+    assert np.all(lam2.real < 0)
+    assert np.allclose(sorted(np.abs(lam.imag)), sorted(np.abs(lam2.imag)))
