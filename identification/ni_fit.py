@@ -117,3 +117,63 @@ def stabilize(A: np.ndarray) -> np.ndarray:
     re = np.where(lam.real >= 0, -np.maximum(np.abs(lam.real), 1e-6), lam.real)
     lam2 = re + 1j * lam.imag
     return np.real(V @ np.diag(lam2) @ np.linalg.inv(V))
+
+
+def observable_form(den: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, C)`` of the observable canonical form of ``1 / den`` (den monic, highest power
+    first): ``C (sI - A)^-1 B = (B_0 s^(n-1) + ... + B_(n-1)) / den(s)``, so B holds the
+    numerator coefficients."""
+    den = np.asarray(den, dtype=float)
+    den = den / den[0]
+    n = den.size - 1
+    A = np.zeros((n, n))
+    A[:, 0] = -den[1:]
+    A[: n - 1, 1:] = np.eye(n - 1)
+    C = np.zeros((1, n))
+    C[0, 0] = 1.0
+    return A, C
+
+
+def fast_regressor(den: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
+    """:func:`regressor` of :func:`observable_form` ``(den)``: column i is the ZOH response of
+    ``s^(n-1-i) / den(s)``, by exact discretization and a recursive filter (fast)."""
+    from scipy.signal import cont2discrete, lfilter
+
+    den = np.asarray(den, dtype=float) / den[0]
+    n = den.size - 1
+    out = np.empty((np.asarray(u).size, n))
+    for i in range(n):
+        num = np.zeros(n)
+        num[i] = 1.0  # s^(n-1-i)
+        numd, dend, _ = cont2discrete((num, den), dt_s, method="zoh")
+        out[:, i] = lfilter(np.ravel(numd), dend, u)
+    return out
+
+
+def refine_output_error(den0: np.ndarray, u: np.ndarray, y: np.ndarray, dt_s: float) -> np.ndarray:
+    """Denominator minimizing the free-run output error ``||y - Phi(den) B_LS(den)||`` (B by
+    linear least squares inside: variable projection), started from ``den0``. Returns den0 if
+    the refinement would leave the stable region."""
+    from scipy.optimize import least_squares
+
+    den0 = np.asarray(den0, dtype=float) / den0[0]
+    u = np.asarray(u, dtype=float)
+    y = np.asarray(y, dtype=float)
+
+    ones = np.ones((y.size, 1))  # an output offset left by the trim estimate
+
+    def resid(theta):
+        den = np.concatenate([[1.0], theta])
+        if np.any(np.roots(den).real >= 0):  # outside the stable region: a wall, not a NaN
+            return np.full(y.size, 10.0 * (np.abs(y).max() + 1.0))
+        Phi = np.hstack([fast_regressor(den, u, dt_s), ones])
+        if not np.all(np.isfinite(Phi)):
+            return np.full(y.size, 10.0 * (np.abs(y).max() + 1.0))
+        b, *_ = np.linalg.lstsq(Phi, y, rcond=None)
+        return y - Phi @ b
+
+    sol = least_squares(resid, den0[1:], method="lm", max_nfev=200)
+    den = np.concatenate([[1.0], sol.x])
+    if np.any(np.roots(den).real >= 0):
+        return den0
+    return den

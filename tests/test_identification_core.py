@@ -101,3 +101,81 @@ def test_unstable_estimate_is_refused_and_the_repair_is_stable():
     lam, lam2 = np.linalg.eigvals(A), np.linalg.eigvals(A2)
     assert np.all(lam2.real < 0)
     assert np.allclose(sorted(np.abs(lam.imag)), sorted(np.abs(lam2.imag)))
+
+
+# ------------------------------------------------------------------ identify()
+from identification import identify  # noqa: E402
+from identification.subspace import IdentificationError, laguerre_subspace  # noqa: E402
+
+T_ID = np.arange(0.0, 120.0, DT)
+U_ID = np.where(np.sin(2 * np.pi * (T_ID - 5.0) / 10.0) >= 0, 0.3, -0.3)
+U_ID[T_ID < 5.0] = 0.0  # hover first, as an excitation flight does
+U_ID = U_ID + 2.0  # operating point
+
+
+def _noisy(g, snr_db: float, seed: int):
+    clean = zoh_response_long(g, U_ID - 2.0)
+    rng = np.random.default_rng(seed)
+    noise = rng.normal(size=clean.size)
+    noise *= np.std(clean) / np.std(noise) / 10 ** (snr_db / 20)
+    return clean, clean + noise + 5.0
+
+
+def zoh_response_long(g, u):
+    return control.forced_response(control.c2d(g, DT, "zoh"), T_ID, u).outputs
+
+
+def _truth_fit(model, clean):
+    yhat = model.simulate(U_ID - model.u0, DT)
+    return 100 * (1 - np.linalg.norm(clean - yhat) / np.linalg.norm(clean - clean.mean()))
+
+
+PLANTS = {
+    "two lags": (1.0 / ((s + 0.5) * (s + 2.0)), [-2.0, -0.5]),
+    "resonance": (4.0 / (s**2 + 0.8 * s + 4.0), [-0.4 + 1.96j, -0.4 - 1.96j]),
+}
+
+
+@pytest.mark.parametrize("name", list(PLANTS))
+@pytest.mark.parametrize(("snr_db", "target"), [(20.0, 97.0), (10.0, 90.0)])
+def test_identify_recovers_known_ni_plants_from_noisy_data(name, snr_db, target):
+    g, poles = PLANTS[name]
+    clean, y = _noisy(g, snr_db, seed=int(snr_db))
+    # at 10 dB the automatic order is not reliable (docs/identification.md): give it, as the
+    # paper did from the singular values
+    m = identify(T_ID, U_ID, y, laguerre_pole=1.0, order=None if snr_db >= 20 else 2)
+    assert m.order == 2 and m.is_ni
+    assert _truth_fit(m, clean) >= target
+    got = sorted(np.linalg.eigvals(m.A), key=lambda z: (z.real, z.imag))
+    want = sorted(np.asarray(poles, dtype=complex), key=lambda z: (z.real, z.imag))
+    tol = 0.05 if snr_db >= 20 else 0.10  # 10 dB: the fast pole comes within 10 %, not 5 %
+    for a, b in zip(got, want, strict=True):
+        assert abs(a - b) <= tol * abs(b), (got, want)
+    assert np.all(np.linalg.eigvalsh(m.certificate) > 0)
+
+
+def test_laguerre_conventions_keep_the_dynamics_the_right_way_round():
+    """Noise-free, no refinement: the subspace step alone must give the true poles. Running
+    the Laguerre recursion in the forward index would give anti-stable or mirrored poles."""
+    g = 28.0 / ((s + 1.4) * (s + 20.0))
+    y = zoh_response_long(g, U_ID - 2.0)
+    for pole in (0.5, 2.0, 8.0):
+        sub = laguerre_subspace(U_ID - 2.0, y, DT, pole, order=2)
+        got = np.sort(np.linalg.eigvals(sub.A).real)
+        assert got == pytest.approx([-20.0, -1.4], rel=0.02)
+        assert np.all(np.abs(np.linalg.eigvals(sub.A_laguerre)) < 1)  # stable in reversed index
+
+
+def test_identify_refuses_bad_records():
+    with pytest.raises(IdentificationError, match="short"):
+        identify(T_ID[:50], U_ID[:50], U_ID[:50], laguerre_pole=1.0)
+    with pytest.raises(IdentificationError, match="does not excite"):
+        identify(T_ID, np.full(T_ID.size, 2.0), U_ID, laguerre_pole=1.0)
+    y = U_ID.copy()
+    y[100] = np.nan
+    with pytest.raises(IdentificationError, match="NaN"):
+        identify(T_ID, U_ID, y, laguerre_pole=1.0)
+    t_bad = T_ID.copy()
+    t_bad[10:] += 0.5
+    with pytest.raises(IdentificationError, match="uniformly"):
+        identify(t_bad, U_ID, U_ID, laguerre_pole=1.0)

@@ -1,0 +1,119 @@
+"""Continuous-time subspace identification from Laguerre-filtered data (paper Section 4.1).
+
+The Laguerre-domain model. With ``u_k = L_k u`` and ``u_{k+1} = W u_k``,
+``W = (s - p) / (s + p)``, a continuous system ``y = C (sI - A)^-1 B u`` gives, for every
+sample time, sequences in the Laguerre index k. Substituting ``s = p (1 + W) / (1 - W)``:
+
+    G = C (1 - W) (I - W At)^-1 (pI - A)^-1 B,     At = (A - pI)^-1 (A + pI),
+
+so ``y_k = Dt u_k + sum_{i>=1} Ct At^(i-1) Bt u_{k+i}`` with ``Bt = (pI - A)^-1 B``,
+``Ct = C (At - I)``, ``Dt = C (pI - A)^-1 B``. The output at index k depends on *higher*
+indices: the model is causal and stable (``|eig At| < 1`` for stable A) in the *reversed*
+index ``kappa = K - k``, with an unknown initial state that carries the inputs beyond K.
+Running the recursion in the forward index instead inverts the dynamics - the classic
+mistake; ``tests/test_identification_core.py`` would catch it (recovered poles).
+
+The subspace step (PO-MOESP form). Rows: the reversed filtered outputs ``Y`` and inputs ``U``
+(indices 0..K) over all N samples as columns; instruments ``Z``: the inputs filtered further,
+``u_{K+1} .. u_{K+f}``, which carry the initial state and are free of output noise. Then
+``Y P_U^perp Z^T`` has the column space of the extended observability matrix
+``[Ct; Ct At; ...]``; its singular values give the order, shift invariance gives At, and
+
+    A = p (At + I)(At - I)^-1,     C = Ct (At - I)^-1
+
+map back to continuous time (``docs/identification.md``). B then comes from the time-domain
+least squares of :mod:`identification.ni_fit`, NI-constrained or not; D = 0.
+
+Sources of the method: Haverkamp, Chou, Verhaegen and Johansson, "Continuous-time subspace
+model identification method using Laguerre filtering" (IFAC SYSID 1997); Ohta and Kawai,
+"Continuous-time subspace system identification using generalized orthonormal basis
+functions" (Int. J. Control, 2004); Verhaegen, "Identification of the deterministic part of
+MIMO state space models given in innovations form from input-output data" (Automatica, 1994)
+for PO-MOESP.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from identification.laguerre import filter_bank
+
+
+class IdentificationError(ValueError):
+    """Data that cannot give a model: too short, not exciting, NaN, and so on."""
+
+
+@dataclass(frozen=True)
+class SubspaceResult:
+    """Continuous ``A`` (n, n), ``C`` (1, n), the singular values and the Laguerre-domain At."""
+
+    A: np.ndarray
+    C: np.ndarray
+    singular_values: np.ndarray
+    order: int
+    A_laguerre: np.ndarray
+
+
+def choose_order(sv: np.ndarray, max_order: int) -> int:
+    """Model order from the singular values: the largest relative gap among the first
+    ``max_order`` (a floor of 1e-8 of the largest counts as zero)."""
+    sv = np.asarray(sv, dtype=float)
+    m = min(max_order, sv.size - 1)
+    if m < 1:
+        return 1
+    s = np.maximum(sv[: m + 1], sv[0] * 1e-8)
+    ratios = s[:-1] / s[1:]
+    return int(np.argmax(ratios) + 1)
+
+
+def laguerre_subspace(
+    u: np.ndarray,
+    y: np.ndarray,
+    dt_s: float,
+    pole: float,
+    order: int | None = None,
+    rows: int = 12,
+    instruments: int = 12,
+    max_order: int = 6,
+) -> SubspaceResult:
+    """A and C of a SISO channel from sampled ``u`` and ``y`` (operating point removed)."""
+    u = np.asarray(u, dtype=float).reshape(-1)
+    y = np.asarray(y, dtype=float).reshape(-1)
+    if u.shape != y.shape:
+        raise IdentificationError(f"u has {u.size} samples but y has {y.size}")
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+        raise IdentificationError("NaN or infinite samples")
+    if u.size < 10 * (rows + instruments):
+        raise IdentificationError(f"record too short: {u.size} samples, need at least "
+                                  f"{10 * (rows + instruments)}")  # fmt: skip
+    if np.std(u) < 1e-12 * max(1.0, np.abs(u).max()) or np.ptp(u) == 0:
+        raise IdentificationError("the input does not excite the channel (it is constant)")
+    K = rows - 1
+    Fu = filter_bank(u, dt_s, pole, K + instruments)  # (N, K + f + 1)
+    Fy = filter_bank(y, dt_s, pole, K)
+    U = Fu[:, K::-1].T  # reversed index: row kappa = u_{K - kappa}
+    Y = Fy[:, ::-1].T
+    Z = Fu[:, K + 1 :].T
+    # an output offset left by the trim estimate is the response to a unit step at t = 0:
+    # its filtered rows join the inputs that are projected out
+    S = filter_bank(np.ones_like(u), dt_s, pole, K)[:, ::-1].T
+    U = np.vstack([U, S])
+    # project out the inputs of the window
+    G = U @ U.T
+    Yp = Y - np.linalg.solve(G, U @ Y.T).T @ U
+    Zp = Z - np.linalg.solve(G, U @ Z.T).T @ U
+    cross = Yp @ Zp.T / u.size
+    Ul, sv, _ = np.linalg.svd(cross)
+    n = order if order is not None else choose_order(sv, max_order)
+    if not 1 <= n < rows:
+        raise IdentificationError(f"model order {n} must be between 1 and {rows - 1}")
+    Gam = Ul[:, :n] * sv[:n]
+    At, *_ = np.linalg.lstsq(Gam[:-1], Gam[1:], rcond=None)
+    Ct = Gam[:1]
+    eye = np.eye(n)
+    Ainv = np.linalg.inv(At - eye)
+    A = pole * (At + eye) @ Ainv
+    C = Ct @ Ainv
+    return SubspaceResult(A, C, sv, n, At)
