@@ -61,10 +61,24 @@ def main(argv: list[str] | None = None) -> int:
     n = args.sim_agents
     LGs = random_graph(n, seed=2)
     rng = np.random.default_rng(3)
-    segs = [Segment(0.0, LGs, np.eye(n)[0], np.ones(n), np.array([4.0, 3, 2, 0, 0, 0]),
-                    rng.normal(size=(n, 6))),
-            Segment(10.0, LGs, np.eye(n)[0], np.ones(n), np.array([-1.0, 5, 3.2, 0, 0, 0]),
-                    rng.normal(size=(n, 6)))]  # fmt: skip
+    segs = [
+        Segment(
+            0.0,
+            LGs,
+            np.eye(n)[0],
+            np.ones(n),
+            np.array([4.0, 3, 2, 0, 0, 0]),
+            rng.normal(size=(n, 6)),
+        ),
+        Segment(
+            10.0,
+            LGs,
+            np.eye(n)[0],
+            np.ones(n),
+            np.array([-1.0, 5, 3.2, 0, 0, 0]),
+            rng.normal(size=(n, 6)),
+        ),
+    ]
     t0 = time.perf_counter()
     resp = simulate(K, M, segs, 20.0, 0.01)
     t_sim = time.perf_counter() - t0

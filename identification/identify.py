@@ -179,13 +179,37 @@ def identify(
     else:
         B = fit_b_least_squares(A, C, du, dy, dt)
     D = np.zeros((1, 1))
-    model = IdentifiedModel(A, B, C, D, 0.0, False, laguerre_pole, sub.order,
-                            sub.singular_values, cert, float(u0), float(y0))  # fmt: skip
+    model = IdentifiedModel(
+        A,
+        B,
+        C,
+        D,
+        0.0,
+        False,
+        laguerre_pole,
+        sub.order,
+        sub.singular_values,
+        cert,
+        float(u0),
+        float(y0),
+    )
     yhat = model.simulate(du, dt)
     import control
 
     with warnings.catch_warnings():  # near-zero numerator terms: harmless for the sign test
         warnings.simplefilter("ignore")
         is_ni = siso_properties(control.ss2tf(control.ss(A, B, C, D))).is_ni
-    return IdentifiedModel(A, B, C, D, fit_percent(dy, yhat), is_ni, laguerre_pole, sub.order,
-                           sub.singular_values, cert, float(u0), float(y0))  # fmt: skip
+    return IdentifiedModel(
+        A,
+        B,
+        C,
+        D,
+        fit_percent(dy, yhat),
+        is_ni,
+        laguerre_pole,
+        sub.order,
+        sub.singular_values,
+        cert,
+        float(u0),
+        float(y0),
+    )

@@ -86,8 +86,9 @@ def laguerre_subspace(
     if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
         raise IdentificationError("NaN or infinite samples")
     if u.size < 10 * (rows + instruments):
-        raise IdentificationError(f"record too short: {u.size} samples, need at least "
-                                  f"{10 * (rows + instruments)}")  # fmt: skip
+        raise IdentificationError(
+            f"record too short: {u.size} samples, need at least {10 * (rows + instruments)}"
+        )
     if np.std(u) < 1e-12 * max(1.0, np.abs(u).max()) or np.ptp(u) == 0:
         raise IdentificationError("the input does not excite the channel (it is constant)")
     K = rows - 1

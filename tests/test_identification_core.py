@@ -37,8 +37,9 @@ def test_laguerre_bank_is_orthonormal():
     A, B, C = laguerre_ss(1.5, 4)
     dt = 1e-3
     t = np.arange(0, 40, dt)
-    imp = np.array([control.impulse_response(control.ss(A, B, C[k : k + 1], 0), t).outputs
-                    for k in range(5)])  # fmt: skip
+    imp = np.array(
+        [control.impulse_response(control.ss(A, B, C[k : k + 1], 0), t).outputs for k in range(5)]
+    )
     G = imp @ imp.T * dt
     assert np.allclose(G, np.eye(5), atol=5e-3)
 

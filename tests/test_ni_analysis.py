@@ -90,8 +90,10 @@ def test_frequency_test_and_ni_lemma_agree_on_200_random_stable_systems():
         while len(poles) < order:
             if order - len(poles) >= 2 and rng.random() < 0.5:
                 wn, z = 10 ** rng.uniform(-1, 1), rng.uniform(0.05, 1.0)
-                poles += [complex(-z * wn, wn * np.sqrt(1 - z * z)),
-                          complex(-z * wn, -wn * np.sqrt(1 - z * z))]  # fmt: skip
+                poles += [
+                    complex(-z * wn, wn * np.sqrt(1 - z * z)),
+                    complex(-z * wn, -wn * np.sqrt(1 - z * z)),
+                ]
             else:
                 poles.append(-(10 ** rng.uniform(-1, 1)))
         num = rng.normal(size=int(rng.integers(0, order)) + 1)
@@ -109,8 +111,10 @@ def test_frequency_test_and_ni_lemma_agree_on_200_random_stable_systems():
 
 
 def test_ni_lemma_certificate_for_paper_models():
-    for g in (control.tf([2.3662e-5, 3.515e-5], [1, 0.006301, 4.357e-5]),
-              control.tf([1.419e-14, 1.49e-4], [1, 0.003192, 1.325e-4])):  # fmt: skip
+    for g in (
+        control.tf([2.3662e-5, 3.515e-5], [1, 0.006301, 4.357e-5]),
+        control.tf([1.419e-14, 1.49e-4], [1, 0.003192, 1.325e-4]),
+    ):
         c = ni_lemma_siso(g)
         assert c.feasible, c.status
         ss = control.tf2ss(g)
@@ -144,7 +148,8 @@ def test_graph_checks():
         pinned_laplacian(L_PAPER, [1, 0])
     LG = pinned_laplacian(L_PAPER, G_PAPER)
     assert np.linalg.eigvalsh(LG) == pytest.approx(
-        [0.1158, 1.697, 2.283, 4.217, 5.303, 5.385], abs=2e-3)  # fmt: skip
+        [0.1158, 1.697, 2.283, 4.217, 5.303, 5.385], abs=2e-3
+    )
 
 
 def _random_connected_graph(rng, n):
@@ -167,8 +172,12 @@ def test_closed_loop_stable_just_below_sigma_star_unstable_just_above(seed):
     LG = _random_connected_graph(rng, int(rng.integers(3, 12)))
     # a realistic loop: SMC-like plant with roll-off and an SNI or SPR controller
     M = diagonal_tf([28 / ((s + 1.4) * (s + 20)) * 30 / (s + 30), 1 / ((s + 1) * (s + 3))])
-    K = diagonal_tf([rng.uniform(1, 20) / (s + rng.uniform(1, 20)),
-                     rng.uniform(1, 20) * (s + 2) / (s + rng.uniform(5, 50))])  # fmt: skip
+    K = diagonal_tf(
+        [
+            rng.uniform(1, 20) / (s + rng.uniform(1, 20)),
+            rng.uniform(1, 20) * (s + 2) / (s + rng.uniform(5, 50)),
+        ]
+    )
     ss = sigma_star(LG, K, M)
     assert np.isfinite(ss.sigma_star)
     assert closed_loop_stable(LG, K, M, 0.99 * ss.sigma_star)
@@ -187,8 +196,9 @@ def test_loci_are_eigenvalues_of_the_kronecker_product():
     rho = loci(LG, K, M, w).reshape(-1, 3)
 
     def km(x):
-        return np.diag([complex(K[0, 0](1j * x) * M[0, 0](1j * x)),
-                        complex(K[1, 1](1j * x) * M[1, 1](1j * x))])  # fmt: skip
+        return np.diag(
+            [complex(K[0, 0](1j * x) * M[0, 0](1j * x)), complex(K[1, 1](1j * x) * M[1, 1](1j * x))]
+        )
 
     general = loci_general(LG, km, w)
     for k in range(3):
@@ -222,8 +232,9 @@ def test_unstable_plant_or_improper_controller_refused():
 def test_network_simulation_matches_python_control_for_one_agent():
     K = diagonal_tf([4 / (s + 3)])
     M = diagonal_tf([2 / ((s + 1) * (s + 2))])
-    seg = Segment(0.0, np.array([[1.0]]), np.array([1.0]), np.ones(1), np.array([1.5]),
-                  np.zeros((1, 1)))  # fmt: skip
+    seg = Segment(
+        0.0, np.array([[1.0]]), np.array([1.0]), np.ones(1), np.array([1.5]), np.zeros((1, 1))
+    )
     resp = simulate(K, M, [seg], 10.0, 0.01)
     cl = control.feedback(4 / (s + 3) * 2 / ((s + 1) * (s + 2)), 1)
     ref = control.forced_response(cl, resp.t_s, 1.5 * np.ones_like(resp.t_s)).outputs
@@ -255,20 +266,30 @@ def test_fault_case_reforms_with_five_agents():
 @pytest.mark.slow
 def test_tiltswarm_paper_writes_figures_and_json(tmp_path):
     out = tmp_path / "paper"
-    r = subprocess.run([*tiltswarm_cmd(), "paper", "--out", str(out), "--json",
-                        str(tmp_path / "summary.json")], capture_output=True, text=True,
-                       timeout=600)  # fmt: skip
+    r = subprocess.run(
+        [*tiltswarm_cmd(), "paper", "--out", str(out), "--json", str(tmp_path / "summary.json")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr
-    for name in ("paper_loci.png", "paper_bode.png", "paper_channels_ideal.png",
-                 "paper_channels_uncertain.png", "paper_channels_fault.png",
-                 "paper_formation_ideal.png", "paper_formation_uncertain.png",
-                 "paper_formation_fault.png"):  # fmt: skip
+    for name in (
+        "paper_loci.png",
+        "paper_bode.png",
+        "paper_channels_ideal.png",
+        "paper_channels_uncertain.png",
+        "paper_channels_fault.png",
+        "paper_formation_ideal.png",
+        "paper_formation_uncertain.png",
+        "paper_formation_fault.png",
+    ):
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name
     doc = json.loads((tmp_path / "summary.json").read_text())
     assert set(doc) >= {"sigma_star", "records", "classes"}
     assert {r["case"] for r in doc["records"]} == {"ideal", "uncertain", "fault"}
     assert {(r["channel"], r["phase"]) for r in doc["records"]} == {
-        (c, p) for c in ("x", "y", "z", "phi", "theta", "psi") for p in (0, 1)}  # fmt: skip
+        (c, p) for c in ("x", "y", "z", "phi", "theta", "psi") for p in (0, 1)
+    }
     assert doc["classes"]["m1"] == "SNI" and doc["classes"]["k1"] == "SNI"
     assert doc["classes"]["k2"] == "SPR"
     full = json.loads((out / "paper.json").read_text())

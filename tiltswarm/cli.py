@@ -84,6 +84,79 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_excite(args: argparse.Namespace) -> int:
+    from ground_station.vehicle_link import VehicleLink
+    from identification.excite import ExcitationPlan, amplitude_from_text, fly, start_sitl
+
+    try:
+        amp = amplitude_from_text(args.amplitude) if args.amplitude else None
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if args.signal not in ("square", "prbs"):
+        raise CliError(f"--signal {args.signal!r}: square or prbs")
+    if not (args.period > 0 and args.periods >= 1 and args.hover > 0.3):
+        raise CliError("--period must be positive, --periods >= 1, --hover > 0.3 m")
+    kw = {
+        "hover_m": args.hover,
+        "period_s": args.period,
+        "periods": args.periods,
+        "signal": args.signal,
+    }
+    plan = ExcitationPlan(**kw, amplitude=amp) if amp else ExcitationPlan(**kw)
+    proc = None
+    url = args.mavlink
+    if args.start_sitl:
+        import socket
+
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        proc = start_sitl(args.sysid, port, Path(args.log), args.clock, args.seed)
+        url = f"udpout:127.0.0.1:{port}"
+    elif url is None:
+        url = f"udpout:127.0.0.1:{14540 + args.sysid}"
+    print(
+        f"excitation flight: {plan.duration_s:.0f} s of excitation, {plan.signal}, "
+        f"period {plan.period_s} s x {plan.periods}, vehicle {args.sysid} on {url}"
+    )
+    try:
+        # heartbeats every 20 ms of wall time: 1 s of simulation even at speedup:50
+        with VehicleLink(url, args.sysid, heartbeat_period_s=0.02) as link:
+            fly(link, plan)
+    except (TimeoutError, RuntimeError) as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(20)
+    if args.start_sitl:
+        print(f"flight log in {args.log}/")
+    return 0
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from identification.from_log import identify_log, write_outputs
+
+    if not Path(args.log).is_file():
+        raise CliError(f"{args.log}: no such file")
+    if args.laguerre_pole is not None and not args.laguerre_pole > 0:
+        raise CliError(f"--laguerre-pole must be positive, got {args.laguerre_pole}")
+    pole = args.laguerre_pole if args.laguerre_pole is not None else 1.0
+    data, results = identify_log(args.log, pole, args.order)
+    out = Path(args.out)
+    figs = Path(args.figures) if args.figures else out.parent
+    doc = write_outputs(args.log, data, results, out, figs, args.json)
+    if not data.complete:
+        print(f"note: the log is incomplete ({data.problem}); used {data.duration_s:.1f} s")
+    for ch, s in doc["channels"].items():
+        print(
+            f"{ch:>5}: order {s['order']}, validation fit {s['fit_percent']:6.2f} % "
+            f"(unconstrained {s['fit_percent_unconstrained']:6.2f} %), NI {s['is_ni']}"
+        )
+    print(f"wrote {out}, figures in {figs}" + (f", {args.json}" if args.json else ""))
+    return 0
+
+
 def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
     try:
         vals = tuple(float(x) for x in text.split(","))
@@ -172,6 +245,29 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--out", type=Path, default=Path("out/boundary_layer"), help="output folder")
     bl.set_defaults(func=_cmd_demo_boundary_layer)
     demo.set_defaults(func=lambda a: _usage(demo))
+
+    ex = sub.add_parser("excite", help="fly an identification flight and leave its MCAP log")
+    ex.add_argument("--sysid", type=int, default=1, help="vehicle system id")
+    ex.add_argument("--mavlink", metavar="URL", help="vehicle link (default udpout to 14540+N)")
+    ex.add_argument("--start-sitl", action="store_true", help="start a tiltswarm sitl for it")
+    ex.add_argument("--clock", default="speedup:10", help="clock of the started SITL")
+    ex.add_argument("--log", default="logs", metavar="DIR", help="log folder of the started SITL")
+    ex.add_argument("--seed", type=int, default=0, help="sensor seed of the started SITL")
+    ex.add_argument("--hover", type=float, default=2.0, help="hover height [m]")
+    ex.add_argument("--signal", default="square", help="square or prbs")
+    ex.add_argument("--period", type=float, default=8.0, help="excitation period [s]")
+    ex.add_argument("--periods", type=int, default=3, help="periods per channel")
+    ex.add_argument("--amplitude", help="one or six amplitudes (m, m, m, rad, rad, rad)")
+    ex.set_defaults(func=_cmd_excite)
+
+    idf = sub.add_parser("identify", help="fit NI models to a flight log")
+    idf.add_argument("log", metavar="LOG.mcap")
+    idf.add_argument("--order", type=int, help="model order (default: automatic)")
+    idf.add_argument("--laguerre-pole", type=float, help="Laguerre pole p [rad/s] (default 1)")
+    idf.add_argument("--out", default="MODEL.toml", help="model file")
+    idf.add_argument("--json", help="summary JSON")
+    idf.add_argument("--figures", help="figure folder (default: beside the model)")
+    idf.set_defaults(func=_cmd_identify)
 
     pp = sub.add_parser("paper", help="reproduce the paper's Section 7 linear case study")
     pp.add_argument("--out", type=Path, default=Path("out/paper"), help="output folder")
