@@ -3,7 +3,8 @@
 Each channel's excitation window (:mod:`identification.flight_data`) is split: the model is
 estimated on the first ``ESTIMATION_SHARE`` of it and validated on the rest of a free-run
 simulation of the whole window from rest (the validation fit). Both the NI-constrained
-model and the unconstrained one (the classic baseline: least-squares B) are fitted; the
+model and the unconstrained one (the classic baseline: least-squares B on the same A and C)
+are fitted; the
 empirical frequency response at the square wave's odd harmonics is set beside their Bode
 plots.
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +32,22 @@ def _validate(m: IdentifiedModel, rec: ChannelRecord, n_est: int) -> float:
     return fit_percent(rec.y[n_est:] - m.y0, yhat[n_est:])
 
 
+def unconstrained_twin(m: IdentifiedModel, t, u, y) -> IdentifiedModel:
+    """The classic baseline on the same A and C: B by unconstrained least squares."""
+    import control
+
+    from identification.ni_fit import fit_b_least_squares
+    from identification.ni_properties import siso_properties
+
+    dt = float(np.median(np.diff(t)))
+    du, dy = np.asarray(u) - m.u0, np.asarray(y) - m.y0
+    B = fit_b_least_squares(m.A, m.C, du, dy, dt)
+    free = replace(m, B=B, certificate=None)
+    fit = fit_percent(dy, free.simulate(du, dt))
+    is_ni = siso_properties(control.ss2tf(control.ss(m.A, B, m.C, m.D))).is_ni
+    return replace(free, fit_percent=fit, is_ni=is_ni)
+
+
 def identify_channel(rec: ChannelRecord, pole: float, order: int | None) -> dict:
     with warnings.catch_warnings():  # scipy's "badly conditioned" for 1e-7 numerator terms
         warnings.simplefilter("ignore")
@@ -40,7 +58,7 @@ def _identify_channel(rec: ChannelRecord, pole: float, order: int | None) -> dic
     n_est = int(ESTIMATION_SHARE * rec.t_s.size)
     t, u, y = rec.t_s[:n_est], rec.u[:n_est], rec.y[:n_est]
     ni = identify(t, u, y, laguerre_pole=pole, order=order, ni=True)
-    free = identify(t, u, y, laguerre_pole=pole, order=ni.order, ni=False)
+    free = unconstrained_twin(ni, t, u, y)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         tf = ni.transfer_function()

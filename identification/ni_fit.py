@@ -172,7 +172,7 @@ def refine_output_error(den0: np.ndarray, u: np.ndarray, y: np.ndarray, dt_s: fl
         b, *_ = np.linalg.lstsq(Phi, y, rcond=None)
         return y - Phi @ b
 
-    sol = least_squares(resid, den0[1:], method="lm", max_nfev=200)
+    sol = least_squares(resid, den0[1:], method="lm", max_nfev=60)
     den = np.concatenate([[1.0], sol.x])
     if np.any(np.roots(den).real >= 0):
         return den0
