@@ -82,6 +82,7 @@ def _identify_channel(rec: ChannelRecord, pole: float, order: int | None) -> dic
             "den_unconstrained": np.asarray(tf_free.den[0][0], float).tolist(),
             "poles": [[float(z.real), float(z.imag)] for z in np.linalg.eigvals(ni.A)],
             "certificate_eigs_APPA": lyap.tolist(),
+            "singular_values": [float(v) for v in ni.singular_values[:8]],
             "trim_input": ni.u0,
             "trim_output": ni.y0,
             "samples": int(rec.t_s.size),

@@ -52,7 +52,14 @@ def test_excitation_flight_gives_six_ni_models(flight_log, tmp_path):
     for ch, s in doc["channels"].items():
         assert s["is_ni"], ch
         assert s["fit_percent"] >= 90.0, (ch, s["fit_percent"])
-        for key in ("order", "laguerre_pole", "fit_percent_unconstrained", "num", "den"):
+        for key in (
+            "order",
+            "laguerre_pole",
+            "fit_percent_unconstrained",
+            "num",
+            "den",
+            "singular_values",
+        ):
             assert key in s
         assert all(re < 0 for re, _ in s["poles"])
         dc = s["num"][-1] / s["den"][-1]
