@@ -63,7 +63,7 @@ def _series(log: FlightLog, topic: str) -> tuple[np.ndarray, dict[str, np.ndarra
 
 def load_flight_data(path: Path | str) -> FlightData:
     """Per-channel excitation windows of a flight log (see the module docstring)."""
-    log = read_flight_log(path)
+    log = read_flight_log(path, topics={"/vehicle/setpoint", "/vehicle/output"})
     t_sp, sp, sp_msgs = _series(log, "/vehicle/setpoint")
     t_out, out, _ = _series(log, "/vehicle/output")
     common, i_sp, i_out = np.intersect1d(t_sp, t_out, return_indices=True)

@@ -48,16 +48,18 @@ def unconstrained_twin(m: IdentifiedModel, t, u, y) -> IdentifiedModel:
     return replace(free, fit_percent=fit, is_ni=is_ni)
 
 
-def identify_channel(rec: ChannelRecord, pole: float, order: int | None) -> dict:
+def identify_channel(
+    rec: ChannelRecord, pole: float, order: int | None, form: str = "po-moesp"
+) -> dict:
     with warnings.catch_warnings():  # scipy's "badly conditioned" for 1e-7 numerator terms
         warnings.simplefilter("ignore")
-        return _identify_channel(rec, pole, order)
+        return _identify_channel(rec, pole, order, form)
 
 
-def _identify_channel(rec: ChannelRecord, pole: float, order: int | None) -> dict:
+def _identify_channel(rec: ChannelRecord, pole: float, order: int | None, form: str) -> dict:
     n_est = int(ESTIMATION_SHARE * rec.t_s.size)
     t, u, y = rec.t_s[:n_est], rec.u[:n_est], rec.y[:n_est]
-    ni = identify(t, u, y, laguerre_pole=pole, order=order, ni=True)
+    ni = identify(t, u, y, laguerre_pole=pole, order=order, ni=True, form=form)
     free = unconstrained_twin(ni, t, u, y)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -90,7 +92,9 @@ def _identify_channel(rec: ChannelRecord, pole: float, order: int | None) -> dic
     }
 
 
-def identify_log(path: Path | str, pole: float = DEFAULT_POLE, order: int | None = None):
+def identify_log(
+    path: Path | str, pole: float = DEFAULT_POLE, order: int | None = None, form: str = "po-moesp"
+):
     data = load_flight_data(path)
     if not data.records:
         raise IdentificationError(
@@ -100,7 +104,7 @@ def identify_log(path: Path | str, pole: float = DEFAULT_POLE, order: int | None
     for ch in CHANNELS:
         if ch in data.records:
             try:
-                results[ch] = identify_channel(data.records[ch], pole, order)
+                results[ch] = identify_channel(data.records[ch], pole, order, form)
             except IdentificationError as exc:
                 raise IdentificationError(f"channel {ch}: {exc}") from None
     return data, results

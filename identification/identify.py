@@ -83,10 +83,10 @@ def _refined(A0: np.ndarray, du, dy, dt) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _refined_multistart(sub, du, dy, dt, pole) -> tuple[np.ndarray, np.ndarray]:
-    """Refine from the subspace estimates at the pole p and at p/3 and 3p, keep the best: the
+    """Refine from the subspace estimates at the pole p and at 3p, keep the best: the
     output-error fit has local minima and one start can land in one under heavy noise."""
     best = None
-    for p in (pole, pole / 3.0, pole * 3.0):
+    for p in (pole, pole * 3.0):
         try:
             start = sub.A if p == pole else laguerre_subspace(du, dy, dt, p, sub.order).A
         except IdentificationError:
@@ -118,6 +118,8 @@ def _order_by_fit(du, dy, dt, pole) -> int:
         b = fit_b_least_squares(A, C, du[:n_est], dy[:n_est], dt)
         yhat = regressor(A, C, du, dt) @ b[:, 0]
         fits[n] = fit_percent(dy[n_est:], yhat[n_est:])
+        if n > 1 and fits[n] < fits[n - 1] + ORDER_TOLERANCE_PERCENT:
+            break  # one more state did not pay: higher orders are not tried
     best = max(fits.values())
     return min(n for n, f in fits.items() if f >= best - ORDER_TOLERANCE_PERCENT)
 
@@ -139,6 +141,7 @@ def identify(
     order: int | None = None,
     ni: bool = True,
     refine: bool = True,
+    form: str = "po-moesp",
 ) -> IdentifiedModel:
     """Identify one channel. ``t`` (N,) uniformly sampled [s]; ``u``, ``y`` (N,).
 
@@ -146,6 +149,8 @@ def identify(
     linear least squares inside) before the NI-constrained B; the subspace estimate alone is
     biased by output noise on short records. An unstable subspace estimate is reflected into
     the left half-plane first (the documented repair, :func:`identification.ni_fit.stabilize`).
+    ``form``: the subspace instruments, ``"po-moesp"`` or ``"eiv"``
+    (:func:`identification.subspace.laguerre_subspace`).
     ``order=None``: with ``refine``, the smallest order (up to 3) whose hold-out fit is within
     0.5 % of the best; without, the largest singular-value gap.
     """
@@ -168,7 +173,7 @@ def identify(
     du, dy = u - u0, y - y0
     if order is None and refine:
         order = _order_by_fit(du, dy, dt, laguerre_pole)
-    sub = laguerre_subspace(du, dy, dt, laguerre_pole, order)
+    sub = laguerre_subspace(du, dy, dt, laguerre_pole, order, form=form)
     A, C = sub.A, sub.C
     if refine:
         A, C = _refined_multistart(sub, du, dy, dt, laguerre_pole)

@@ -77,8 +77,17 @@ def laguerre_subspace(
     rows: int = 12,
     instruments: int = 12,
     max_order: int = 6,
+    form: str = "po-moesp",
 ) -> SubspaceResult:
-    """A and C of a SISO channel from sampled ``u`` and ``y`` (operating point removed)."""
+    """A and C of a SISO channel from sampled ``u`` and ``y`` (operating point removed).
+
+    ``form``: ``"po-moesp"`` (default) takes the higher-index filtered inputs as instruments;
+    ``"eiv"``, the errors-in-variables form of the paper's Step 2, adds the higher-index
+    filtered outputs - valid instruments for white output noise because the Laguerre filters
+    are orthonormal, so white noise filtered by L_j and by L_k (j != k) is uncorrelated.
+    """
+    if form not in ("po-moesp", "eiv"):
+        raise IdentificationError(f"subspace form {form!r}: po-moesp or eiv")
     u = np.asarray(u, dtype=float).reshape(-1)
     y = np.asarray(y, dtype=float).reshape(-1)
     if u.shape != y.shape:
@@ -93,10 +102,12 @@ def laguerre_subspace(
         raise IdentificationError("the input does not excite the channel (it is constant)")
     K = rows - 1
     Fu = filter_bank(u, dt_s, pole, K + instruments)  # (N, K + f + 1)
-    Fy = filter_bank(y, dt_s, pole, K)
+    Fy = filter_bank(y, dt_s, pole, K + (instruments if form == "eiv" else 0))
     U = Fu[:, K::-1].T  # reversed index: row kappa = u_{K - kappa}
-    Y = Fy[:, ::-1].T
+    Y = Fy[:, K::-1].T
     Z = Fu[:, K + 1 :].T
+    if form == "eiv":
+        Z = np.vstack([Z, Fy[:, K + 1 :].T])
     # an output offset left by the trim estimate is the response to a unit step at t = 0:
     # its filtered rows join the inputs that are projected out
     S = filter_bank(np.ones_like(u), dt_s, pole, K)[:, ::-1].T

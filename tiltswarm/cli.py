@@ -142,7 +142,9 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     if args.laguerre_pole is not None and not args.laguerre_pole > 0:
         raise CliError(f"--laguerre-pole must be positive, got {args.laguerre_pole}")
     pole = args.laguerre_pole if args.laguerre_pole is not None else 1.0
-    data, results = identify_log(args.log, pole, args.order)
+    if args.form not in ("po-moesp", "eiv"):
+        raise CliError(f"--form {args.form!r}: po-moesp or eiv")
+    data, results = identify_log(args.log, pole, args.order, args.form)
     out = Path(args.out)
     figs = Path(args.figures) if args.figures else out.parent
     doc = write_outputs(args.log, data, results, out, figs, args.json)
@@ -264,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("log", metavar="LOG.mcap")
     idf.add_argument("--order", type=int, help="model order (default: automatic)")
     idf.add_argument("--laguerre-pole", type=float, help="Laguerre pole p [rad/s] (default 1)")
+    idf.add_argument("--form", default="po-moesp", help="subspace instruments: po-moesp or eiv")
     idf.add_argument("--out", default="MODEL.toml", help="model file")
     idf.add_argument("--json", help="summary JSON")
     idf.add_argument("--figures", help="figure folder (default: beside the model)")

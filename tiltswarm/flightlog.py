@@ -279,8 +279,8 @@ def _iter_stream(fh) -> Iterator:
     yield from StreamReader(fh, skip_magic=False, emit_chunks=False).records
 
 
-def read_flight_log(path: Path | str) -> FlightLog:
-    """Read every message of an MCAP flight log, in file order.
+def read_flight_log(path: Path | str, topics: set[str] | None = None) -> FlightLog:
+    """Read every message of an MCAP flight log (of ``topics`` only, if given), in file order.
 
     A file cut short by a crash (no footer, a torn last chunk) is read up to the last whole
     chunk; ``complete`` is then False and ``problem`` says what stopped the reader.
@@ -304,9 +304,9 @@ def read_flight_log(path: Path | str) -> FlightLog:
                         log.schemas[rec.topic] = json.loads(sch.data)
                 elif isinstance(rec, Message):
                     ch = channels.get(rec.channel_id)
-                    if ch is None:
+                    if ch is None or (topics is not None and ch.topic not in topics):
                         continue
-                    log.messages.append(LogMessage(ch.topic, rec.log_time, json.loads(rec.data)))
+                    log.messages.append(LogMessage(ch.topic, rec.log_time, orjson.loads(rec.data)))
                 elif isinstance(rec, Metadata):
                     log.metadata.update(rec.metadata)
                 elif isinstance(rec, (DataEnd, Footer)):
