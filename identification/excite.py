@@ -4,7 +4,8 @@ Consumes: a vehicle's MAVLink telemetry (its simulation time paces the schedule)
 Publishes: arm, takeoff, OFFBOARD 6-DOF setpoints, land.
 
 The flight: take off to ``hover_m``, hold, then excite the six closed-loop channels one after
-the other about the hover point - a square wave (the paper's choice) or a PRBS of
+the other about the hover point - a square wave (the paper's choice) or a PRBS (a
+maximum-length sequence of register length ``prbs_order``, one bit every ``period / 8``) of
 ``amplitude`` for ``periods`` periods, with a quiet gap between channels - then land. The
 amplitudes are small on purpose: a position step of 2 x 0.1 m stays well inside the sliding
 law's near-linear range (errors under k / lambda^2 = 0.5 m).
@@ -12,6 +13,7 @@ law's near-linear range (errors under k / lambda^2 = 0.5 m).
 
 from __future__ import annotations
 
+import functools
 import math
 import subprocess
 import sys
@@ -34,7 +36,7 @@ class ExcitationPlan:
     gap_s: float = 6.0
     signal: str = "square"  # or "prbs"
     amplitude: tuple[float, ...] = tuple(DEFAULT_AMPLITUDE[c] for c in CHANNELS)
-    seed: int = 0
+    prbs_order: int = 5  # shift-register length of the maximum-length sequence
 
     @property
     def per_channel_s(self) -> float:
@@ -56,16 +58,25 @@ class ExcitationPlan:
         a = self.amplitude[k]
         if self.signal == "square":
             out[k] = a if (tau % self.period_s) < self.period_s / 2 else -a
-        else:  # PRBS: a fresh random sign every period / 4, seeded per channel
-            step = int(tau // (self.period_s / 4))
-            rng = np.random.default_rng(self.seed * 7 + k)
-            signs = rng.choice([-1.0, 1.0], size=4 * self.periods + 1)
-            out[k] = a * signs[step]
+        else:  # PRBS: a maximum-length sequence, one bit every period / 8
+            bits = _mls(self.prbs_order)
+            step = int(tau // (self.period_s / 8)) % bits.size
+            out[k] = a * bits[step]
         return out
+
+
+@functools.lru_cache(maxsize=8)
+def _mls(order: int) -> np.ndarray:
+    """A maximum-length sequence of +-1 of length 2^order - 1 (scipy's max_len_seq)."""
+    from scipy.signal import max_len_seq
+
+    return 2.0 * max_len_seq(order)[0].astype(float) - 1.0
 
 
 def fly(link: VehicleLink, plan: ExcitationPlan, progress=print) -> None:
     """Fly the plan with a vehicle on ``link`` (blocking; raises TimeoutError on trouble)."""
+    if plan.signal == "prbs":
+        _mls(plan.prbs_order)  # before take-off: scipy's import would stall the link in flight
     link.wait_message("HEARTBEAT", timeout_s=30)
     link.wait_for("estimate", lambda st: "LOCAL_POSITION_NED" in st.latest, 30)
     if not link.arm().accepted:

@@ -205,3 +205,34 @@ def test_both_subspace_forms_recover_the_poles(form):
     assert _truth_fit(m, clean) >= 97.0
     with pytest.raises(IdentificationError, match="form"):
         laguerre_subspace(U_ID - 2.0, clean, DT, 1.0, form="n4sid")
+
+
+def _prbs_record(seed: int, duration_s: float = 240.0, bit_s: float = 0.5):
+    """A 240 s PRBS record (random +-0.3 bits of 0.5 s) after a 5 s hover lead-in."""
+    t = np.arange(0.0, duration_s, DT)
+    rng = np.random.default_rng(100 + seed)
+    bits = rng.choice([-0.3, 0.3], size=int(np.ceil(duration_s / bit_s)))
+    u = np.repeat(bits, round(bit_s / DT))[: t.size]
+    u[t < 5.0] = 0.0
+    return t, u + 2.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(PLANTS))
+@pytest.mark.parametrize(("snr_db", "target"), [(20.0, 97.0), (10.0, 90.0)])
+@pytest.mark.parametrize("seed", [0, 4, 5])
+def test_prbs_records_give_every_pole_within_5_percent(name, snr_db, target, seed):
+    """A richer excitation pins every pole down: automatic order, poles within 5 %."""
+    g, poles = PLANTS[name]
+    t, u = _prbs_record(seed)
+    clean = control.forced_response(control.c2d(g, DT, "zoh"), t, u - 2.0).outputs
+    noise = np.random.default_rng(seed).normal(size=t.size)
+    noise *= np.std(clean) / np.std(noise) / 10 ** (snr_db / 20)
+    m = identify(t, u, clean + noise, laguerre_pole=1.0)
+    assert m.order == 2 and m.is_ni
+    yhat = m.simulate(u - m.u0, DT)
+    assert 100 * (1 - np.linalg.norm(clean - yhat) / np.linalg.norm(clean - clean.mean())) >= target
+    got = sorted(np.linalg.eigvals(m.A), key=abs)
+    want = sorted(np.asarray(poles, dtype=complex), key=abs)
+    for a, b in zip(got, want, strict=True):
+        assert abs(a - b) <= 0.05 * abs(b), (got, want)

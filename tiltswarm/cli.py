@@ -96,11 +96,14 @@ def _cmd_excite(args: argparse.Namespace) -> int:
         raise CliError(f"--signal {args.signal!r}: square or prbs")
     if not (args.period > 0 and args.periods >= 1 and args.hover > 0.3):
         raise CliError("--period must be positive, --periods >= 1, --hover > 0.3 m")
+    if not 3 <= args.prbs_order <= 12:
+        raise CliError(f"--prbs-order {args.prbs_order}: 3..12")
     kw = {
         "hover_m": args.hover,
         "period_s": args.period,
         "periods": args.periods,
         "signal": args.signal,
+        "prbs_order": args.prbs_order,
     }
     plan = ExcitationPlan(**kw, amplitude=amp) if amp else ExcitationPlan(**kw)
     proc = None
@@ -260,6 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--period", type=float, default=8.0, help="excitation period [s]")
     ex.add_argument("--periods", type=int, default=3, help="periods per channel")
     ex.add_argument("--amplitude", help="one or six amplitudes (m, m, m, rad, rad, rad)")
+    ex.add_argument("--prbs-order", type=int, default=5, help="PRBS register length (3..12)")
     ex.set_defaults(func=_cmd_excite)
 
     idf = sub.add_parser("identify", help="fit NI models to a flight log")
