@@ -1,0 +1,102 @@
+"""The distributed formation law of one agent (paper eq. 35 / 37), pure, in discrete time.
+
+Consumes (each control period): the agent's own output ``y_i``, its neighbours' outputs and
+offsets ``(y_j, h_j)`` with weights ``a_ij``, its pinning gain ``g_i``, the leader reference
+``r`` and its own offset ``h_i``.
+Publishes: the 6-DOF setpoint ``u_i`` for its vehicle.
+
+    e_i = sum_j a_ij ((y_j - h_j) - (y_i - h_i)) + g_i (r + h_i - y_i)
+    printed law (eq. 37):      u_i = sigma_i K(s) e_i
+    incremental law:           u_i = y_i + sigma_i K(s) e_i
+
+``K(s)`` is diagonal (one SISO controller per channel) and realized by the exact zero-order-
+hold discretization of its state-space form at the control period; ``sigma_i = 0`` opens the
+loop (Proposition 1). Why the incremental form: ``docs/formation.md`` (to come with the ground
+station); on a vehicle whose closed loop has unit DC gain the printed law leaves a steady
+formation error, while the incremental one sees the integrator-like plant ``M / (1 - M)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from identification.laguerre import discretize
+from identification.ni_properties import elements
+
+LAWS = ("printed", "incremental")
+
+
+class DiscreteController:
+    """A diagonal K(s) (m channels) at sample time ``dt_s``: ``step(e) -> K e``, shape (m,)."""
+
+    def __init__(self, K, dt_s: float) -> None:
+        import warnings
+
+        import control
+
+        if not dt_s > 0:
+            raise ValueError(f"control period must be positive, got {dt_s}")
+        self.dt_s = dt_s
+        self._parts = []
+        for j, k in enumerate(elements(K)):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                ss = control.tf2ss(k)
+            A = np.atleast_2d(np.asarray(ss.A, float))
+            B = np.asarray(ss.B, float).reshape(A.shape[0], 1)
+            C = np.asarray(ss.C, float).reshape(1, A.shape[0])
+            D = float(np.asarray(ss.D).reshape(-1)[0])
+            if A.size and np.any(np.linalg.eigvals(A).real > 0):
+                raise ValueError(f"k_{j + 1} is unstable")
+            Ad, Bd = discretize(A, B, dt_s) if A.size else (A, B)
+            self._parts.append((Ad, Bd[:, 0], C[0], D))
+        self.states = [np.zeros(p[0].shape[0]) for p in self._parts]
+
+    @property
+    def channels(self) -> int:
+        return len(self._parts)
+
+    def reset(self) -> None:
+        for x in self.states:
+            x[:] = 0.0
+
+    def step(self, e: Sequence[float]) -> np.ndarray:
+        """Output for the input held over the coming period (``u_k = C x_k + D e_k``)."""
+        out = np.empty(len(self._parts))
+        for j, ((Ad, bd, c, d), x) in enumerate(zip(self._parts, self.states, strict=True)):
+            out[j] = c @ x + d * e[j]
+            self.states[j] = Ad @ x + bd * e[j]
+        return out
+
+
+class FormationNode:
+    """The law of agent ``agent``: :meth:`setpoint` once per control period."""
+
+    def __init__(self, agent: int, K, dt_s: float, law: str = "incremental") -> None:
+        if law not in LAWS:
+            raise ValueError(f"law {law!r}: one of {', '.join(LAWS)}")
+        self.agent = agent
+        self.law = law
+        self.controller = DiscreteController(K, dt_s)
+
+    @staticmethod
+    def error(
+        y_i: Sequence[float],
+        h_i: Sequence[float],
+        neighbours: Mapping[int, tuple[float, Sequence[float], Sequence[float]]],
+        pinning: float,
+        reference: Sequence[float],
+    ) -> np.ndarray:
+        """``e_i`` of the module docstring; ``neighbours[j] = (a_ij, y_j, h_j)``."""
+        yi, hi, r = np.asarray(y_i, float), np.asarray(h_i, float), np.asarray(reference, float)
+        e = pinning * (r + hi - yi)
+        for a, yj, hj in neighbours.values():
+            e = e + a * ((np.asarray(yj, float) - np.asarray(hj, float)) - (yi - hi))
+        return e
+
+    def setpoint(self, y_i, h_i, neighbours, pinning: float, reference, sigma: float) -> np.ndarray:
+        e = self.error(y_i, h_i, neighbours, pinning, reference)
+        v = sigma * self.controller.step(e)
+        return np.asarray(y_i, float) + v if self.law == "incremental" else v
