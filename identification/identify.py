@@ -11,7 +11,7 @@ model from rest against the data.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -185,36 +185,12 @@ def identify(
         B = fit_b_least_squares(A, C, du, dy, dt)
     D = np.zeros((1, 1))
     model = IdentifiedModel(
-        A,
-        B,
-        C,
-        D,
-        0.0,
-        False,
-        laguerre_pole,
-        sub.order,
-        sub.singular_values,
-        cert,
-        float(u0),
-        float(y0),
-    )
-    yhat = model.simulate(du, dt)
+        A, B, C, D, 0.0, False, laguerre_pole, sub.order, sub.singular_values, cert,
+        float(u0), float(y0),
+    )  # fmt: skip
     import control
 
     with warnings.catch_warnings():  # near-zero numerator terms: harmless for the sign test
         warnings.simplefilter("ignore")
         is_ni = siso_properties(control.ss2tf(control.ss(A, B, C, D))).is_ni
-    return IdentifiedModel(
-        A,
-        B,
-        C,
-        D,
-        fit_percent(dy, yhat),
-        is_ni,
-        laguerre_pole,
-        sub.order,
-        sub.singular_values,
-        cert,
-        float(u0),
-        float(y0),
-    )
+    return replace(model, fit_percent=fit_percent(dy, model.simulate(du, dt)), is_ni=is_ni)
