@@ -102,8 +102,9 @@ def reconfigure(
         new_pinned = max(healthy, key=lambda a: (degree[a], -a))  # best connected, lowest id
         pins = {new_pinned: max(pinning.values(), default=1.0) or 1.0}
     sig = {a: (sigma if a in healthy else 0.0) for a in agents}
-    topo = Topology(version, tuple(agents), tuple(kept),
-                    {a: pins.get(a, 0.0) for a in agents}, sig, reason)  # fmt: skip
+    topo = Topology(
+        version, tuple(agents), tuple(kept), {a: pins.get(a, 0.0) for a in agents}, sig, reason
+    )
     if stable is not None and not stable(topo):
         raise ValueError(f"the reconfigured topology fails the stability check ({reason})")
     lost = [a for a in agents if a not in healthy]

@@ -185,9 +185,19 @@ def identify(
         B = fit_b_least_squares(A, C, du, dy, dt)
     D = np.zeros((1, 1))
     model = IdentifiedModel(
-        A, B, C, D, 0.0, False, laguerre_pole, sub.order, sub.singular_values, cert,
-        float(u0), float(y0),
-    )  # fmt: skip
+        A,
+        B,
+        C,
+        D,
+        0.0,
+        False,
+        laguerre_pole,
+        sub.order,
+        sub.singular_values,
+        cert,
+        float(u0),
+        float(y0),
+    )
     import control
 
     with warnings.catch_warnings():  # near-zero numerator terms: harmless for the sign test

@@ -13,8 +13,9 @@ from ground_station.reconfigure import components, laplacian_of, reconfigure
 AGENTS = [1, 2, 3, 4, 5, 6]
 EDGES = [(i + 1, j + 1, 1.0) for i in range(6) for j in range(i + 1, 6) if L_PAPER[i, j] < 0]
 PIN = {1: 1.0}
-OFFS = {a: (2 * math.cos(a * math.pi / 3), 2 * math.sin(a * math.pi / 3), 0, 0, 0, 0)
-        for a in AGENTS}  # fmt: skip
+OFFS = {
+    a: (2 * math.cos(a * math.pi / 3), 2 * math.sin(a * math.pi / 3), 0, 0, 0, 0) for a in AGENTS
+}
 s = control.tf("s")
 K = diagonal_tf([2 / (s + 5)])
 M = diagonal_tf([28 / ((s + 1.4) * (s + 20))])

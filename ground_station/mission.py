@@ -1,0 +1,291 @@
+"""Mission files (TOML): agents, graph, pinning, reference and formation schedules, controller.
+
+Every key is checked: an unknown key, a wrong type, a disconnected graph, no pinned agent or a
+formation that puts two agents at one point is a :class:`MissionError` naming the field, raised
+before anything takes off. :func:`default_mission` is the built-in mission: the paper's
+six-agent case study adapted to the SITL (``docs/formation.md`` will say how).
+
+Layout::
+
+    name = "..."            # optional
+    swarm = "tiltswarm"     # zenoh key prefix
+    control_rate_hz = 50
+    [law]        form = "incremental" | "printed";  sigma = number | "auto";  gain_margin = 2.0
+    [controller] x = { num = [...], den = [...] }   # one per channel: x y z phi theta psi
+    [[agents]]   sysid = 1;  mavlink = "udpout:127.0.0.1:14541";  start = [north, east]
+    [graph]      edges = [[1, 2, 1.0], ...];  pinning = { "1" = 1.0 }
+    [[reference]]  t = 0.0;  r = [x, y, z, phi, theta, psi]          # leader r_0(t), steps
+    [[formation]]  t = 0.0;  offsets = { "1" = [six numbers], ... }  # h_i(t), steps
+    [health]     heartbeat_timeout_s = 1.0
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ground_station.loci import GraphError, laplacian_from_adjacency, pinned_laplacian
+
+CHANNELS = ("x", "y", "z", "phi", "theta", "psi")
+TOP_KEYS = {
+    "name",
+    "swarm",
+    "control_rate_hz",
+    "law",
+    "controller",
+    "agents",
+    "graph",
+    "reference",
+    "formation",
+    "health",
+}
+MIN_SEPARATION_M = 0.5
+
+
+class MissionError(ValueError):
+    """A mission file that cannot be flown; the message names the field."""
+
+
+@dataclass(frozen=True)
+class Agent:
+    sysid: int
+    mavlink: str
+    start: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Mission:
+    name: str
+    swarm: str
+    control_rate_hz: float
+    law: str
+    sigma: float | str
+    gain_margin: float
+    controller: dict[str, tuple[tuple[float, ...], tuple[float, ...]]]
+    agents: tuple[Agent, ...]
+    edges: tuple[tuple[int, int, float], ...]
+    pinning: dict[int, float]
+    reference: tuple[tuple[float, tuple[float, ...]], ...]
+    formation: tuple[tuple[float, dict[int, tuple[float, ...]]], ...]
+    heartbeat_timeout_s: float
+
+    @property
+    def sysids(self) -> list[int]:
+        return [a.sysid for a in self.agents]
+
+    def reference_at(self, t_s: float) -> tuple[float, ...]:
+        r = self.reference[0][1]
+        for t0, v in self.reference:
+            if t_s >= t0:
+                r = v
+        return r
+
+    def offsets_at(self, t_s: float) -> dict[int, tuple[float, ...]]:
+        h = self.formation[0][1]
+        for t0, v in self.formation:
+            if t_s >= t0:
+                h = v
+        return h
+
+    def pinned_laplacian(self) -> np.ndarray:
+        ids = self.sysids
+        idx = {a: k for k, a in enumerate(ids)}
+        A = np.zeros((len(ids), len(ids)))
+        for i, j, w in self.edges:
+            A[idx[i], idx[j]] = A[idx[j], idx[i]] = w
+        return pinned_laplacian(
+            laplacian_from_adjacency(A), [self.pinning.get(a, 0.0) for a in ids]
+        )
+
+
+def _num(v, where: str, positive: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise MissionError(f"{where}: expected a finite number, got {v!r}")
+    if positive and not v > 0:
+        raise MissionError(f"{where}: must be positive, got {v!r}")
+    return float(v)
+
+
+def _vec(v, n: int, where: str) -> tuple[float, ...]:
+    if not isinstance(v, list) or len(v) != n:
+        raise MissionError(f"{where}: expected a list of {n} numbers, got {v!r}")
+    return tuple(_num(x, f"{where}[{k}]") for k, x in enumerate(v))
+
+
+def _table(d, where: str, allowed: set[str]) -> dict:
+    if not isinstance(d, dict):
+        raise MissionError(f"{where}: expected a table")
+    unknown = sorted(set(d) - allowed)
+    if unknown:
+        raise MissionError(
+            f"{where}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(allowed))})"
+        )
+    return d
+
+
+def parse_mission(doc: dict, source: str = "mission") -> Mission:
+    """Validate a decoded TOML document (see the module docstring)."""
+    _table(doc, source, TOP_KEYS)
+    law_t = _table(doc.get("law", {}), "law", {"form", "sigma", "gain_margin"})
+    form = law_t.get("form", "incremental")
+    if form not in ("incremental", "printed"):
+        raise MissionError(f"law.form: 'incremental' or 'printed', got {form!r}")
+    sigma = law_t.get("sigma", "auto")
+    if sigma != "auto":
+        sigma = _num(sigma, "law.sigma", positive=True)
+    margin = _num(law_t.get("gain_margin", 2.0), "law.gain_margin", positive=True)
+    ctl = _table(doc.get("controller", {}), "controller", set(CHANNELS))
+    controller = {}
+    for ch in CHANNELS:
+        if ch not in ctl:
+            raise MissionError(f"controller.{ch}: missing (need num and den for every channel)")
+        k = _table(ctl[ch], f"controller.{ch}", {"num", "den"})
+        for key in ("num", "den"):
+            if not isinstance(k.get(key), list) or not k[key]:
+                raise MissionError(f"controller.{ch}.{key}: expected a non-empty list of numbers")
+        num = tuple(_num(x, f"controller.{ch}.num") for x in k["num"])
+        den = tuple(_num(x, f"controller.{ch}.den") for x in k["den"])
+        if len(num) > len(den):
+            raise MissionError(f"controller.{ch}: improper (numerator longer than denominator)")
+        if np.any(np.roots(den).real >= 0) if len(den) > 1 else den[0] == 0:
+            raise MissionError(f"controller.{ch}: not stable (den roots {np.roots(den).tolist()})")
+        controller[ch] = (num, den)
+    agents_raw = doc.get("agents")
+    if not isinstance(agents_raw, list) or not agents_raw:
+        raise MissionError("agents: expected at least one [[agents]] entry")
+    agents = []
+    for k, a in enumerate(agents_raw):
+        a = _table(a, f"agents[{k}]", {"sysid", "mavlink", "start"})
+        sid = a.get("sysid")
+        if isinstance(sid, bool) or not isinstance(sid, int) or not 1 <= sid <= 254:
+            raise MissionError(f"agents[{k}].sysid: an integer 1..254, got {sid!r}")
+        url = a.get("mavlink", f"udpout:127.0.0.1:{14540 + sid}")
+        if not isinstance(url, str):
+            raise MissionError(f"agents[{k}].mavlink: expected a string")
+        agents.append(Agent(sid, url, _vec(a.get("start", [0.0, 0.0]), 2, f"agents[{k}].start")))
+    ids = [a.sysid for a in agents]
+    if len(set(ids)) != len(ids):
+        raise MissionError("agents: two agents share a sysid")
+    graph = _table(doc.get("graph", {}), "graph", {"edges", "pinning"})
+    edges = []
+    for k, e in enumerate(graph.get("edges", [])):
+        if not isinstance(e, list) or len(e) != 3:
+            raise MissionError(f"graph.edges[{k}]: expected [agent, agent, weight]")
+        i, j = e[0], e[1]
+        if i not in ids or j not in ids or i == j:
+            raise MissionError(f"graph.edges[{k}]: {i}-{j} does not join two mission agents")
+        edges.append((int(i), int(j), _num(e[2], f"graph.edges[{k}] weight", positive=True)))
+    pins = {}
+    for key, g in _table(graph.get("pinning", {}), "graph.pinning", {str(i) for i in ids}).items():
+        pins[int(key)] = _num(g, f"graph.pinning.{key}")
+    ref = []
+    for k, r in enumerate(doc.get("reference", [])):
+        r = _table(r, f"reference[{k}]", {"t", "r"})
+        ref.append(
+            (_num(r.get("t"), f"reference[{k}].t"), _vec(r.get("r"), 6, f"reference[{k}].r"))
+        )
+    if not ref:
+        raise MissionError("reference: at least one [[reference]] step")
+    forms = []
+    for k, f in enumerate(doc.get("formation", [])):
+        f = _table(f, f"formation[{k}]", {"t", "offsets"})
+        offs = _table(f.get("offsets"), f"formation[{k}].offsets", {str(i) for i in ids})
+        h = {int(a): _vec(v, 6, f"formation[{k}].offsets.{a}") for a, v in offs.items()}
+        missing = [a for a in ids if a not in h]
+        if missing:
+            raise MissionError(f"formation[{k}].offsets: no offset for agent {missing[0]}")
+        pts = [np.array(h[a][:3]) for a in ids]
+        for p in range(len(pts)):
+            for q in range(p + 1, len(pts)):
+                if np.linalg.norm(pts[p] - pts[q]) < MIN_SEPARATION_M:
+                    raise MissionError(
+                        f"formation[{k}]: agents {ids[p]} and {ids[q]} would be "
+                        f"{np.linalg.norm(pts[p] - pts[q]):.2f} m apart "
+                        f"(< {MIN_SEPARATION_M} m)"
+                    )
+        forms.append((_num(f.get("t"), f"formation[{k}].t"), h))
+    if not forms:
+        raise MissionError("formation: at least one [[formation]] step")
+    health = _table(doc.get("health", {}), "health", {"heartbeat_timeout_s"})
+    rate = _num(doc.get("control_rate_hz", 50.0), "control_rate_hz", positive=True)
+    swarm = doc.get("swarm", "tiltswarm")
+    if not isinstance(swarm, str) or not swarm or "/" in swarm:
+        raise MissionError(f"swarm: a non-empty name without '/', got {swarm!r}")
+    m = Mission(
+        name=str(doc.get("name", source)),
+        swarm=swarm,
+        control_rate_hz=rate,
+        law=form,
+        sigma=sigma,
+        gain_margin=margin,
+        controller=controller,
+        agents=tuple(agents),
+        edges=tuple(edges),
+        pinning=pins,
+        reference=tuple(sorted(ref)),
+        formation=tuple(sorted(forms, key=lambda x: x[0])),
+        heartbeat_timeout_s=_num(
+            health.get("heartbeat_timeout_s", 1.0), "health.heartbeat_timeout_s", positive=True
+        ),
+    )
+    try:
+        m.pinned_laplacian()
+    except GraphError as exc:
+        raise MissionError(f"graph: {exc}") from None
+    return m
+
+
+def load_mission(path: Path | str) -> Mission:
+    p = Path(path)
+    try:
+        doc = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise MissionError(f"{p}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise MissionError(f"{p}: not valid TOML: {exc}") from None
+    return parse_mission(doc, p.name)
+
+
+def default_mission_doc() -> dict:
+    """The paper's case study adapted to the SITL: six agents, the graph of eq. (38) with agent
+    1 pinned, the diamond then the triangle of Section 7.1 at 10 s (x-y offsets; the paper's
+    attitude offsets of gamma = 2 rad are infeasible on an airframe and are left out), a leader
+    reference at 2 m altitude that moves at 10 s."""
+    gamma = 2.0
+    L = [
+        [2, -1, -1, 0, 0, 0],
+        [-1, 4, -1, -1, -1, 0],
+        [-1, -1, 4, 0, -1, -1],
+        [0, -1, 0, 2, -1, 0],
+        [0, -1, -1, -1, 4, -1],
+        [0, 0, -1, 0, -1, 2],
+    ]
+    edges = [[i + 1, j + 1, 1.0] for i in range(6) for j in range(i + 1, 6) if L[i][j] < 0]
+    diamond, triangle = {}, {}
+    for i in range(1, 7):
+        a = (i + 1) * math.pi / 3
+        diamond[str(i)] = [gamma * math.cos(a), gamma * math.sin(a), 0.0, 0.0, 0.0, 0.0]
+        beta = gamma if i % 2 == 1 else gamma / 2
+        b = (2 * i + 1) * math.pi / 6
+        triangle[str(i)] = [beta * math.cos(b), beta * math.sin(b), 0.0, 0.0, 0.0, 0.0]
+    k = {"num": [2.0], "den": [1.0, 5.0]}
+    return {
+        "name": "paper case study on the SITL",
+        "law": {"form": "incremental", "sigma": "auto", "gain_margin": 2.0},
+        "controller": dict.fromkeys(CHANNELS, k),
+        "agents": [{"sysid": i, "start": [3.0 * (i - 1), -4.0]} for i in range(1, 7)],
+        "graph": {"edges": edges, "pinning": {"1": 1.0}},
+        "reference": [
+            {"t": 0.0, "r": [0.0, 0.0, -2.0, 0.0, 0.0, 0.0]},
+            {"t": 10.0, "r": [-1.0, 2.0, -3.0, 0.0, 0.0, 0.0]},
+        ],
+        "formation": [{"t": 0.0, "offsets": diamond}, {"t": 10.0, "offsets": triangle}],
+    }
+
+
+def default_mission() -> Mission:
+    return parse_mission(default_mission_doc(), "built-in")
