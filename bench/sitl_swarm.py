@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -31,14 +29,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import write_result
 from ground_station.vehicle_link import VehicleLink
+from sitl.launch import free_udp_port, sitl_argv
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _cpu_s(pid: int) -> float:
@@ -55,38 +48,16 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def _cmd() -> list[str]:
-    exe = shutil.which("tiltswarm")
-    return [exe] if exe else [sys.executable, "-m", "tiltswarm"]
-
-
 class Swarm:
     def __init__(self, n: int, clock: str, log_dir: Path, extra: tuple[str, ...] = ()) -> None:
         self.procs, self.links, self.t_launch = [], [], []
         for i in range(n):
-            port = _free_port()
+            port = free_udp_port()
             sysid = i + 1
             self.t_launch.append(time.monotonic())
+            argv = sitl_argv(sysid, port, clock, log_dir, ("--start", f"{3 * i},0", *extra))
             self.procs.append(
-                subprocess.Popen(
-                    [
-                        *_cmd(),
-                        "sitl",
-                        "--sysid",
-                        str(sysid),
-                        "--clock",
-                        clock,
-                        "--mavlink",
-                        f"udpin:127.0.0.1:{port}",
-                        "--log",
-                        str(log_dir),
-                        "--start",
-                        f"{3 * i},0",
-                        *extra,
-                    ],
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
-                )
+                subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             )
             self.links.append(VehicleLink(f"udpout:127.0.0.1:{port}", sysid))
 

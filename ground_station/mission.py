@@ -255,23 +255,15 @@ def default_mission_doc() -> dict:
     1 pinned, the diamond then the triangle of Section 7.1 at 10 s (x-y offsets; the paper's
     attitude offsets of gamma = 2 rad are infeasible on an airframe and are left out), a leader
     reference at 2 m altitude that moves at 10 s."""
-    gamma = 2.0
-    L = [
-        [2, -1, -1, 0, 0, 0],
-        [-1, 4, -1, -1, -1, 0],
-        [-1, -1, 4, 0, -1, -1],
-        [0, -1, 0, 2, -1, 0],
-        [0, -1, -1, -1, 4, -1],
-        [0, 0, -1, 0, -1, 2],
-    ]
-    edges = [[i + 1, j + 1, 1.0] for i in range(6) for j in range(i + 1, 6) if L[i][j] < 0]
-    diamond, triangle = {}, {}
-    for i in range(1, 7):
-        a = (i + 1) * math.pi / 3
-        diamond[str(i)] = [gamma * math.cos(a), gamma * math.sin(a), 0.0, 0.0, 0.0, 0.0]
-        beta = gamma if i % 2 == 1 else gamma / 2
-        b = (2 * i + 1) * math.pi / 6
-        triangle[str(i)] = [beta * math.cos(b), beta * math.sin(b), 0.0, 0.0, 0.0, 0.0]
+    from ground_station.paper_case import L_PAPER, offsets
+
+    n = L_PAPER.shape[0]
+    edges = [[i + 1, j + 1, 1.0] for i in range(n) for j in range(i + 1, n) if L_PAPER[i, j] < 0]
+
+    def xy_only(h):  # the paper's formation with its attitude offsets dropped
+        return {str(i + 1): [float(h[i, 0]), float(h[i, 1]), 0.0, 0.0, 0.0, 0.0] for i in range(n)}
+
+    diamond, triangle = xy_only(offsets(0)), xy_only(offsets(1))
     k = {"num": [2.0], "den": [1.0, 5.0]}
     return {
         "name": "paper case study on the SITL",

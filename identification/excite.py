@@ -16,7 +16,6 @@ from __future__ import annotations
 import functools
 import math
 import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -124,24 +123,10 @@ def fly(link: VehicleLink, plan: ExcitationPlan, progress=print) -> None:
 
 def start_sitl(sysid: int, port: int, log_dir: Path, clock: str, seed: int) -> subprocess.Popen:
     """Start a ``tiltswarm sitl`` for the flight (``tiltswarm excite --start-sitl``)."""
+    from sitl.launch import sitl_argv
+
     return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "tiltswarm",
-            "sitl",
-            "--sysid",
-            str(sysid),
-            "--clock",
-            clock,
-            "--mavlink",
-            f"udpin:127.0.0.1:{port}",
-            "--log",
-            str(log_dir),
-            "--seed",
-            str(seed),
-        ],
-        stdout=subprocess.DEVNULL,
+        sitl_argv(sysid, port, clock, log_dir, ("--seed", str(seed))), stdout=subprocess.DEVNULL
     )
 
 

@@ -563,6 +563,11 @@ class MavlinkServer:
         lon = lon0 + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
         return lat, lon, alt0 - down_m
 
+    @property
+    def has_pending_text(self) -> bool:
+        """A STATUSTEXT waits for the next :meth:`send_due`."""
+        return bool(self._text_queue)
+
     def next_due_s(self) -> float:
         """Simulation time at which the next stream message falls due."""
         return self._earliest_due

@@ -334,7 +334,7 @@ class SitlVehicle:
             if self._ticks % self.fc.rate_hz == 0:
                 self._log_slow()
         self._ticks += 1
-        if t >= self.server.next_due_s() - 1e-9 or self.server._text_queue:
+        if t >= self.server.next_due_s() - 1e-9 or self.server.has_pending_text:
             self.server.send_due(self._telemetry(est), self._broadcast)
 
     def _telemetry(self, est) -> Telemetry:

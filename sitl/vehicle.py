@@ -90,9 +90,13 @@ class VehicleSim:
         """One physics step, with a control tick first when one is due."""
         ph = self.physics
         if ph.steps % self.control_divisor == 0 or self.command is None:
-            self.estimate = self.sensors.estimate(ph.time_s, ph._s)
-            self.command = self.fc.update(self.estimate)
+            self._tick()
         ph.step(self.command.rotor_speed_rad_s, self.command.tilt_rad)
+
+    def _tick(self) -> None:
+        """The flight controller's tick: read the sensors, command the actuators."""
+        self.estimate = self.sensors.estimate(self.physics.time_s, self.physics._s)
+        self.command = self.fc.update(self.estimate)
 
     def run(
         self, duration_s: float, reference: Reference | Setpoint6 | None = None
@@ -107,14 +111,13 @@ class VehicleSim:
         tilt: list[tuple[float, ...]] = []
         sat: list[bool] = []
         ph, fc = self.physics, self.fc
-        for i in range(n_steps):
+        if reference is not None and not callable(reference):
+            fc.set_setpoint(reference)
+        for _ in range(n_steps):
             if ph.steps % div == 0:
                 if callable(reference):
                     fc.set_setpoint(reference(ph.time_s))
-                elif reference is not None and i == 0:
-                    fc.set_setpoint(reference)
-                self.estimate = self.sensors.estimate(ph.time_s, ph._s)
-                self.command = fc.update(self.estimate)
+                self._tick()
                 s = ph._s
                 t.append(ph.time_s)
                 out.append((s[0], s[1], s[2], *euler_from_quat(s[6], s[7], s[8], s[9])))

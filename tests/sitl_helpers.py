@@ -4,21 +4,16 @@ from __future__ import annotations
 
 import contextlib
 import os
-import shutil
 import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 from ground_station.vehicle_link import VehicleLink
+from sitl.launch import free_udp_port, sitl_argv, tiltswarm_argv
 
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+__all__ = ["Sitl", "free_tcp_port", "free_udp_port", "tiltswarm_cmd", "wait_until"]
 
 
 def free_tcp_port() -> int:
@@ -27,9 +22,7 @@ def free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
-def tiltswarm_cmd() -> list[str]:
-    exe = shutil.which("tiltswarm")
-    return [exe] if exe else [sys.executable, "-m", "tiltswarm"]
+tiltswarm_cmd = tiltswarm_argv
 
 
 class Sitl:
@@ -47,18 +40,7 @@ class Sitl:
         self.port = free_udp_port()
         self.sysid = sysid
         self.log_dir = tmp / f"logs{sysid}-{self.port}"
-        args = [
-            *tiltswarm_cmd(),
-            "sitl",
-            "--sysid",
-            str(sysid),
-            "--clock",
-            clock,
-            "--mavlink",
-            f"udpin:127.0.0.1:{self.port}",
-            *extra,
-        ]
-        args += ["--log", str(self.log_dir)] if log else ["--no-log"]
+        args = sitl_argv(sysid, self.port, clock, self.log_dir if log else None, extra)
         if signing_key is not None:
             args += ["--signing-key", signing_key.hex()]
         self.stderr_path = tmp / f"sitl{sysid}-{self.port}.stderr"

@@ -109,11 +109,9 @@ def _cmd_excite(args: argparse.Namespace) -> int:
     proc = None
     url = args.mavlink
     if args.start_sitl:
-        import socket
+        from sitl.launch import free_udp_port
 
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-            sock.bind(("127.0.0.1", 0))
-            port = sock.getsockname()[1]
+        port = free_udp_port()
         proc = start_sitl(args.sysid, port, Path(args.log), args.clock, args.seed)
         url = f"udpout:127.0.0.1:{port}"
     elif url is None:

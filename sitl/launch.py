@@ -1,0 +1,38 @@
+"""How to start a ``tiltswarm sitl`` process: one place for the command line that the
+``tiltswarm excite`` command, the benchmarks and the tests all use."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+
+def tiltswarm_argv() -> list[str]:
+    """The ``tiltswarm`` console script, or ``python -m tiltswarm`` when it is not on PATH."""
+    exe = shutil.which("tiltswarm")
+    return [exe] if exe else [sys.executable, "-m", "tiltswarm"]
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that is free now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def sitl_argv(
+    sysid: int,
+    port: int,
+    clock: str = "realtime",
+    log_dir: Path | str | None = None,
+    extra: Sequence[str] = (),
+) -> list[str]:
+    """Command line of one vehicle listening on ``udpin:127.0.0.1:<port>``
+    (``log_dir`` None: no flight log)."""
+    argv = [*tiltswarm_argv(), "sitl", "--sysid", str(sysid), "--clock", clock,
+            "--mavlink", f"udpin:127.0.0.1:{port}"]  # fmt: skip
+    argv += ["--log", str(log_dir)] if log_dir is not None else ["--no-log"]
+    return [*argv, *extra]
