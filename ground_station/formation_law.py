@@ -74,12 +74,15 @@ class DiscreteController:
 class FormationNode:
     """The law of agent ``agent``: :meth:`setpoint` once per control period."""
 
-    def __init__(self, agent: int, K, dt_s: float, law: str = "incremental") -> None:
+    def __init__(self, agent: int, K, dt_s: float, law: str = "incremental", limit=None) -> None:
+        """``limit`` (m,) the largest increment ``|u_i - y_i|`` per channel of the incremental
+        law (None: no limit); see :meth:`setpoint`."""
         if law not in LAWS:
             raise ValueError(f"law {law!r}: one of {', '.join(LAWS)}")
         self.agent = agent
         self.law = law
         self.controller = DiscreteController(K, dt_s)
+        self.limit = None if limit is None else np.asarray(limit, float)
 
     @staticmethod
     def error(
@@ -97,6 +100,15 @@ class FormationNode:
         return e
 
     def setpoint(self, y_i, h_i, neighbours, pinning: float, reference, sigma: float) -> np.ndarray:
+        """u_i for the coming period. With a ``limit`` the incremental law's step ahead of the
+        measurement is clipped per channel: the vehicle's inner loop is linear (the model the
+        design rests on) only for small tracking errors, and a large error drives the sliding
+        law into its speed limit, whose phase lag can sustain an oscillation. A clip is a
+        static gain in (0, 1] and adds no lag; sigma* holds for every gain below sigma."""
         e = self.error(y_i, h_i, neighbours, pinning, reference)
         v = sigma * self.controller.step(e)
-        return np.asarray(y_i, float) + v if self.law == "incremental" else v
+        if self.law != "incremental":
+            return v
+        if self.limit is not None:
+            v = np.clip(v, -self.limit, self.limit)
+        return np.asarray(y_i, float) + v

@@ -10,13 +10,23 @@ Layout::
     name = "..."            # optional
     swarm = "tiltswarm"     # zenoh key prefix
     control_rate_hz = 50
+    duration_s = 40.0       # formation flight after the mission clock starts, then land
     [law]        form = "incremental" | "printed";  sigma = number | "auto";  gain_margin = 2.0
+                 max_increment = [0.4, 0.4, 0.4, 0.2, 0.2, 0.2]   # clip of u_i - y_i
+                 delay_s = 0.06   # loop delay the design allows for beyond the model
+                 model = "MODEL.toml"   # for sigma = "auto" (default: the built-in SITL model)
     [controller] x = { num = [...], den = [...] }   # one per channel: x y z phi theta psi
     [[agents]]   sysid = 1;  mavlink = "udpout:127.0.0.1:14541";  start = [north, east]
     [graph]      edges = [[1, 2, 1.0], ...];  pinning = { "1" = 1.0 }
     [[reference]]  t = 0.0;  r = [x, y, z, phi, theta, psi]          # leader r_0(t), steps
-    [[formation]]  t = 0.0;  offsets = { "1" = [six numbers], ... }  # h_i(t), steps
-    [health]     heartbeat_timeout_s = 1.0
+    [[formation]]  t = 0.0;  name = "diamond";  offsets = { "1" = [six numbers], ... }
+    [health]     heartbeat_rate_hz = 10;  missed_heartbeats = 3   # loss window = 3 / 10 s
+    [[faults]]   t = 25.0;  agent = 4;  kind = "tilt";  instance = 1;  duration_s = 0
+                 # kind: kill (SIGKILL of the SITL), link (its MAVLink cut for duration_s),
+                 # rotor / tilt / sensor (MAV_CMD_INJECT_FAILURE)
+
+Times are mission time: simulation seconds since the formation flight started (after every
+vehicle has taken off).
 """
 
 from __future__ import annotations
@@ -42,8 +52,18 @@ TOP_KEYS = {
     "reference",
     "formation",
     "health",
+    "faults",
+    "duration_s",
 }
+FAULT_KINDS = ("kill", "link", "rotor", "tilt", "sensor")
 MIN_SEPARATION_M = 0.5
+#: Largest step of the incremental law ahead of the measurement (m, m, m, rad, rad, rad):
+#: inside the SITL's near-linear range (DESIGN.md: errors well under k / lambda^2 = 0.5 m).
+DEFAULT_MAX_INCREMENT = (0.4, 0.4, 0.4, 0.2, 0.2, 0.2)
+#: Loop delay the design allows for beyond the identified model [s]: one control period of
+#: telemetry / link latency plus the lag the second-order model leaves out (rotor and servo
+#: lag, estimator); measured on the SITL in docs/formation.md.
+DEFAULT_DESIGN_DELAY_S = 0.06
 
 
 class MissionError(ValueError):
@@ -55,6 +75,15 @@ class Agent:
     sysid: int
     mavlink: str
     start: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Fault:
+    t_s: float
+    agent: int
+    kind: str
+    instance: int = 1
+    duration_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -71,7 +100,34 @@ class Mission:
     pinning: dict[int, float]
     reference: tuple[tuple[float, tuple[float, ...]], ...]
     formation: tuple[tuple[float, dict[int, tuple[float, ...]]], ...]
-    heartbeat_timeout_s: float
+    heartbeat_rate_hz: float = 10.0
+    missed_heartbeats: int = 3
+    faults: tuple[Fault, ...] = ()
+    duration_s: float = 40.0
+    model: str | None = None
+    max_increment: tuple[float, ...] = DEFAULT_MAX_INCREMENT
+    delay_s: float = DEFAULT_DESIGN_DELAY_S
+    formation_names: tuple[str, ...] = ()
+
+    @property
+    def heartbeat_window_s(self) -> float:
+        """An agent whose vehicle sent no HEARTBEAT for this long is lost."""
+        return self.missed_heartbeats / self.heartbeat_rate_hz
+
+    @property
+    def control_period_s(self) -> float:
+        return 1.0 / self.control_rate_hz
+
+    @property
+    def takeoff_altitude_m(self) -> float:
+        return max(0.5, -self.reference[0][1][2])
+
+    def formation_index(self, t_s: float) -> int:
+        k = 0
+        for i, (t0, _) in enumerate(self.formation):
+            if t_s >= t0:
+                k = i
+        return k
 
     @property
     def sysids(self) -> list[int]:
@@ -130,7 +186,20 @@ def _table(d, where: str, allowed: set[str]) -> dict:
 def parse_mission(doc: dict, source: str = "mission") -> Mission:
     """Validate a decoded TOML document (see the module docstring)."""
     _table(doc, source, TOP_KEYS)
-    law_t = _table(doc.get("law", {}), "law", {"form", "sigma", "gain_margin"})
+    law_t = _table(
+        doc.get("law", {}),
+        "law",
+        {"form", "sigma", "gain_margin", "model", "max_increment", "delay_s"},
+    )
+    delay_s = _num(law_t.get("delay_s", DEFAULT_DESIGN_DELAY_S), "law.delay_s")
+    if not 0.0 <= delay_s <= 1.0:
+        raise MissionError(f"law.delay_s: 0..1 s, got {delay_s}")
+    max_inc = _vec(law_t.get("max_increment", list(DEFAULT_MAX_INCREMENT)), 6, "law.max_increment")
+    if not all(v > 0 for v in max_inc):
+        raise MissionError("law.max_increment: every entry must be positive")
+    model = law_t.get("model")
+    if model is not None and (not isinstance(model, str) or not model):
+        raise MissionError(f"law.model: expected a MODEL.toml path, got {model!r}")
     form = law_t.get("form", "incremental")
     if form not in ("incremental", "printed"):
         raise MissionError(f"law.form: 'incremental' or 'printed', got {form!r}")
@@ -192,7 +261,7 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
         raise MissionError("reference: at least one [[reference]] step")
     forms = []
     for k, f in enumerate(doc.get("formation", [])):
-        f = _table(f, f"formation[{k}]", {"t", "offsets"})
+        f = _table(f, f"formation[{k}]", {"t", "offsets", "name"})
         offs = _table(f.get("offsets"), f"formation[{k}].offsets", {str(i) for i in ids})
         h = {int(a): _vec(v, 6, f"formation[{k}].offsets.{a}") for a, v in offs.items()}
         missing = [a for a in ids if a not in h]
@@ -207,10 +276,37 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
                         f"{np.linalg.norm(pts[p] - pts[q]):.2f} m apart "
                         f"(< {MIN_SEPARATION_M} m)"
                     )
-        forms.append((_num(f.get("t"), f"formation[{k}].t"), h))
+        name = f.get("name", f"formation {k}")
+        if not isinstance(name, str):
+            raise MissionError(f"formation[{k}].name: expected a string")
+        forms.append((_num(f.get("t"), f"formation[{k}].t"), h, name))
     if not forms:
         raise MissionError("formation: at least one [[formation]] step")
-    health = _table(doc.get("health", {}), "health", {"heartbeat_timeout_s"})
+    forms.sort(key=lambda x: x[0])
+    health = _table(doc.get("health", {}), "health", {"heartbeat_rate_hz", "missed_heartbeats"})
+    hb_rate = _num(health.get("heartbeat_rate_hz", 10.0), "health.heartbeat_rate_hz", True)
+    if not 0.2 <= hb_rate <= 50.0:
+        raise MissionError(f"health.heartbeat_rate_hz: 0.2..50 Hz, got {hb_rate}")
+    missed = health.get("missed_heartbeats", 3)
+    if isinstance(missed, bool) or not isinstance(missed, int) or not 1 <= missed <= 100:
+        raise MissionError(f"health.missed_heartbeats: an integer 1..100, got {missed!r}")
+    faults = []
+    for k, f in enumerate(doc.get("faults", [])):
+        f = _table(f, f"faults[{k}]", {"t", "agent", "kind", "instance", "duration_s"})
+        if f.get("agent") not in ids:
+            raise MissionError(f"faults[{k}].agent: {f.get('agent')!r} is not a mission agent")
+        if f.get("kind") not in FAULT_KINDS:
+            raise MissionError(f"faults[{k}].kind: one of {', '.join(FAULT_KINDS)}")
+        inst = f.get("instance", 1)
+        if isinstance(inst, bool) or inst not in (1, 2, 3):
+            raise MissionError(f"faults[{k}].instance: 1, 2 or 3, got {inst!r}")
+        dur = _num(f.get("duration_s", 0.0), f"faults[{k}].duration_s")
+        if dur < 0 or (f["kind"] == "link" and dur <= 0):
+            raise MissionError(f"faults[{k}].duration_s: must be positive for a link cut")
+        t_f = _num(f.get("t"), f"faults[{k}].t")
+        faults.append(Fault(t_f, int(f["agent"]), f["kind"], int(inst), dur))
+    last = max([forms[-1][0], *(t for t, _ in ref), *(f.t_s for f in faults)])
+    duration = _num(doc.get("duration_s", last + 20.0), "duration_s", positive=True)
     rate = _num(doc.get("control_rate_hz", 50.0), "control_rate_hz", positive=True)
     swarm = doc.get("swarm", "tiltswarm")
     if not isinstance(swarm, str) or not swarm or "/" in swarm:
@@ -227,10 +323,15 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
         edges=tuple(edges),
         pinning=pins,
         reference=tuple(sorted(ref)),
-        formation=tuple(sorted(forms, key=lambda x: x[0])),
-        heartbeat_timeout_s=_num(
-            health.get("heartbeat_timeout_s", 1.0), "health.heartbeat_timeout_s", positive=True
-        ),
+        formation=tuple((t, h) for t, h, _ in forms),
+        heartbeat_rate_hz=hb_rate,
+        missed_heartbeats=missed,
+        faults=tuple(sorted(faults, key=lambda f: f.t_s)),
+        duration_s=duration,
+        model=model,
+        max_increment=max_inc,
+        delay_s=delay_s,
+        formation_names=tuple(n for _, _, n in forms),
     )
     try:
         m.pinned_laplacian()
@@ -247,14 +348,23 @@ def load_mission(path: Path | str) -> Mission:
         raise MissionError(f"{p}: no such file") from None
     except tomllib.TOMLDecodeError as exc:
         raise MissionError(f"{p}: not valid TOML: {exc}") from None
-    return parse_mission(doc, p.name)
+    m = parse_mission(doc, p.name)
+    if m.model is not None and not Path(m.model).is_absolute():
+        from dataclasses import replace
+
+        m = replace(m, model=str((p.parent / m.model).resolve()))
+    return m
 
 
 def default_mission_doc() -> dict:
     """The paper's case study adapted to the SITL: six agents, the graph of eq. (38) with agent
-    1 pinned, the diamond then the triangle of Section 7.1 at 10 s (x-y offsets; the paper's
-    attitude offsets of gamma = 2 rad are infeasible on an airframe and are left out), a leader
-    reference at 2 m altitude that moves at 10 s."""
+    1 pinned, the diamond then the triangle of Section 7.1 at 10 s with the leader switch
+    (x-y offsets; the paper's attitude offsets of gamma = 2 rad are infeasible on an airframe
+    and are left out), then, as in Section 7.3, a hardware fault on agent 4 at 25 s (a tilt
+    servo stuck: its vehicle lands) and the other five re-form. The vehicles take off from a
+    3 m circle around the diamond, so the formation law brings them in. Controller: the SPR
+    lag k(s) = (s + 3) / (s + 1) on every channel, sigma from the SITL model (docs/formation.md).
+    """
     from ground_station.paper_case import L_PAPER, offsets
 
     n = L_PAPER.shape[0]
@@ -264,18 +374,28 @@ def default_mission_doc() -> dict:
         return {str(i + 1): [float(h[i, 0]), float(h[i, 1]), 0.0, 0.0, 0.0, 0.0] for i in range(n)}
 
     diamond, triangle = xy_only(offsets(0)), xy_only(offsets(1))
-    k = {"num": [2.0], "den": [1.0, 5.0]}
+    k = {"num": [1.0, 3.0], "den": [1.0, 1.0]}
+    starts = []
+    for i in range(n):
+        a = math.atan2(diamond[str(i + 1)][1], diamond[str(i + 1)][0])
+        starts.append([round(3.0 * math.cos(a), 3), round(3.0 * math.sin(a), 3)])
     return {
         "name": "paper case study on the SITL",
+        "duration_s": 40.0,
         "law": {"form": "incremental", "sigma": "auto", "gain_margin": 2.0},
         "controller": dict.fromkeys(CHANNELS, k),
-        "agents": [{"sysid": i, "start": [3.0 * (i - 1), -4.0]} for i in range(1, 7)],
+        "agents": [{"sysid": i + 1, "start": starts[i]} for i in range(n)],
         "graph": {"edges": edges, "pinning": {"1": 1.0}},
         "reference": [
             {"t": 0.0, "r": [0.0, 0.0, -2.0, 0.0, 0.0, 0.0]},
             {"t": 10.0, "r": [-1.0, 2.0, -3.0, 0.0, 0.0, 0.0]},
         ],
-        "formation": [{"t": 0.0, "offsets": diamond}, {"t": 10.0, "offsets": triangle}],
+        "formation": [
+            {"t": 0.0, "name": "diamond", "offsets": diamond},
+            {"t": 10.0, "name": "triangle", "offsets": triangle},
+        ],
+        "health": {"heartbeat_rate_hz": 10.0, "missed_heartbeats": 3},
+        "faults": [{"t": 25.0, "agent": 4, "kind": "tilt", "instance": 1}],
     }
 
 

@@ -182,6 +182,10 @@ class VehicleLink:
             mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode
         )
 
+    def set_mode_async(self, custom_mode: int) -> None:
+        """Ask for a mode without waiting for the COMMAND_ACK (it lands in ``state.acks``)."""
+        self.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode)
+
     def set_message_interval(self, msg_id: int, interval_us: float) -> Ack:
         return self.command_ack(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
 

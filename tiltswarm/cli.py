@@ -160,6 +160,106 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_mission(path):
+    from ground_station.mission import default_mission, load_mission
+
+    return default_mission() if path is None else load_mission(path)
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from ground_station.up import up
+    from sitl.process import parse_clock
+
+    parse_clock(args.clock)
+    mission = _load_mission(args.mission)
+    res = up(
+        mission,
+        args.clock,
+        Path(args.log),
+        args.summary_json,
+        None if args.no_figures else Path(args.figures or Path(args.log) / "figures"),
+        args.seed,
+    )
+    if not res.summary["completed"]:
+        print(f"tiltswarm: mission not completed: {res.summary['failure']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_gs(args: argparse.Namespace) -> int:
+    from ground_station.design import design
+    from ground_station.run import run_realtime
+    from ground_station.station import GroundStation
+    from ground_station.summary import summarize, table, write_json
+    from tiltswarm.zenoh_util import open_session
+
+    mission = _load_mission(args.mission)
+    agents = None
+    if args.agents:
+        try:
+            agents = [int(a) for a in args.agents.split(",")]
+        except ValueError:
+            raise CliError(f"--agents {args.agents!r}: expected sysids like 1,2,3") from None
+    d = design(mission)
+    session = open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_mode)
+    station = GroundStation(
+        mission,
+        d,
+        session,
+        agents,
+        supervise=not args.no_supervisor,
+        log_path=Path(args.log) / "gs.mcap" if args.log else None,
+    )
+    stop = {"flag": False}
+
+    import signal
+
+    def on_sigint(signum, frame):
+        stop["flag"] = True
+
+    signal.signal(signal.SIGINT, on_sigint)
+    try:
+        run_realtime(station, 1.0, lambda: stop["flag"])
+    finally:
+        station.close()
+        session.close()
+    summary = summarize(station)
+    print(table(summary))
+    if args.summary_json:
+        write_json(summary, args.summary_json)
+    return 0 if summary["completed"] else 1
+
+
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    import json
+    from dataclasses import replace
+
+    from ground_station.design import design
+    from ground_station.mission import load_mission
+    from ground_station.summary import clean
+
+    mission = replace(load_mission(args.mission), model=str(Path(args.model).resolve()))
+    d = design(mission)
+    doc = clean(d.to_dict())
+    for ch, c in doc["channels"].items():
+        ct = (
+            "unbounded"
+            if c["sigma_star_continuous"] is None
+            else f"{c['sigma_star_continuous']:.4g}"
+        )
+        print(
+            f"{ch:>5}: K {c['k_class']:<4} sigma* (sampled, +{d.delay_steps} step delay) "
+            f"{c['sigma_star']:.4g}, continuous loci {ct}"
+        )
+    print(
+        f"sigma {d.sigma:.4g} (sigma* {d.sigma_star:.4g} / margin {d.gain_margin:g}); "
+        f"slowest mode |z| {d.slowest_radius:.4f} -> 2 % in {d.settle_estimate_s:.2f} s"
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps(doc, indent=1))
+    return 0
+
+
 def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
     try:
         vals = tuple(float(x) for x in text.split(","))
@@ -341,6 +441,49 @@ def build_parser() -> argparse.ArgumentParser:
         help="zenoh endpoint to listen on (lockstep)",
     )
     st.set_defaults(func=_cmd_sitl)
+
+    upp = sub.add_parser(
+        "up",
+        help="the SITL swarm and the ground station: fly a mission",
+        description="Start one tiltswarm sitl per agent and the ground station, fly the mission "
+        "(the built-in one when no file is given), land, print the summary, write logs and "
+        "figures.",
+    )
+    upp.add_argument("mission", nargs="?", metavar="MISSION.toml", help="mission file")
+    upp.add_argument("--clock", default="realtime", help="realtime | speedup:F | lockstep")
+    upp.add_argument("--log", default="logs", metavar="DIR", help="log folder (MCAP files)")
+    upp.add_argument("--summary-json", metavar="FILE", help="write the summary as JSON")
+    upp.add_argument("--figures", metavar="DIR", help="figure folder (default LOG/figures)")
+    upp.add_argument("--no-figures", action="store_true", help="write no figures")
+    upp.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the vehicles")
+    upp.set_defaults(func=_cmd_up)
+
+    gsp = sub.add_parser(
+        "gs",
+        help="ground-station nodes alone, for vehicles started elsewhere",
+        description="Formation nodes (all, or --agents) and the supervisor, realtime. Nodes "
+        "in other processes or machines are reached over zenoh (--zenoh-listen / "
+        "--zenoh-connect, or a router with --zenoh-mode client).",
+    )
+    gsp.add_argument("mission", metavar="MISSION.toml", nargs="?", help="mission file")
+    gsp.add_argument("--agents", help="comma-separated sysids whose nodes run here")
+    gsp.add_argument("--no-supervisor", action="store_true", help="another process supervises")
+    gsp.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
+    gsp.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    gsp.add_argument("--zenoh-mode", default="peer", help="peer or client (through a router)")
+    gsp.add_argument("--log", metavar="DIR", help="write LOG/gs.mcap")
+    gsp.add_argument("--summary-json", metavar="FILE", help="write the summary as JSON")
+    gsp.set_defaults(func=_cmd_gs)
+
+    an = sub.add_parser(
+        "analyze",
+        help="sigma*, controller classes and the slowest mode of a model with a mission",
+        description="The design check the ground station runs before take-off.",
+    )
+    an.add_argument("model", metavar="MODEL.toml")
+    an.add_argument("mission", metavar="MISSION.toml")
+    an.add_argument("--json", help="write the design as JSON")
+    an.set_defaults(func=_cmd_analyze)
     return parser
 
 

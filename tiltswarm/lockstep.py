@@ -30,9 +30,9 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from tiltswarm.mavlink import mav
+from tiltswarm.mavlink import CLOCK_MARKER_NAME, is_clock_marker, mav
 
-MARKER_NAME = b"lockstep"
+MARKER_NAME = CLOCK_MARKER_NAME.encode()
 
 
 def _reliable_publisher(session, key: str):
@@ -66,7 +66,7 @@ def marker(step: int, time_ms: int):
 
 
 def is_marker(msg) -> bool:
-    return msg.get_type() == "NAMED_VALUE_INT" and msg.name == "lockstep"
+    return is_clock_marker(msg)
 
 
 @dataclass(frozen=True)

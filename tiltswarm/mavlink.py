@@ -21,6 +21,14 @@ from pymavlink.dialects.v20 import common as mavlink2
 mav = mavlink2
 
 _MAX_PEERS = 16
+#: ``NAMED_VALUE_INT.name`` of the lockstep clock's end-of-step markers (tiltswarm.lockstep).
+CLOCK_MARKER_NAME = "lockstep"
+
+
+def is_clock_marker(msg) -> bool:
+    """A lockstep end-of-step marker: clock plumbing, which a simulated link cut lets through
+    (the cut is a fault of the simulated radio; the clock is not part of what it models)."""
+    return msg.get_type() == "NAMED_VALUE_INT" and msg.name == CLOCK_MARKER_NAME
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, the MAVLink signing timestamp origin
 
 
@@ -162,7 +170,7 @@ class MavLink:
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
         self.mav.total_bytes_sent += len(buf)
-        if self.cut:
+        if self.cut and not is_clock_marker(msg):
             return
         for peer in self.peers:
             try:
@@ -187,7 +195,8 @@ class MavLink:
                 break
             except OSError:  # ICMP port unreachable from an earlier send
                 continue
-            if self.cut:
+            if self.cut:  # only the lockstep clock's markers pass a cut link
+                out.extend(m for m in self._parse(data) if is_clock_marker(m))
                 continue
             self.stats.rx_datagrams += 1
             self.stats.rx_bytes += len(data)

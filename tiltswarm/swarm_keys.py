@@ -77,6 +77,12 @@ class AgentOutput:
     y: tuple[float, ...]
     h: tuple[float, ...]
     step: int = -1
+    #: the vehicle's last HEARTBEAT as the node saw it: its age [s] when this was sent (inf:
+    #: never), ``system_status`` and ``custom_mode`` (-1: unknown) - so that a supervisor in
+    #: another process judges this agent's health too
+    heartbeat_age_s: float = float("inf")
+    system_status: int = -1
+    mode: int = -1
 
     def encode(self) -> bytes:
         return orjson.dumps(
@@ -86,6 +92,11 @@ class AgentOutput:
                 "y": list(self.y),
                 "h": list(self.h),
                 "step": self.step,
+                "heartbeat_age_s": self.heartbeat_age_s
+                if math.isfinite(self.heartbeat_age_s)
+                else None,
+                "system_status": self.system_status,
+                "mode": self.mode,
             }
         )
 
@@ -99,11 +110,16 @@ class AgentOutput:
             raise PayloadError("agent output must be a JSON object")
         try:
             agent, t, step = int(d["agent"]), float(d["time_s"]), int(d.get("step", -1))
+            age = d.get("heartbeat_age_s")
+            age = float("inf") if age is None else float(age)
+            status, mode = int(d.get("system_status", -1)), int(d.get("mode", -1))
         except (KeyError, TypeError, ValueError):
-            raise PayloadError("agent output needs integer agent and numeric time_s") from None
-        if not math.isfinite(t):
-            raise PayloadError("time_s is not finite")
-        return cls(agent, t, _vec6(d, "y"), _vec6(d, "h"), step)
+            raise PayloadError(
+                "agent output needs integer agent, step, status, mode and numeric times"
+            ) from None
+        if not math.isfinite(t) or math.isnan(age) or age < 0:
+            raise PayloadError("time_s is not finite or heartbeat_age_s is negative")
+        return cls(agent, t, _vec6(d, "y"), _vec6(d, "h"), step, age, status, mode)
 
 
 @dataclass(frozen=True)

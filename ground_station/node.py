@@ -1,0 +1,217 @@
+"""One agent's formation node: the distributed law of eq. (35) / (37) wired to zenoh and MAVLink.
+
+Consumes: its own vehicle's telemetry (``LOCAL_POSITION_NED`` + ``ATTITUDE`` from the
+:class:`~ground_station.vehicle_link.VehicleLink` it owns); its neighbours' outputs on
+``S/agent/<j>/output``; the supervisor's decisions on ``S/supervisor/topology``.
+Publishes: its own output ``y_i`` and offset ``h_i`` on ``S/agent/<i>/output``, its liveliness
+token ``S/agent/<i>/alive``, and the 6-DOF setpoint ``u_i`` to its vehicle over MAVLink.
+
+A node uses only its own vehicle and the messages of the neighbours the topology gives it:
+nodes can run in one process or each in its own (``tiltswarm gs --agents``), on one machine or
+several. Zenoh callbacks only store samples (under a lock); the law runs in :meth:`control`.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+from ground_station.design import Design
+from ground_station.formation_law import FormationNode
+from ground_station.mission import CHANNELS, Mission
+from ground_station.supervisor import offsets_for
+from ground_station.vehicle_link import VehicleLink
+from tiltswarm.swarm_keys import (
+    AgentOutput,
+    PayloadError,
+    Topology,
+    agent_of_key,
+    alive_key,
+    output_key,
+    topology_key,
+)
+
+
+def controller_tf(mission: Mission):
+    """The mission's diagonal K(s) as one python-control system."""
+    import control
+
+    n = len(CHANNELS)
+    num = [
+        [list(mission.controller[c][0]) if i == j else [0.0] for j in range(n)]
+        for i, c in enumerate(CHANNELS)
+    ]
+    den = [
+        [list(mission.controller[c][1]) if i == j else [1.0] for j in range(n)]
+        for i, c in enumerate(CHANNELS)
+    ]
+    return control.tf(num, den)
+
+
+@dataclass
+class NodeStep:
+    """What one control period of one node did (for the ground-station log)."""
+
+    y: tuple[float, ...]
+    h: tuple[float, ...]
+    u: tuple[float, ...] | None
+    sigma: float
+    e: tuple[float, ...]
+    neighbours: tuple[int, ...]
+
+
+class AgentNode:
+    def __init__(
+        self, mission: Mission, design: Design, agent: int, session, link: VehicleLink, K=None
+    ) -> None:
+        import zenoh
+
+        from tiltswarm.lockstep import _reliable_publisher
+
+        self.mission, self.design, self.agent, self.link = mission, design, agent, link
+        self.law = FormationNode(
+            agent,
+            K if K is not None else controller_tf(mission),
+            design.dt_s,
+            mission.law,
+            mission.max_increment,
+        )
+        self.rejected = 0  # neighbour / topology samples that did not decode
+        self._lock = threading.Lock()
+        self._outputs: dict[int, AgentOutput] = {}
+        self.topology: Topology | None = None
+        self._topology_cv = threading.Condition(self._lock)
+        self._pub = _reliable_publisher(session, output_key(mission.swarm, agent))
+        self._token = session.liveliness().declare_token(alive_key(mission.swarm, agent))
+        self._subs = [
+            session.declare_subscriber(f"{mission.swarm}/agent/*/output", self._on_output),
+            session.declare_subscriber(topology_key(mission.swarm), self._on_topology),
+        ]
+        self._zenoh = zenoh
+
+    # ---------------------------------------------------------------- zenoh callbacks
+    def _on_output(self, sample) -> None:
+        try:
+            out = AgentOutput.decode(sample.payload.to_bytes())
+            if agent_of_key(str(sample.key_expr)) != out.agent:
+                raise PayloadError("agent id in the payload differs from the key")
+        except PayloadError:
+            with self._lock:
+                self.rejected += 1
+            return
+        with self._topology_cv:
+            prev = self._outputs.get(out.agent)
+            if prev is None or (out.step, out.time_s) >= (prev.step, prev.time_s):
+                self._outputs[out.agent] = out
+            self._topology_cv.notify_all()
+
+    def _on_topology(self, sample) -> None:
+        try:
+            topo = Topology.decode(sample.payload.to_bytes())
+        except PayloadError:
+            with self._lock:
+                self.rejected += 1
+            return
+        with self._topology_cv:
+            if self.topology is None or topo.version > self.topology.version:
+                self.topology = topo
+            self._topology_cv.notify_all()
+
+    # ---------------------------------------------------------------- the law
+    def measured_output(self) -> tuple[float, tuple[float, ...]] | None:
+        """``(time_s, y)`` from the vehicle's latest telemetry (None before any)."""
+        st = self.link.state.latest
+        p, a = st.get("LOCAL_POSITION_NED"), st.get("ATTITUDE")
+        if p is None or a is None:
+            return None
+        return p.time_boot_ms * 1e-3, (p.x, p.y, p.z, a.roll, a.pitch, a.yaw)
+
+    def offset(self, t_mission_s: float, topology: Topology) -> tuple[float, ...]:
+        return tuple(offsets_for(self.mission, t_mission_s, topology)[self.agent])
+
+    def publish(
+        self, t_mission_s: float, step: int, heartbeat_age_s: float = float("inf")
+    ) -> AgentOutput | None:
+        """Put this agent's output for ``step`` on zenoh, with its vehicle's health."""
+        meas = self.measured_output()
+        topo = self.topology
+        if meas is None or topo is None:
+            return None
+        hb = self.link.state.latest.get("HEARTBEAT")
+        status, mode = (hb.system_status, hb.custom_mode) if hb is not None else (-1, -1)
+        out = AgentOutput(
+            self.agent,
+            meas[0],
+            meas[1],
+            self.offset(t_mission_s, topo),
+            step,
+            heartbeat_age_s,
+            status,
+            mode,
+        )
+        self._pub.put(out.encode())
+        return out
+
+    def neighbours(self, topology: Topology) -> dict[int, float]:
+        flying = {a for a in topology.agents if topology.sigma.get(a, 0.0) > 0}
+        return {j: w for j, w in topology.neighbours(self.agent).items() if j in flying}
+
+    def ready(self, step: int, version: int) -> bool:
+        """Holds every neighbour's output of ``step`` and topology ``version`` (lockstep)."""
+        with self._lock:
+            topo = self.topology
+            if topo is None or topo.version < version:
+                return False
+            return all(
+                (o := self._outputs.get(j)) is not None and o.step >= step
+                for j in self.neighbours(topo)
+            )
+
+    def wait_ready(self, step: int, version: int, timeout_s: float) -> bool:
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        with self._topology_cv:
+            while True:
+                topo = self.topology
+                if (
+                    topo is not None
+                    and topo.version >= version
+                    and all(
+                        (o := self._outputs.get(j)) is not None and o.step >= step
+                        for j in self.neighbours(topo)
+                    )
+                ):
+                    return True
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._topology_cv.wait(min(left, 0.05))
+
+    def control(self, t_mission_s: float, reference) -> NodeStep | None:
+        """u_i for the coming period from the latest inputs; None before telemetry."""
+        meas = self.measured_output()
+        with self._lock:
+            topo = self.topology
+            outs = dict(self._outputs)
+        if meas is None or topo is None:
+            return None
+        y = meas[1]
+        h = self.offset(t_mission_s, topo)
+        sigma = topo.sigma.get(self.agent, 0.0)
+        nb = {j: (w, outs[j].y, outs[j].h) for j, w in self.neighbours(topo).items() if j in outs}
+        g = topo.pinning.get(self.agent, 0.0)
+        e = self.law.error(y, h, nb, g, reference)
+        if sigma <= 0.0:
+            return NodeStep(y, h, None, 0.0, tuple(map(float, e)), tuple(nb))
+        u = self.law.setpoint(y, h, nb, g, reference, sigma)
+        return NodeStep(y, h, tuple(map(float, u)), sigma, tuple(map(float, e)), tuple(nb))
+
+    def reset(self) -> None:
+        self.law.controller.reset()
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._pub.undeclare()
+        self._token.undeclare()

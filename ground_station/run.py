@@ -1,0 +1,107 @@
+"""Drivers of a :class:`~ground_station.station.GroundStation`: the realtime loop and the
+lockstep participant. They own time; the station owns what happens in it.
+
+Realtime (and speed-up): the station-wide tick runs every control period of wall time (scaled
+by the speed-up); each node runs as soon as a new telemetry sample of its vehicle arrives, so
+the setpoint follows the measurement by the processing time only.
+Lockstep: the station is participant ``gcs/255`` of phase 1 (:mod:`tiltswarm.lockstep`): at
+each grant it takes every expected vehicle's messages of the step, ticks, runs every node
+(outputs first, then each law once its neighbours' outputs of the same step are in), sends
+its end-of-step marker on every link and acknowledges.
+"""
+
+from __future__ import annotations
+
+import select
+import time
+from collections.abc import Callable
+
+from ground_station.station import GroundStation
+from tiltswarm.lockstep import ClockParticipant, MarkerTracker, marker
+
+GCS_PARTICIPANT = "gcs/255"
+#: Lockstep: how long (wall) the station waits for a vehicle's end-of-step marker.
+MARKER_WAIT_S = 10.0
+
+
+def run_realtime(
+    station: GroundStation, speed: float = 1.0, should_stop: Callable[[], bool] = lambda: False
+) -> None:
+    dt = station.mission.control_period_s
+    links = station.links
+    socks = [lk.link.sock for lk in links.values()]
+    seen = dict.fromkeys(links, -1)
+    t_start = time.monotonic()
+    k, aborted = 0, False
+    while True:
+        if should_stop() and not aborted:
+            station.abort("interrupted: landing")
+            aborted = True
+        if not station.tick((time.monotonic() - t_start) * speed, k):
+            return
+        k += 1
+        next_wall = t_start + k * dt / speed
+        while (left := next_wall - time.monotonic()) > 0:
+            ready, _, _ = select.select(socks, [], [], left)
+            if not ready:
+                continue
+            station.now_s = (time.monotonic() - t_start) * speed
+            for lk in links.values():
+                lk.poll()
+            if not station.flying_formation:
+                continue
+            for a, lk in links.items():
+                p = lk.state.latest.get("LOCAL_POSITION_NED")
+                if p is not None and p.time_boot_ms != seen[a]:
+                    seen[a] = p.time_boot_ms
+                    station.node_publish(a, k)
+                    station.node_control(a)
+
+
+def run_lockstep(station: GroundStation, part: ClockParticipant, dead: Callable[[], set]) -> None:
+    """Serve grants until the master stops or the mission is over. ``dead()``: the
+    participants the master has given up on (their markers are not waited for)."""
+    links = station.links
+    by_sysid = {lk.target: lk for lk in links.values()}
+    tracker = MarkerTracker()
+    part.hello()
+    grant = None
+    for _ in range(1200):  # the vehicles learn our address from our datagrams: talk first
+        for lk in links.values():
+            lk.heartbeat()
+        try:
+            grant = part.next_grant(0.1)
+            break
+        except TimeoutError:
+            continue
+    while grant is not None:
+        expect = grant.expect.get(GCS_PARTICIPANT, list(by_sysid))
+        deadline = time.monotonic() + MARKER_WAIT_S
+        while True:
+            for lk in links.values():
+                for m in lk.link.recv():
+                    tracker.add(m)
+            gone = {int(n.rsplit("/", 1)[1]) for n in dead()}
+            if tracker.complete([s for s in expect if s not in gone], grant.step):
+                break
+            if time.monotonic() > deadline:
+                break  # the master will declare the vehicle dead; go on as it does
+            select.select([lk.link.sock for lk in links.values()], [], [], 0.02)
+        for m in tracker.take():
+            lk = by_sysid.get(m.get_srcSystem())
+            if lk is not None:
+                lk.absorb(m)
+        going = station.tick(grant.time_s, grant.step)
+        if station.flying_formation:
+            for a in station.nodes:
+                station.node_publish(a, grant.step)
+            station.node_wait(grant.step)
+            for a in station.nodes:
+                station.node_control(a)
+        ms = round(grant.time_s * 1000)
+        for lk in links.values():
+            lk.send(marker(grant.step, ms))
+        part.ack(grant)
+        if not going:
+            return
+        grant = part.next_grant(60.0)

@@ -1,0 +1,585 @@
+"""The ground station: vehicle links, formation nodes, supervisor and the mission sequence.
+
+Consumes: MAVLink telemetry of the mission's vehicles (one :class:`VehicleLink` each), the
+zenoh outputs of the agents it does not run itself, the zenoh liveliness of every node.
+Publishes: setpoints and commands to its vehicles, its agents' outputs and liveliness tokens,
+the supervisor's topology decisions (``S/supervisor/topology``), and an MCAP log (below).
+
+:meth:`GroundStation.tick` is one control period at ground-station time ``now_s``
+(simulation seconds: the granted time under the lockstep clock, the elapsed wall time scaled
+by the speed-up otherwise). It never blocks except, under lockstep, to wait for the
+neighbour outputs of the same step. The mission sequence:
+
+CONNECT   every vehicle's HEARTBEAT (else: "vehicle N unreachable", nothing takes off)
+CONFIGURE HEARTBEAT at the mission's rate, LOCAL_POSITION_NED and ATTITUDE at the control rate
+ARM, TAKEOFF to the altitude of the first reference, all vehicles holding there
+FORMATION the mission clock starts (t = 0): nodes stream u_i, vehicles go OFFBOARD, the
+          supervisor watches; mission faults are injected at their times
+LAND      at ``duration_s``: every vehicle still flying lands; DONE when all are disarmed
+
+Log topics (timestamps: ground-station time): ``/gs/agent<i>`` (y_i, h_i, u_i, sigma_i, e_i,
+the slot r + h_i, the formation error), ``/gs/reference``, ``/gs/topology``, ``/gs/events``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+
+from ground_station.design import Design
+from ground_station.mission import Fault, Mission
+from ground_station.node import AgentNode, controller_tf
+from ground_station.supervisor import Supervisor, offsets_for
+from ground_station.vehicle_link import VehicleLink
+from tiltswarm.flightlog import FlightLogWriter, _num, _obj, _vec
+from tiltswarm.mavlink import mav
+from tiltswarm.swarm_keys import AgentOutput, PayloadError, Topology, agent_of_key, topology_key
+
+#: Command retry period [s of ground-station time].
+RETRY_S = 0.5
+#: GCS HEARTBEAT period to the vehicles [s].
+GCS_HEARTBEAT_S = 0.1
+#: How long the start may take before a vehicle counts as unreachable [s].
+CONNECT_TIMEOUT_S = 20.0
+TAKEOFF_TIMEOUT_S = 40.0
+LAND_TIMEOUT_S = 40.0
+ALT_TOLERANCE_M = 0.15
+#: Lockstep: how long (wall) a node waits for its neighbours' outputs of the same step.
+NEIGHBOUR_WAIT_S = 5.0
+MODE_TAKEOFF, MODE_HOLD, MODE_OFFBOARD, MODE_LAND = 1, 2, 3, 4
+FAULT_UNITS = {
+    "rotor": (mav.FAILURE_UNIT_SYSTEM_MOTOR, mav.FAILURE_TYPE_OFF),
+    "tilt": (mav.FAILURE_UNIT_SYSTEM_SERVO, mav.FAILURE_TYPE_STUCK),
+    "sensor": (mav.FAILURE_UNIT_SENSOR_GPS, mav.FAILURE_TYPE_STUCK),
+    "link": (mav.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL, mav.FAILURE_TYPE_OFF),
+}
+
+
+class Stage(Enum):
+    CONNECT = "connect"
+    CONFIGURE = "configure"
+    ARM = "arm"
+    TAKEOFF = "takeoff"
+    FORMATION = "formation"
+    LAND = "land"
+    DONE = "done"
+
+
+class StartError(RuntimeError):
+    """The mission cannot start (a vehicle unreachable, refusing to arm, ...)."""
+
+
+def gs_topics(agents) -> dict[str, tuple[str, dict]]:
+    v6 = {
+        "y": _vec("m, rad", "measured output x y z roll pitch yaw", 6),
+        "h": _vec("m, rad", "formation offset", 6),
+        "slot": _vec("m, rad", "formation slot r + h", 6),
+        "e": _vec("m, rad", "consensus + pinning error of eq. (35)", 6),
+    }
+    agent_schema = _obj(
+        "one agent's formation node, each control period",
+        {
+            "t_mission_s": _num("s", "mission time"),
+            **v6,
+            "u": {
+                "type": ["array", "null"],
+                "items": {"type": "number"},
+                "unit": "m, rad",
+                "description": "6-DOF setpoint sent (null: none)",
+            },
+            "sigma": _num("1", "sigma_i in force"),
+            "err_m": _num("m", "distance of the vehicle from its formation slot"),
+            "flying": {"type": "boolean", "description": "in the formation (sigma_i > 0)"},
+        },
+    )
+    topics = {f"/gs/agent{a}": ("tiltswarm.gs.AgentStep", agent_schema) for a in agents}
+    topics["/gs/reference"] = (
+        "tiltswarm.gs.Reference",
+        _obj(
+            "leader reference r_0",
+            {"t_mission_s": _num("s", "mission time"), "r": _vec("m, rad", "reference", 6)},
+        ),
+    )
+    topics["/gs/topology"] = (
+        "tiltswarm.gs.Topology",
+        _obj(
+            "supervisor decision",
+            {
+                "version": {"type": "integer", "description": "decision number"},
+                "agents": {"type": "array", "description": "mission agents"},
+                "edges": {"type": "array", "description": "[i, j, a_ij]"},
+                "pinning": {"type": "object", "description": "g_i"},
+                "sigma": {"type": "object", "description": "sigma_i"},
+                "reason": {"type": "string", "description": "why"},
+            },
+        ),
+    )
+    topics["/gs/events"] = (
+        "tiltswarm.gs.Event",
+        _obj(
+            "ground-station event",
+            {
+                "t_mission_s": _num("s", "mission time (negative: before the formation)"),
+                "kind": {"type": "string", "description": "stage, lost, rejoined, fault, ..."},
+                "agent": {"type": ["integer", "null"], "description": "agent, if one"},
+                "text": {"type": "string", "description": "what happened"},
+            },
+        ),
+    )
+    return topics
+
+
+@dataclass
+class _AgentSeq:
+    """Per-vehicle sequencing state."""
+
+    last_sent_s: float = -math.inf
+    configured: bool = False
+    interval_acks: int = 0
+    offboard_since_s: float | None = None
+    landing: bool = False
+    hold_setpoint: tuple[float, ...] | None = None
+
+
+@dataclass
+class Sample:
+    """One agent, one control period, for the summary."""
+
+    t_s: float
+    agent: int
+    err_m: float
+    flying: bool
+
+
+@dataclass
+class GroundStation:
+    mission: Mission
+    design: Design
+    session: object
+    agents: list[int] | None = None  # the agents whose nodes run here (None: all)
+    supervise: bool = True
+    log_path: Path | None = None
+    kill_hook: Callable[[int], None] | None = None
+    lockstep: bool = False
+    samples: list[Sample] = field(default_factory=list)
+    events: list[dict] = field(default_factory=list)
+    injected: dict[int, float] = field(default_factory=dict)  # agent -> fault time
+    stage: Stage = Stage.CONNECT
+    t0_s: float | None = None  # ground-station time of mission t = 0
+
+    def __post_init__(self) -> None:
+        import zenoh
+
+        from tiltswarm.lockstep import _reliable_publisher
+
+        m = self.mission
+        self._zenoh = zenoh
+        self.now_s = 0.0
+        self.local = list(m.sysids if self.agents is None else self.agents)
+        unknown = [a for a in self.local if a not in m.sysids]
+        if unknown:
+            raise ValueError(f"--agents: {unknown} not in the mission ({m.sysids})")
+        urls = {a.sysid: a.mavlink for a in m.agents}
+        self.links = {
+            a: VehicleLink(urls[a], a, heartbeat_period_s=GCS_HEARTBEAT_S) for a in self.local
+        }
+        for lk in self.links.values():
+            lk.send_heartbeats = False
+        K = controller_tf(m)
+        self.nodes = {
+            a: AgentNode(m, self.design, a, self.session, self.links[a], K) for a in self.local
+        }
+        self.seq = {a: _AgentSeq() for a in self.local}
+        self.supervisor = (
+            Supervisor(m, self.design.sigma, self.design.check) if self.supervise else None
+        )
+        self._topo_pub = _reliable_publisher(self.session, topology_key(m.swarm))
+        self._remote: dict[int, AgentOutput] = {}
+        self._subs = [
+            self.session.liveliness().declare_subscriber(
+                f"{m.swarm}/agent/*/alive", self._on_alive, history=True
+            ),
+            self.session.declare_subscriber(f"{m.swarm}/agent/*/output", self._on_output),
+        ]
+        self._zenoh = zenoh
+        self._log = (
+            FlightLogWriter(
+                self.log_path,
+                gs_topics(m.sysids),
+                metadata={"mission": m.name},
+                flush_clock=(lambda: self.now_s) if self.lockstep else None,
+            )
+            if self.log_path is not None
+            else None
+        )
+        self._last_hb_sent = -math.inf
+        self._stage_since = 0.0
+        self._last_topology_put = -math.inf
+        self._faults = list(m.faults)
+        self.now_s = 0.0
+        self._sup_seen = 0
+        self.completed = False
+        self.failure: str | None = None
+
+    # ---------------------------------------------------------------- zenoh callbacks
+    def _on_alive(self, sample) -> None:
+        if self.supervisor is None:
+            return
+        try:
+            agent = agent_of_key(str(sample.key_expr))
+        except PayloadError:
+            return
+        self.supervisor.liveliness(agent, sample.kind == self._zenoh.SampleKind.PUT)
+
+    def _on_output(self, sample) -> None:
+        try:
+            out = AgentOutput.decode(sample.payload.to_bytes())
+        except PayloadError:
+            return
+        if out.agent not in self.local:
+            self._remote[out.agent] = out
+
+    # ---------------------------------------------------------------- helpers
+    @property
+    def t_mission_s(self) -> float:
+        return -math.inf if self.t0_s is None else self.now_s - self.t0_s
+
+    def _event(self, kind: str, text: str, agent: int | None = None) -> None:
+        t = self.now_s - self.t0_s if self.t0_s is not None else self.now_s - 1e9
+        tm = round(t, 4) if self.t0_s is not None else None
+        rec = {
+            "t_s": round(self.now_s, 4),
+            "t_mission_s": tm,
+            "kind": kind,
+            "agent": agent,
+            "text": text,
+        }
+        self.events.append(rec)
+        if self._log is not None:
+            self._log.write(
+                "/gs/events",
+                self._ns(),
+                {
+                    "t_mission_s": tm if tm is not None else -1.0,
+                    "kind": kind,
+                    "agent": agent,
+                    "text": text,
+                },
+            )
+
+    def _ns(self) -> int:
+        return max(0, round(self.now_s * 1e9))
+
+    def _set_stage(self, stage: Stage, why: str = "") -> None:
+        self.stage = stage
+        self._stage_since = self.now_s
+        self._event("stage", f"{stage.value}{': ' + why if why else ''}")
+
+    def _due(self, a: int) -> bool:
+        s = self.seq[a]
+        if self.now_s - s.last_sent_s >= RETRY_S:
+            s.last_sent_s = self.now_s
+            return True
+        return False
+
+    def _publish_topology(self, topo: Topology) -> None:
+        self._topo_pub.put(topo.encode())
+        self._last_topology_put = self.now_s
+        if self._log is not None:
+            d = {
+                "version": topo.version,
+                "agents": list(topo.agents),
+                "edges": [list(e) for e in topo.edges],
+                "pinning": {str(k): v for k, v in topo.pinning.items()},
+                "sigma": {str(k): v for k, v in topo.sigma.items()},
+                "reason": topo.reason,
+            }
+            self._log.write("/gs/topology", self._ns(), d)
+
+    @property
+    def topology_version(self) -> int:
+        if self.supervisor is not None:
+            return self.supervisor.topology.version
+        return max((n.topology.version for n in self.nodes.values() if n.topology), default=-1)
+
+    # ---------------------------------------------------------------- one control period
+    def tick(self, now_s: float, step: int = -1) -> bool:
+        """One control period at ground-station time ``now_s``; False when the mission is over."""
+        self.now_s = now_s
+        if not self.lockstep:  # under lockstep the driver hands over each step's messages
+            for lk in self.links.values():
+                lk.poll()
+        if now_s - self._last_hb_sent >= GCS_HEARTBEAT_S - 1e-9:
+            for lk in self.links.values():
+                lk.heartbeat()
+            self._last_hb_sent = now_s
+        if self.supervisor is not None:
+            self._observe()
+            if self.supervisor.topology.version == 0 and self._last_topology_put == -math.inf:
+                self._publish_topology(self.supervisor.topology)
+            elif now_s - self._last_topology_put >= 1.0:  # for nodes that join late
+                self._topo_pub.put(self.supervisor.topology.encode())
+                self._last_topology_put = now_s
+        try:
+            {
+                Stage.CONNECT: self._connect,
+                Stage.CONFIGURE: self._configure,
+                Stage.ARM: self._arm,
+                Stage.TAKEOFF: self._takeoff,
+                Stage.FORMATION: lambda: self._formation(step),
+                Stage.LAND: self._land,
+            }.get(self.stage, lambda: None)()
+        except StartError as exc:
+            self.failure = str(exc)
+            self._event("error", str(exc))
+            self.stage = Stage.DONE
+        return self.stage is not Stage.DONE
+
+    def _observe(self) -> None:
+        sup = self.supervisor
+        for a, lk in self.links.items():
+            st = lk.state
+            hb = st.latest.get("HEARTBEAT")
+            if hb is not None and st.counts.get("HEARTBEAT", 0) != getattr(lk, "_hb_seen", 0):
+                lk._hb_seen = st.counts["HEARTBEAT"]
+                sup.heartbeat(a, self.now_s, hb.system_status, hb.custom_mode)
+            n = sum(st.counts.values())
+            if n != getattr(lk, "_n_seen", 0):
+                lk._n_seen = n
+                sup.heard(a, self.now_s)
+        for a, out in list(self._remote.items()):
+            if out.system_status >= 0 and math.isfinite(out.heartbeat_age_s):
+                sup.heartbeat(a, self.now_s - out.heartbeat_age_s, out.system_status, out.mode)
+            sup.heard(a, self.now_s)
+
+    def _all(self, pred) -> bool:
+        return all(pred(a, lk) for a, lk in self.links.items())
+
+    def _connect(self) -> None:
+        if self._all(lambda a, lk: "HEARTBEAT" in lk.state.latest):
+            self._set_stage(Stage.CONFIGURE)
+        elif self.now_s - self._stage_since > CONNECT_TIMEOUT_S:
+            missing = [a for a, lk in self.links.items() if "HEARTBEAT" not in lk.state.latest]
+            raise StartError(
+                f"vehicle {', '.join(map(str, missing))} unreachable: no HEARTBEAT in "
+                f"{CONNECT_TIMEOUT_S:.0f} s (is tiltswarm sitl running on its MAVLink URL?)"
+            )
+
+    def _configure(self) -> None:
+        m = self.mission
+        rates = {
+            mav.MAVLINK_MSG_ID_HEARTBEAT: 1e6 / m.heartbeat_rate_hz,
+            mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1e6 * m.control_period_s,
+            mav.MAVLINK_MSG_ID_ATTITUDE: 1e6 * m.control_period_s,
+        }
+        for a, lk in self.links.items():
+            s = self.seq[a]
+            acks = [k for k in lk.state.acks if k.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL]
+            s.configured = sum(k.accepted for k in acks) >= len(rates)
+            if not s.configured and self._due(a):
+                lk.state.acks[:] = [k for k in lk.state.acks if k not in acks]
+                for mid, iv in rates.items():
+                    lk.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mid, iv)
+        if all(s.configured for s in self.seq.values()):
+            self._set_stage(Stage.ARM)
+        elif self.now_s - self._stage_since > CONNECT_TIMEOUT_S:
+            raise StartError("vehicles did not accept their stream rates")
+
+    def _arm(self) -> None:
+        for a, lk in self.links.items():
+            if not lk.armed and self._due(a):
+                lk.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            refused = [
+                k
+                for k in lk.state.acks
+                if k.command == mav.MAV_CMD_COMPONENT_ARM_DISARM and not k.accepted
+            ]
+            if refused and self.now_s - self._stage_since > 3.0:
+                texts = "; ".join(t for _, t in lk.state.texts[-3:])
+                raise StartError(f"vehicle {a} refuses to arm ({texts})")
+        if self._all(lambda a, lk: lk.armed):
+            for s in self.seq.values():
+                s.last_sent_s = -math.inf
+            self._set_stage(Stage.TAKEOFF)
+
+    def _altitude_ok(self, lk: VehicleLink) -> bool:
+        p = lk.position_ned
+        return p is not None and abs(-p[2] - self.mission.takeoff_altitude_m) < ALT_TOLERANCE_M
+
+    def _takeoff(self) -> None:
+        alt = self.mission.takeoff_altitude_m
+        for a, lk in self.links.items():
+            climbing = lk.mode == MODE_TAKEOFF
+            there = lk.mode == MODE_HOLD and self._altitude_ok(lk)
+            if not (climbing or there) and self._due(a):
+                lk.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt)
+        if self._all(lambda a, lk: lk.mode == MODE_HOLD and self._altitude_ok(lk)):
+            self.t0_s = self.now_s
+            for s in self.seq.values():
+                s.last_sent_s = -math.inf
+            self._set_stage(Stage.FORMATION, "mission clock starts")
+        elif self.now_s - self._stage_since > TAKEOFF_TIMEOUT_S:
+            raise StartError("take-off did not complete")
+
+    # ---------------------------------------------------------------- the formation
+    def _inject(self, f: Fault) -> None:
+        self.injected.setdefault(f.agent, self.t_mission_s)
+        if f.kind == "kill":
+            self._event("fault", f"kill -9 of vehicle {f.agent}", f.agent)
+            if self.kill_hook is not None:
+                self.kill_hook(f.agent)
+            return
+        lk = self.links.get(f.agent)
+        if lk is None:
+            return  # another ground-station process runs this agent
+        unit, ftype = FAULT_UNITS[f.kind]
+        lk.command(mav.MAV_CMD_INJECT_FAILURE, unit, ftype, f.instance, f.duration_s)
+        what = f"{f.kind} {f.instance}" + (f" for {f.duration_s:g} s" if f.duration_s else "")
+        self._event("fault", f"injected on vehicle {f.agent}: {what}", f.agent)
+
+    def _formation(self, step: int) -> None:
+        """The station-wide part of a formation period: faults, supervisor, end of mission.
+        The nodes run in :meth:`node_publish` / :meth:`node_control` (called by the driver:
+        every period under lockstep, on each new telemetry sample in realtime)."""
+        m, tm = self.mission, self.t_mission_s
+        while self._faults and self._faults[0].t_s <= tm + 1e-9:
+            self._inject(self._faults.pop(0))
+        if self._log is not None and self.nodes:
+            r = m.reference_at(tm)
+            self._log.write("/gs/reference", self._ns(), {"t_mission_s": tm, "r": list(r)})
+        sup = self.supervisor  # after 2 s: every vehicle has had time to switch to OFFBOARD
+        if sup is not None and tm >= 2.0:
+            for topo in sup.update(self.now_s):
+                self._publish_topology(topo)
+            for ev in sup.events[self._sup_seen :]:
+                self._event(ev.kind, ev.reason, ev.agent)
+            self._sup_seen = len(sup.events)
+        if tm >= m.duration_s:
+            for s in self.seq.values():
+                s.last_sent_s = -math.inf
+            self._set_stage(Stage.LAND, f"mission time {m.duration_s:g} s reached")
+
+    @property
+    def flying_formation(self) -> bool:
+        return self.stage is Stage.FORMATION
+
+    def node_publish(self, a: int, step: int) -> None:
+        """Node ``a`` puts its output (with its vehicle's health) on zenoh."""
+        age = math.inf
+        if self.supervisor is not None and "HEARTBEAT" in self.links[a].state.latest:
+            age = self.now_s - self.supervisor.health[a].last_heartbeat_s
+        self.nodes[a].publish(self.t_mission_s, step, age)
+
+    def node_wait(self, step: int) -> None:
+        """Lockstep: wait until every local node holds its neighbours' outputs of ``step``."""
+        version = self.topology_version
+        for a, node in self.nodes.items():
+            if not node.wait_ready(step, version, NEIGHBOUR_WAIT_S):
+                self._event("warning", f"node {a}: neighbour outputs of step {step} late", a)
+
+    def node_control(self, a: int) -> None:
+        """Node ``a``'s law and the setpoint to its vehicle, stamped with the telemetry time it
+        was computed from (the vehicle's log then shows the end-to-end latency)."""
+        tm = self.t_mission_s
+        r = self.mission.reference_at(tm)
+        node, lk, s = self.nodes[a], self.links[a], self.seq[a]
+        was_flying = node.topology is not None and node.topology.sigma.get(a, 0.0) > 0
+        res = node.control(tm, r)
+        if res is None:
+            return
+        flying = res.sigma > 0
+        if flying and not was_flying:
+            node.reset()
+        hb = lk.state.latest.get("HEARTBEAT")
+        emergency = hb is not None and hb.system_status == 6
+        stamp = lk.state.latest["LOCAL_POSITION_NED"].time_boot_ms
+        if res.u is not None and not emergency:
+            lk.setpoint(*res.u, time_boot_ms=stamp)
+            s.hold_setpoint = None
+            if lk.mode != MODE_OFFBOARD and lk.armed and self._due(a):
+                lk.set_mode_async(MODE_OFFBOARD)
+        elif not flying and lk.armed and not emergency and lk.mode != MODE_LAND and hb:
+            # excluded but reachable: hold where it is and ask to fly the law again
+            if s.hold_setpoint is None:
+                s.hold_setpoint = res.y
+            lk.setpoint(*s.hold_setpoint, time_boot_ms=stamp)
+            if lk.mode != MODE_OFFBOARD and self._due(a):
+                lk.set_mode_async(MODE_OFFBOARD)
+        slot = np.asarray(r) + np.asarray(res.h)
+        err = float(np.linalg.norm(np.asarray(res.y[:3]) - slot[:3]))
+        self.samples.append(Sample(tm, a, err, flying))
+        if self._log is not None:
+            self._log.write(
+                f"/gs/agent{a}",
+                self._ns(),
+                {
+                    "t_mission_s": tm,
+                    "y": list(res.y),
+                    "h": list(res.h),
+                    "slot": slot.tolist(),
+                    "e": list(res.e),
+                    "u": None if res.u is None else list(res.u),
+                    "sigma": res.sigma,
+                    "err_m": err,
+                    "flying": flying,
+                },
+            )
+
+    def _land(self) -> None:
+        for a, lk in self.links.items():
+            hb = lk.state.latest.get("HEARTBEAT")
+            alive = hb is not None and self.now_s - self._last_hb_time(a) < 2.0
+            if alive and lk.armed and lk.mode != MODE_LAND and self._due(a):
+                lk.command(mav.MAV_CMD_NAV_LAND)
+        flying = [
+            a
+            for a, lk in self.links.items()
+            if lk.armed and self.now_s - self._last_hb_time(a) < 2.0
+        ]
+        if not flying:
+            self.completed = True
+            self._set_stage(Stage.DONE, "every vehicle on the ground")
+        elif self.now_s - self._stage_since > LAND_TIMEOUT_S:
+            self._set_stage(Stage.DONE, f"vehicles {flying} still flying after the landing time")
+
+    def _last_hb_time(self, a: int) -> float:
+        if self.supervisor is not None:
+            return self.supervisor.health[a].last_heartbeat_s
+        return self.now_s
+
+    # ---------------------------------------------------------------- stop
+    def abort(self, why: str) -> None:
+        """Ctrl-C: land whatever flies (the caller keeps ticking until DONE)."""
+        if self.stage in (Stage.LAND, Stage.DONE):
+            return
+        self._event("abort", why)
+        for s in self.seq.values():
+            s.last_sent_s = -math.inf
+        self._set_stage(Stage.LAND, why)
+
+    def close(self) -> None:
+        for n in self.nodes.values():
+            n.close()
+        for s in self._subs:
+            with contextlib.suppress(Exception):  # the session may already be closing
+                s.undeclare()
+        self._topo_pub.undeclare()
+        for lk in self.links.values():
+            lk.close()
+        if self._log is not None:
+            self._log.close()
+
+    def topology_now(self) -> Topology | None:
+        if self.supervisor is not None:
+            return self.supervisor.topology
+        return next((n.topology for n in self.nodes.values() if n.topology), None)
+
+    def offsets_now(self) -> dict[int, tuple[float, ...]]:
+        t = self.topology_now()
+        return {} if t is None else offsets_for(self.mission, max(0.0, self.t_mission_s), t)

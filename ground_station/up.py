@@ -1,0 +1,197 @@
+"""``tiltswarm up``: the SITL swarm and the ground station from one command.
+
+Starts one ``tiltswarm sitl`` per mission agent (each on a free loopback UDP port, at its
+start position, logging to ``LOG/vehicle<N>.mcap``), a zenoh peer session on a free loopback
+TCP port, the ground station (nodes + supervisor, ``LOG/gs.mcap``) and, with
+``--clock lockstep``, the clock master; flies the mission; lands; stops every process (also on
+Ctrl-C, after landing); writes the summary and the figures.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import socket
+import subprocess
+import threading
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from ground_station.design import Design, design
+from ground_station.mission import Mission
+from ground_station.run import GCS_PARTICIPANT, run_lockstep, run_realtime
+from ground_station.station import GroundStation
+from ground_station.summary import summarize, table, write_json
+from sitl.launch import free_udp_port, sitl_argv
+from sitl.process import parse_clock
+from tiltswarm.lockstep import ClockMaster, ClockParticipant
+from tiltswarm.zenoh_util import open_session
+
+#: Lockstep: a vehicle that has not acknowledged a step in this much wall time is dead.
+ACK_TIMEOUT_S = 3.0
+STOP_TIMEOUT_S = 10.0
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class UpResult:
+    summary: dict
+    log_dir: Path
+    returncodes: dict[int, int | None]
+
+
+def _start_vehicles(mission: Mission, clock: str, log_dir: Path, endpoint: str, seed: int):
+    procs, agents = {}, []
+    for a in mission.agents:
+        port = free_udp_port()
+        extra = [
+            f"--start={a.start[0]},{a.start[1]}",
+            "--seed",
+            str(seed + a.sysid),
+            "--swarm",
+            mission.swarm,
+        ]
+        if clock == "lockstep":
+            extra += ["--zenoh-connect", endpoint]
+        out = open(log_dir / f"vehicle{a.sysid}.out", "wb")  # noqa: SIM115 (closed in _stop)
+        procs[a.sysid] = (
+            subprocess.Popen(
+                sitl_argv(a.sysid, port, clock, log_dir, extra),
+                stdout=out,
+                stderr=subprocess.STDOUT,
+            ),
+            out,
+        )
+        agents.append(replace(a, mavlink=f"udpout:127.0.0.1:{port}"))
+    return procs, replace(mission, agents=tuple(agents))
+
+
+def _stop(procs) -> dict[int, int | None]:
+    for p, _ in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    codes = {}
+    for sysid, (p, out) in procs.items():
+        try:
+            codes[sysid] = p.wait(STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            codes[sysid] = p.wait()
+        out.close()
+    return codes
+
+
+def up(
+    mission: Mission,
+    clock: str = "realtime",
+    log_dir: Path | str = Path("logs"),
+    summary_json: Path | str | None = None,
+    figures: Path | str | None = None,
+    seed: int = 0,
+    the_design: Design | None = None,
+    echo=print,
+) -> UpResult:
+    kind, speed = parse_clock(clock)
+    log_dir = Path(log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    d = the_design or design(mission)
+    echo(
+        f"design: sigma {d.sigma:.3f} = sigma* {d.sigma_star:.3f} / {d.gain_margin:g} "
+        f"(limiting channel {d.limiting_channel}), slowest linear mode 2 % in "
+        f"{d.settle_estimate_s:.2f} s"
+    )
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    session = open_session(listen=[endpoint])
+    procs, flown = _start_vehicles(mission, kind, log_dir, endpoint, seed)
+    stop_flag = threading.Event()
+    old = signal.getsignal(signal.SIGINT)
+
+    def on_sigint(signum, frame):
+        if stop_flag.is_set():
+            raise KeyboardInterrupt
+        stop_flag.set()
+        echo("interrupted: landing every vehicle (Ctrl-C again to stop at once)")
+
+    with contextlib.suppress(ValueError):  # not in the main thread: no handler
+        signal.signal(signal.SIGINT, on_sigint)
+    master = part = station = None
+    try:
+        station = GroundStation(
+            flown,
+            d,
+            session,
+            log_path=log_dir / "gs.mcap",
+            lockstep=kind == "lockstep",
+            kill_hook=lambda a: procs[a][0].kill(),
+        )
+        if kind == "lockstep":
+            vehicles = [f"vehicle/{a}" for a in flown.sysids]
+            master = ClockMaster(
+                session,
+                flown.swarm,
+                {**dict.fromkeys(vehicles, 0), GCS_PARTICIPANT: 1},
+                {**{v: [GCS_PARTICIPANT] for v in vehicles}, GCS_PARTICIPANT: vehicles},
+                step_s=flown.control_period_s,
+                ack_timeout_s=ACK_TIMEOUT_S,
+                start_timeout_s=60.0,
+            )
+            part = ClockParticipant(session, flown.swarm, GCS_PARTICIPANT, phase=1)
+            errors: list[BaseException] = []
+
+            def serve():
+                try:
+                    run_lockstep(station, part, lambda: set(master.dead))
+                except BaseException as exc:  # reported below
+                    errors.append(exc)
+
+            th = threading.Thread(target=serve, name="gcs", daemon=True)
+            th.start()
+            master.wait_ready()
+            if GCS_PARTICIPANT in master.dead:
+                raise RuntimeError("the ground station did not join the clock")
+            aborted = False
+            while th.is_alive() and GCS_PARTICIPANT not in master.dead:
+                if stop_flag.is_set() and not aborted:
+                    station.abort("interrupted: landing")
+                    aborted = True
+                master.grant()
+            th.join(5.0)
+            if errors:
+                raise errors[0]
+        else:
+            run_realtime(station, speed, stop_flag.is_set)
+    finally:
+        if master is not None:
+            master.stop()
+        codes = _stop(procs)
+        if station is not None:
+            station.close()
+        if part is not None:
+            part.close()
+        if master is not None:
+            master.close()
+        session.close()
+        with contextlib.suppress(ValueError):
+            signal.signal(signal.SIGINT, old)
+    extra = {
+        "clock": clock,
+        "log_dir": str(log_dir),
+        "vehicle_exit_codes": {str(k): v for k, v in codes.items()},
+    }
+    if master is not None:
+        extra["clock_dead"] = sorted(master.dead)
+    summary = summarize(station, extra)
+    echo(table(summary))
+    if summary_json is not None:
+        write_json(summary, summary_json)
+    if figures is not None:
+        from ground_station.figures import mission_figures
+
+        written = mission_figures(log_dir / "gs.mcap", Path(figures), summary)
+        echo(f"figures: {', '.join(str(p) for p in written)}")
+    return UpResult(summary, log_dir, codes)
