@@ -21,6 +21,7 @@ Layout::
     [[reference]]  t = 0.0;  r = [x, y, z, phi, theta, psi]          # leader r_0(t), steps
     [[formation]]  t = 0.0;  name = "diamond";  offsets = { "1" = [six numbers], ... }
     [health]     heartbeat_rate_hz = 10;  missed_heartbeats = 3   # loss window = 3 / 10 s
+                 connect_timeout_s = 20   # a vehicle silent this long at start: unreachable
     [[faults]]   t = 25.0;  agent = 4;  kind = "tilt";  instance = 1;  duration_s = 0
                  # kind: kill (SIGKILL of the SITL), link (its MAVLink cut for duration_s),
                  # rotor / tilt / sensor (MAV_CMD_INJECT_FAILURE)
@@ -107,6 +108,7 @@ class Mission:
     model: str | None = None
     max_increment: tuple[float, ...] = DEFAULT_MAX_INCREMENT
     delay_s: float = DEFAULT_DESIGN_DELAY_S
+    connect_timeout_s: float = 20.0
     formation_names: tuple[str, ...] = ()
 
     @property
@@ -283,7 +285,12 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
     if not forms:
         raise MissionError("formation: at least one [[formation]] step")
     forms.sort(key=lambda x: x[0])
-    health = _table(doc.get("health", {}), "health", {"heartbeat_rate_hz", "missed_heartbeats"})
+    health = _table(
+        doc.get("health", {}),
+        "health",
+        {"heartbeat_rate_hz", "missed_heartbeats", "connect_timeout_s"},
+    )
+    connect_s = _num(health.get("connect_timeout_s", 20.0), "health.connect_timeout_s", True)
     hb_rate = _num(health.get("heartbeat_rate_hz", 10.0), "health.heartbeat_rate_hz", True)
     if not 0.2 <= hb_rate <= 50.0:
         raise MissionError(f"health.heartbeat_rate_hz: 0.2..50 Hz, got {hb_rate}")
@@ -331,6 +338,7 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
         model=model,
         max_increment=max_inc,
         delay_s=delay_s,
+        connect_timeout_s=connect_s,
         formation_names=tuple(n for _, _, n in forms),
     )
     try:

@@ -45,7 +45,7 @@ from tiltswarm.swarm_keys import AgentOutput, PayloadError, Topology, agent_of_k
 RETRY_S = 0.5
 #: GCS HEARTBEAT period to the vehicles [s].
 GCS_HEARTBEAT_S = 0.1
-#: How long the start may take before a vehicle counts as unreachable [s].
+#: How long the vehicles may take to accept their stream rates [s].
 CONNECT_TIMEOUT_S = 20.0
 TAKEOFF_TIMEOUT_S = 40.0
 LAND_TIMEOUT_S = 40.0
@@ -364,11 +364,12 @@ class GroundStation:
     def _connect(self) -> None:
         if self._all(lambda a, lk: "HEARTBEAT" in lk.state.latest):
             self._set_stage(Stage.CONFIGURE)
-        elif self.now_s - self._stage_since > CONNECT_TIMEOUT_S:
+        elif self.now_s - self._stage_since > self.mission.connect_timeout_s:
             missing = [a for a, lk in self.links.items() if "HEARTBEAT" not in lk.state.latest]
             raise StartError(
                 f"vehicle {', '.join(map(str, missing))} unreachable: no HEARTBEAT in "
-                f"{CONNECT_TIMEOUT_S:.0f} s (is tiltswarm sitl running on its MAVLink URL?)"
+                f"{self.mission.connect_timeout_s:g} s (is tiltswarm sitl running on its MAVLink "
+                "URL?)"
             )
 
     def _configure(self) -> None:

@@ -115,6 +115,7 @@ def summarize(station, extra: dict | None = None) -> dict:
     return {
         "mission": station.mission.name,
         "agents": list(station.mission.sysids),
+        "mission_start_s": station.t0_s,  # ground-station (simulation) time of mission t = 0
         "phases": ph,
         "losses": losses(station, ph),
         "completed": bool(station.completed and station.failure is None),

@@ -1,0 +1,110 @@
+"""``tiltswarm up`` on real processes under the lockstep clock: six ``tiltswarm sitl``, the
+ground station's nodes over zenoh, the supervisor; figures read back from the summary and logs."""
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from ground_station.mission import load_mission
+from tests.sitl_helpers import tiltswarm_cmd
+from tiltswarm.flightlog import read_flight_log
+
+pytestmark = pytest.mark.slow
+MISSIONS = Path(__file__).parent / "missions"
+SLOT_TOLERANCE_M = 0.05
+
+
+def _up(tmp_path: Path, *mission: str) -> tuple[dict, Path]:
+    log = tmp_path / "logs"
+    summary = tmp_path / "summary.json"
+    r = subprocess.run(
+        [
+            *tiltswarm_cmd(),
+            "up",
+            *mission,
+            "--clock",
+            "lockstep",
+            "--log",
+            str(log),
+            "--summary-json",
+            str(summary),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return json.loads(summary.read_text()), log
+
+
+def _phase(summary: dict, name: str) -> dict:
+    return next(p for p in summary["phases"] if p["name"] == name)
+
+
+def _settled(p: dict) -> None:
+    assert p["settle_s"] is not None, p
+    assert p["t_start_s"] + p["settle_s"] < p["t_end_s"], p
+    assert p["err_max_m"] <= SLOT_TOLERANCE_M and p["err_rms_m"] < 0.03, p
+
+
+def _logs_readable(log: Path, agents) -> None:
+    gs = read_flight_log(log / "gs.mcap")
+    assert gs.complete, gs.problem
+    assert {f"/gs/agent{a}" for a in agents} | {"/gs/topology", "/gs/events"} <= gs.topics
+    for a in agents:
+        v = read_flight_log(log / f"vehicle{a}.mcap")
+        assert len(v.messages) > 1000 and "/vehicle/setpoint" in v.topics, a
+
+
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory):
+    return _up(tmp_path_factory.mktemp("up-default"))
+
+
+def test_default_mission_reaches_each_formation(default_run):
+    summary, log = default_run
+    assert summary["completed"] and summary["agents"] == [1, 2, 3, 4, 5, 6]
+    for name in ("diamond", "triangle", "without 4"):
+        _settled(_phase(summary, name))
+    _logs_readable(log, range(1, 7))
+    for f in ("trajectories.png", "responses.png", "timeline.png", "mission.json"):
+        assert (log / "figures" / f).stat().st_size > 1000
+
+
+def test_default_mission_hardware_fault_excludes_agent_4(default_run):
+    summary, log = default_run
+    (loss,) = summary["losses"]
+    assert loss["agent"] == 4 and "EMERGENCY" in loss["reason"]
+    assert loss["t_lost_s"] == pytest.approx(25.0, abs=0.03)
+    assert loss["t_reformed_s"] - loss["t_detected_s"] <= 10.0
+    gs = read_flight_log(log / "gs.mcap")
+    topo = [m.data for m in gs.topic("/gs/topology")]
+    assert topo[-1]["sigma"]["4"] == 0.0 and all(4 not in e[:2] for e in topo[-1]["edges"])
+    assert "lost" in topo[-1]["reason"]
+    v4 = read_flight_log(log / "vehicle4.mcap")
+    texts = [m.data["text"] for m in v4.topic("/vehicle/events")]
+    assert "mode LAND: hardware fault: tilt servo 1 stuck" in texts  # it landed itself
+    assert texts[-1] == "disarmed: landed"
+
+
+def test_kill_and_link_drop(tmp_path):
+    mission = load_mission(MISSIONS / "link_drop_and_kill.toml")
+    summary, log = _up(tmp_path, str(MISSIONS / "link_drop_and_kill.toml"))
+    assert summary["completed"]
+    cut, kill = summary["losses"]
+    window = mission.heartbeat_window_s + mission.control_period_s
+    # the link cut: excluded within the window, re-admitted once the link is back (25 s)
+    assert cut["agent"] == 2 and cut["reason"].startswith("heartbeat")
+    assert cut["detect_latency_s"] <= window + 1e-6
+    assert 25.0 < cut["t_rejoined_s"] <= 25.0 + 2.0
+    # kill -9: detected within the heartbeat window plus one control period; five re-form
+    assert kill["agent"] == 5 and kill["t_lost_s"] == pytest.approx(32.0, abs=0.03)
+    assert kill["detect_latency_s"] <= window + 1e-6
+    assert kill["t_reformed_s"] - kill["t_detected_s"] <= 10.0
+    _settled(_phase(summary, "without 5"))
+    assert summary["vehicle_exit_codes"]["5"] == -9
+    _logs_readable(log, [1, 2, 3, 4, 6])
+    v5 = read_flight_log(log / "vehicle5.mcap")  # killed: readable to within its last second
+    assert v5.last_time_s >= summary["mission_start_s"] + kill["t_lost_s"] - 1.0
