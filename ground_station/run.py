@@ -45,6 +45,7 @@ def run_realtime(
             ready, _, _ = select.select(socks, [], [], left)
             if not ready:
                 continue
+            t_rx = time.monotonic()
             station.now_s = (time.monotonic() - t_start) * speed
             for lk in links.values():
                 lk.poll()
@@ -56,6 +57,7 @@ def run_realtime(
                     seen[a] = p.time_boot_ms
                     station.node_publish(a, k)
                     station.node_control(a)
+                    station.processing_s.append(time.monotonic() - t_rx)
 
 
 def run_lockstep(station: GroundStation, part: ClockParticipant, dead: Callable[[], set]) -> None:

@@ -181,6 +181,9 @@ class GroundStation:
         m = self.mission
         self._zenoh = zenoh
         self.now_s = 0.0
+        self.tokens_seen: set[int] = set()
+        #: realtime: wall seconds from a telemetry datagram's arrival to the setpoint sent
+        self.processing_s: list[float] = []  # agents whose node token has been seen alive
         self.local = list(m.sysids if self.agents is None else self.agents)
         unknown = [a for a in self.local if a not in m.sysids]
         if unknown:
@@ -229,13 +232,15 @@ class GroundStation:
 
     # ---------------------------------------------------------------- zenoh callbacks
     def _on_alive(self, sample) -> None:
-        if self.supervisor is None:
-            return
         try:
             agent = agent_of_key(str(sample.key_expr))
         except PayloadError:
             return
-        self.supervisor.liveliness(agent, sample.kind == self._zenoh.SampleKind.PUT)
+        alive = sample.kind == self._zenoh.SampleKind.PUT
+        if alive:
+            self.tokens_seen.add(agent)
+        if self.supervisor is not None:
+            self.supervisor.liveliness(agent, alive)
 
     def _on_output(self, sample) -> None:
         try:

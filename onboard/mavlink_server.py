@@ -140,6 +140,7 @@ class MavlinkServer:
         self._inject = inject_failure
         self._on_param_change = on_param_change
         self._param_names = list(params)
+        self.setpoints_received: list[tuple[float, int]] = []
         self.intervals_s: dict[int, float] = {
             k: (1.0 / v if v > 0 else 0.0) for k, v in DEFAULT_RATES_HZ.items()
         }
@@ -178,6 +179,13 @@ class MavlinkServer:
         return True
 
     # ------------------------------------------------------------------------ incoming
+    def drain_setpoints_received(self) -> list[tuple[float, int]]:
+        """``(time_s, stamp_ms)`` of every position setpoint accepted since the last call:
+        the receive time and the sender's ``time_boot_ms`` (the ground station stamps it with
+        the time of the telemetry it computed the setpoint from)."""
+        out, self.setpoints_received = self.setpoints_received, []
+        return out
+
     def handle(self, msg, reply: Send, now_s: float) -> None:
         """Act on one incoming message; ``reply`` sends on the link it came from."""
         mtype = msg.get_type()
@@ -338,6 +346,7 @@ class MavlinkServer:
             vel_ned_m_s=vel,
             acc_ned_m_s2=acc,
         )
+        self.setpoints_received.append((now_s, msg.time_boot_ms))
         self._publish_setpoint()
 
     def _attitude_target(self, msg, reply: Send, now_s: float) -> None:

@@ -383,6 +383,12 @@ class SitlVehicle:
         log, ph = self.log, self.physics
         assert log is not None
         t = self._now_ns()
+        for rx_s, stamp_ms in self.server.drain_setpoints_received():
+            log.write(
+                "/vehicle/setpoint_rx",
+                round(rx_s * 1e9),
+                {"stamp_ms": stamp_ms, "age_ms": rx_s * 1e3 - stamp_ms},
+            )
         if sp is not None:
             log.write(
                 "/vehicle/setpoint",

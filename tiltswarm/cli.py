@@ -227,7 +227,10 @@ def _cmd_gs(args: argparse.Namespace) -> int:
     print(table(summary))
     if args.summary_json:
         write_json(summary, args.summary_json)
-    return 0 if summary["completed"] else 1
+    if not summary["completed"]:
+        print(f"tiltswarm: mission not completed: {summary['failure']}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _cmd_analyze(args: argparse.Namespace) -> int:

@@ -69,6 +69,20 @@ VEHICLE_TOPICS: dict[str, tuple[str, dict]] = {
             },
         ),
     ),
+    "/vehicle/setpoint_rx": (
+        "tiltswarm.SetpointReceived",
+        _obj(
+            "an offboard position setpoint as it arrived",
+            {
+                "stamp_ms": {
+                    "type": "integer",
+                    "unit": "ms",
+                    "description": "sender's time_boot_ms (the telemetry it answers) [ms]",
+                },
+                "age_ms": _num("ms", "receive time minus stamp_ms"),
+            },
+        ),
+    ),
     "/vehicle/output": (
         "tiltswarm.Output6",
         _obj(

@@ -29,6 +29,8 @@ def is_clock_marker(msg) -> bool:
     """A lockstep end-of-step marker: clock plumbing, which a simulated link cut lets through
     (the cut is a fault of the simulated radio; the clock is not part of what it models)."""
     return msg.get_type() == "NAMED_VALUE_INT" and msg.name == CLOCK_MARKER_NAME
+
+
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, the MAVLink signing timestamp origin
 
 

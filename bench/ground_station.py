@@ -1,0 +1,175 @@
+"""Ground-station cost and latency in realtime, on real ``tiltswarm sitl`` processes.
+
+For each swarm size N (a ring graph with chords, agent 1 pinned, a circle formation; the
+ground station runs in this process through ``ground_station.up.up``):
+
+* ``latency_ms`` end to end: a vehicle's telemetry timestamp to that vehicle receiving the
+  setpoint computed from it (the ground station stamps each setpoint with the telemetry time;
+  the vehicle logs receive time - stamp in ``/vehicle/setpoint_rx``), p50 / p99 / max over
+  the formation flight, all vehicles;
+* ``processing_ms``: inside the ground station, telemetry datagram arrival to setpoint sent;
+* ``gs_cpu_pct_per_agent``: CPU time of this process (the ground station alone: the vehicles
+  are other processes) per wall second of formation flight, per agent, in % of one core;
+* ``control_rate_hz``: setpoints each vehicle received per second of formation flight
+  (median and worst vehicle); N holds 50 Hz when the worst vehicle gets >= 49 Hz.
+
+    python bench/ground_station.py [--counts 6,12,18] [--flight 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import math
+import resource
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench._common import write_result
+from ground_station.mission import CHANNELS, parse_mission
+from tiltswarm.flightlog import read_flight_log
+
+
+def ring_mission(n: int, flight_s: float) -> dict:
+    radius = max(2.0, 0.9 * n / (2 * math.pi))
+    edges = [[i, i % n + 1, 1.0] for i in range(1, n + 1)]
+    edges += [[i, (i + n // 2 - 1) % n + 1, 1.0] for i in range(1, n // 2 + 1) if n > 4]
+    seen, uniq = set(), []
+    for i, j, w in edges:
+        if i != j and (min(i, j), max(i, j)) not in seen:
+            seen.add((min(i, j), max(i, j)))
+            uniq.append([i, j, w])
+    ang = [2 * math.pi * k / n for k in range(n)]
+    offs = {
+        str(k + 1): [radius * math.cos(a), radius * math.sin(a), 0, 0, 0, 0]
+        for k, a in enumerate(ang)
+    }
+    return {
+        "name": f"ring of {n}",
+        "duration_s": flight_s,
+        "controller": dict.fromkeys(CHANNELS, {"num": [1.0, 3.0], "den": [1.0, 1.0]}),
+        "agents": [
+            {
+                "sysid": k + 1,
+                "start": [
+                    round((radius + 0.5) * math.cos(a), 3),
+                    round((radius + 0.5) * math.sin(a), 3),
+                ],
+            }
+            for k, a in enumerate(ang)
+        ],
+        "graph": {"edges": uniq, "pinning": {"1": 1.0}},
+        "reference": [{"t": 0.0, "r": [0.0, 0.0, -2.0, 0.0, 0.0, 0.0]}],
+        "formation": [{"t": 0.0, "name": "circle", "offsets": offs}],
+        "health": {"connect_timeout_s": 60.0},
+    }
+
+
+def run(n: int, flight_s: float) -> dict:
+    from ground_station import station as station_mod
+    from ground_station.up import up
+
+    mission = parse_mission(ring_mission(n, flight_s), f"ring{n}")
+    cpu = {}
+    orig = station_mod.GroundStation._set_stage
+
+    def timed_stage(self, stage, why=""):  # CPU of this process over the formation flight
+        if stage is station_mod.Stage.FORMATION:
+            cpu["t0"] = resource.getrusage(resource.RUSAGE_SELF)
+            cpu["w0"] = self.now_s
+        elif "t0" in cpu and "t1" not in cpu:
+            cpu["t1"] = resource.getrusage(resource.RUSAGE_SELF)
+            cpu["w1"] = self.now_s
+        orig(self, stage, why)
+
+    station_mod.GroundStation._set_stage = timed_stage
+    captured = {}
+    orig_close = station_mod.GroundStation.close
+
+    def keep(self):
+        captured["processing_s"] = list(self.processing_s)
+        captured["t0_s"] = self.t0_s
+        orig_close(self)
+
+    station_mod.GroundStation.close = keep
+    try:
+        with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
+            res = up(mission, "realtime", Path(tmp), seed=0)
+            ages, rates = [], []
+            t0 = captured["t0_s"]
+            for a in mission.sysids:
+                log = read_flight_log(Path(tmp) / f"vehicle{a}.mcap", {"/vehicle/setpoint_rx"})
+                rx = [m for m in log.messages if m.time_s >= t0 + 1.0]  # vehicle clock ~ ours
+                ages += [m.data["age_ms"] for m in rx]
+                if len(rx) > 1:
+                    rates.append((len(rx) - 1) / (rx[-1].time_s - rx[0].time_s))
+    finally:
+        station_mod.GroundStation._set_stage = orig
+        station_mod.GroundStation.close = orig_close
+    u0, u1 = cpu["t0"], cpu["t1"]
+    busy = (u1.ru_utime - u0.ru_utime) + (u1.ru_stime - u0.ru_stime)
+    wall = cpu["w1"] - cpu["w0"]
+    proc = np.array(captured["processing_s"]) * 1e3
+    ages = np.array(ages)
+    return {
+        "agents": n,
+        "completed": res.summary["completed"],
+        "latency_ms": {
+            "p50": float(np.percentile(ages, 50)),
+            "p99": float(np.percentile(ages, 99)),
+            "max": float(ages.max()),
+        },
+        "processing_ms": {
+            "p50": float(np.percentile(proc, 50)),
+            "p99": float(np.percentile(proc, 99)),
+            "max": float(proc.max()),
+        },
+        "gs_cpu_pct_per_agent": 100.0 * busy / wall / n,
+        "gs_cpu_pct_of_one_core": 100.0 * busy / wall,
+        "control_rate_hz": {"median": statistics.median(rates), "worst": min(rates)},
+        "holds_50hz": min(rates) >= 49.0,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--counts", default="6,12,18")
+    ap.add_argument("--flight", type=float, default=10.0, help="formation flight [s]")
+    args = ap.parse_args()
+    runs = []
+    for n in (int(x) for x in args.counts.split(",")):
+        r = run(n, args.flight)
+        runs.append(r)
+        print(
+            f"N = {n:2d}: latency p50 {r['latency_ms']['p50']:.1f} / p99 "
+            f"{r['latency_ms']['p99']:.1f} / max {r['latency_ms']['max']:.1f} ms; ground "
+            f"station {r['processing_ms']['p50']:.2f} / {r['processing_ms']['p99']:.2f} / "
+            f"{r['processing_ms']['max']:.2f} ms; CPU {r['gs_cpu_pct_per_agent']:.2f} % of a "
+            f"core per agent; rate {r['control_rate_hz']['worst']:.1f} Hz worst "
+            f"({'holds' if r['holds_50hz'] else 'misses'} 50 Hz)",
+            flush=True,
+        )
+    six = next((r for r in runs if r["agents"] == 6), runs[0])
+    largest = max((r["agents"] for r in runs if r["holds_50hz"]), default=0)
+    metrics = {
+        "p50_ms": six["latency_ms"]["p50"],
+        "p99_ms": six["latency_ms"]["p99"],
+        "max_ms": six["latency_ms"]["max"],
+        "gs_processing_p99_ms": six["processing_ms"]["p99"],
+        "gs_cpu_pct_per_agent": six["gs_cpu_pct_per_agent"],
+        "largest_swarm_at_50hz": largest,
+        "runs": runs,
+    }
+    print(f"largest swarm holding 50 Hz (of {args.counts}): {largest}")
+    print(f"wrote {write_result('ground_station', metrics, vars(args))}")
+
+
+if __name__ == "__main__":
+    main()
