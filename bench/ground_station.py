@@ -54,7 +54,7 @@ def ring_mission(n: int, flight_s: float) -> dict:
     return {
         "name": f"ring of {n}",
         "duration_s": flight_s,
-        "controller": dict.fromkeys(CHANNELS, {"num": [1.0, 3.0], "den": [1.0, 1.0]}),
+        "controller": {c: {"num": [1.0, 3.0], "den": [1.0, 1.0]} for c in CHANNELS},
         "agents": [
             {
                 "sysid": k + 1,
