@@ -229,6 +229,8 @@ class GroundStation:
         self._sup_seen = 0
         self.completed = False
         self.failure: str | None = None
+        self.aborted: str | None = None
+        self.t_land_mission_s: float | None = None  # mission time the landing began
 
     # ---------------------------------------------------------------- zenoh callbacks
     def _on_alive(self, sample) -> None:
@@ -282,6 +284,8 @@ class GroundStation:
         return max(0, round(self.now_s * 1e9))
 
     def _set_stage(self, stage: Stage, why: str = "") -> None:
+        if stage is Stage.LAND and self.t0_s is not None and self.t_land_mission_s is None:
+            self.t_land_mission_s = self.now_s - self.t0_s
         self.stage = stage
         self._stage_since = self.now_s
         self._event("stage", f"{stage.value}{': ' + why if why else ''}")
@@ -565,6 +569,7 @@ class GroundStation:
         if self.stage in (Stage.LAND, Stage.DONE):
             return
         self._event("abort", why)
+        self.aborted = why
         for s in self.seq.values():
             s.last_sent_s = -math.inf
         self._set_stage(Stage.LAND, why)

@@ -46,6 +46,9 @@ def phases(station) -> list[dict]:
     worst = np.array([max(by_t[t]) for t in times]) if times.size else np.zeros(0)
     starts = _phase_starts(station)
     end = station.mission.duration_s
+    if station.t_land_mission_s is not None:
+        end = min(end, station.t_land_mission_s)
+    starts = [(t, n) for t, n in starts if t < end]
     out = []
     for k, (t_start, name) in enumerate(starts):
         t_end = starts[k + 1][0] if k + 1 < len(starts) else end
@@ -118,8 +121,8 @@ def summarize(station, extra: dict | None = None) -> dict:
         "mission_start_s": station.t0_s,  # ground-station (simulation) time of mission t = 0
         "phases": ph,
         "losses": losses(station, ph),
-        "completed": bool(station.completed and station.failure is None),
-        "failure": station.failure,
+        "completed": bool(station.completed and station.failure is None and not station.aborted),
+        "failure": station.failure or station.aborted,
         "design": station.design.to_dict(),
         "events": station.events,
         **(extra or {}),

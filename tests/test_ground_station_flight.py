@@ -108,3 +108,54 @@ def test_kill_and_link_drop(tmp_path):
     _logs_readable(log, [1, 2, 3, 4, 6])
     v5 = read_flight_log(log / "vehicle5.mcap")  # killed: readable to within its last second
     assert v5.last_time_s >= summary["mission_start_s"] + kill["t_lost_s"] - 1.0
+
+
+def test_ctrl_c_lands_every_vehicle_first(tmp_path):
+    import signal
+    import time
+
+    log = tmp_path / "logs"
+    summary = tmp_path / "summary.json"
+    proc = subprocess.Popen(
+        [
+            *tiltswarm_cmd(),
+            "up",
+            "--clock",
+            "lockstep",
+            "--log",
+            str(log),
+            "--no-figures",
+            "--summary-json",
+            str(summary),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while True:  # wait until the formation flies (its first node records are on disk)
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            gs = log / "gs.mcap"
+            if gs.exists() and any(m.topic == "/gs/agent1" for m in read_flight_log(gs).messages):
+                break
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        _out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    s = json.loads(summary.read_text())
+    texts = [e["text"] for e in s["events"]]
+    assert s["completed"] is False and s["failure"].startswith("interrupted")
+    assert (
+        "land: interrupted: landing" in texts and texts[-1] == "done: every vehicle on the ground"
+    )
+    assert all(code == 0 for code in s["vehicle_exit_codes"].values())
+    for a in range(1, 7):  # each vehicle landed and disarmed before it was stopped
+        ev = [
+            m.data["text"]
+            for m in read_flight_log(log / f"vehicle{a}.mcap").topic("/vehicle/events")
+        ]
+        assert "disarmed: landed" in ev, a

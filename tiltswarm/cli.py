@@ -182,7 +182,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     )
     if not res.summary["completed"]:
         print(f"tiltswarm: mission not completed: {res.summary['failure']}", file=sys.stderr)
-        return 1
+        return 130 if res.summary["failure"].startswith("interrupted") else 1
     return 0
 
 
