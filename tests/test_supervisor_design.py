@@ -186,10 +186,10 @@ def test_supervisor_sees_a_node_process_go(mission_design, tmp_path):
             time.sleep(0.01)
         there.close()  # the other process's nodes go: their tokens are withdrawn
         deadline = time.monotonic() + 10
-        while here.supervisor.health[4].alive:
-            assert time.monotonic() < deadline, "agent 4's token never went"
+        while any(here.supervisor.health[a].alive for a in (4, 5, 6)):
+            assert time.monotonic() < deadline, "the other process's tokens never went"
             time.sleep(0.01)
-        assert not here.supervisor.health[6].alive and here.supervisor.health[1].alive
+        assert all(here.supervisor.health[a].alive for a in (1, 2, 3))  # ours stay
     finally:
         here.close()
         s2.close()
