@@ -30,7 +30,6 @@ indented around that pole (:func:`ground_station.loci.sigma_star`).
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -38,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import cont2discrete
 
-from ground_station.mission import CHANNELS, Mission
+from ground_station.mission import CHANNELS, Mission, read_toml
 from tiltswarm.swarm_keys import Topology
 
 #: How far an identified DC gain may be from 1 before the model is refused: the inner loop
@@ -58,12 +57,7 @@ def builtin_model_path() -> Path:
 def load_model(path: Path | str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """``{channel: (num, den)}`` from a MODEL.toml, DC gain set to 1 (see module doc)."""
     p = Path(path)
-    try:
-        doc = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise DesignError(f"{p}: no such model file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise DesignError(f"{p}: not valid TOML: {exc}") from None
+    doc = read_toml(p, DesignError, "model file")
     chans = doc.get("channels")
     if not isinstance(chans, dict):
         raise DesignError(f"{p}: no [channels] table (is it a tiltswarm identify MODEL.toml?)")
@@ -249,7 +243,7 @@ def design(mission: Mission, delay_steps: int | None = None) -> Design:
     dt = mission.control_period_s
     L_G = mission.pinned_laplacian()
     lams = np.linalg.eigvalsh(L_G)
-    loops, chans = {}, {}
+    loops, found = {}, {}  # per channel: the sampled loop; (class, sigma*, continuous sigma*)
     for ch in CHANNELS:
         kn, kdn = mission.controller[ch]
         mn, mden = model[ch]
@@ -269,9 +263,9 @@ def design(mission: Mission, delay_steps: int | None = None) -> Design:
                 ).sigma_star
             except PropertyError:
                 s_ct = None
-        chans[ch] = ChannelDesign(ch, _classify(kn, kdn), s_star, s_ct, math.nan)
-    limiting = min(CHANNELS, key=lambda c: chans[c].sigma_star)
-    s_star = chans[limiting].sigma_star
+        found[ch] = (_classify(kn, kdn), s_star, s_ct)
+    limiting = min(CHANNELS, key=lambda c: found[c][1])
+    s_star = found[limiting][1]
     if s_star == 0.0:
         raise DesignError(
             f"no sigma > 0 stabilizes channel {limiting} with this controller and law "
@@ -291,10 +285,7 @@ def design(mission: Mission, delay_steps: int | None = None) -> Design:
     radii = {
         ch: spectral_radius(sigma * lams, *loops[ch], mission.law, delay_steps) for ch in CHANNELS
     }
-    chans = {
-        ch: ChannelDesign(c.channel, c.k_class, c.sigma_star, c.sigma_star_continuous, radii[ch])
-        for ch, c in chans.items()
-    }
+    chans = {ch: ChannelDesign(ch, *found[ch], radii[ch]) for ch in CHANNELS}
     return Design(
         mission.law,
         dt,

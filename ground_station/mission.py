@@ -348,15 +348,20 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
     return m
 
 
-def load_mission(path: Path | str) -> Mission:
+def read_toml(path: Path | str, error: type[Exception], what: str = "file") -> dict:
+    """A TOML document; ``error`` names the file and what is wrong with it."""
     p = Path(path)
     try:
-        doc = tomllib.loads(p.read_text())
+        return tomllib.loads(p.read_text())
     except FileNotFoundError:
-        raise MissionError(f"{p}: no such file") from None
+        raise error(f"{p}: no such {what}") from None
     except tomllib.TOMLDecodeError as exc:
-        raise MissionError(f"{p}: not valid TOML: {exc}") from None
-    m = parse_mission(doc, p.name)
+        raise error(f"{p}: not valid TOML: {exc}") from None
+
+
+def load_mission(path: Path | str) -> Mission:
+    p = Path(path)
+    m = parse_mission(read_toml(p, MissionError), p.name)
     if m.model is not None and not Path(m.model).is_absolute():
         from dataclasses import replace
 

@@ -36,16 +36,14 @@ def controller_tf(mission: Mission):
     """The mission's diagonal K(s) as one python-control system."""
     import control
 
-    n = len(CHANNELS)
-    num = [
-        [list(mission.controller[c][0]) if i == j else [0.0] for j in range(n)]
-        for i, c in enumerate(CHANNELS)
-    ]
-    den = [
-        [list(mission.controller[c][1]) if i == j else [1.0] for j in range(n)]
-        for i, c in enumerate(CHANNELS)
-    ]
-    return control.tf(num, den)
+    from ground_station.paper_case import diagonal_tf
+
+    return diagonal_tf(
+        [
+            control.tf(list(mission.controller[c][0]), list(mission.controller[c][1]))
+            for c in CHANNELS
+        ]
+    )
 
 
 @dataclass
@@ -57,7 +55,6 @@ class NodeStep:
     u: tuple[float, ...] | None
     sigma: float
     e: tuple[float, ...]
-    neighbours: tuple[int, ...]
 
 
 class AgentNode:
@@ -76,6 +73,8 @@ class AgentNode:
             mission.law,
             mission.max_increment,
         )
+        self._offset_key: tuple[int, int] | None = None
+        self._offset: tuple[float, ...] = ()
         self.rejected = 0  # neighbour / topology samples that did not decode
         self._lock = threading.Lock()
         self._outputs: dict[int, AgentOutput] = {}
@@ -127,7 +126,12 @@ class AgentNode:
         return p.time_boot_ms * 1e-3, (p.x, p.y, p.z, a.roll, a.pitch, a.yaw)
 
     def offset(self, t_mission_s: float, topology: Topology) -> tuple[float, ...]:
-        return tuple(offsets_for(self.mission, t_mission_s, topology)[self.agent])
+        """h_i: changes only with the formation step and the topology, so it is kept."""
+        key = (self.mission.formation_index(t_mission_s), topology.version)
+        if key != self._offset_key:
+            self._offset_key = key
+            self._offset = tuple(offsets_for(self.mission, t_mission_s, topology)[self.agent])
+        return self._offset
 
     def publish(
         self, t_mission_s: float, step: int, heartbeat_age_s: float = float("inf")
@@ -156,37 +160,31 @@ class AgentNode:
         flying = {a for a in topology.agents if topology.sigma.get(a, 0.0) > 0}
         return {j: w for j, w in topology.neighbours(self.agent).items() if j in flying}
 
-    def ready(self, step: int, version: int) -> bool:
-        """Holds every neighbour's output of ``step`` and topology ``version`` (lockstep)."""
-        with self._lock:
-            topo = self.topology
-            if topo is None or topo.version < version:
-                return False
-            return all(
+    def _inputs_in(self, step: int, version: int) -> bool:
+        """Topology ``version`` and every flying neighbour's output of ``step`` are in
+        (call with the lock held)."""
+        topo = self.topology
+        return (
+            topo is not None
+            and topo.version >= version
+            and all(
                 (o := self._outputs.get(j)) is not None and o.step >= step
                 for j in self.neighbours(topo)
             )
+        )
 
     def wait_ready(self, step: int, version: int, timeout_s: float) -> bool:
+        """Lockstep: wait until :meth:`_inputs_in`; False after ``timeout_s`` of wall time."""
         import time
 
         deadline = time.monotonic() + timeout_s
         with self._topology_cv:
-            while True:
-                topo = self.topology
-                if (
-                    topo is not None
-                    and topo.version >= version
-                    and all(
-                        (o := self._outputs.get(j)) is not None and o.step >= step
-                        for j in self.neighbours(topo)
-                    )
-                ):
-                    return True
+            while not self._inputs_in(step, version):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
                 self._topology_cv.wait(min(left, 0.05))
+            return True
 
     def control(self, t_mission_s: float, reference) -> NodeStep | None:
         """u_i for the coming period from the latest inputs; None before telemetry."""
@@ -203,9 +201,9 @@ class AgentNode:
         g = topo.pinning.get(self.agent, 0.0)
         e = self.law.error(y, h, nb, g, reference)
         if sigma <= 0.0:
-            return NodeStep(y, h, None, 0.0, tuple(map(float, e)), tuple(nb))
+            return NodeStep(y, h, None, 0.0, tuple(map(float, e)))
         u = self.law.setpoint(y, h, nb, g, reference, sigma)
-        return NodeStep(y, h, tuple(map(float, u)), sigma, tuple(map(float, e)), tuple(nb))
+        return NodeStep(y, h, tuple(map(float, u)), sigma, tuple(map(float, e)))
 
     def reset(self) -> None:
         self.law.controller.reset()

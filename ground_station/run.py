@@ -22,6 +22,8 @@ from tiltswarm.lockstep import ClockParticipant, MarkerTracker, marker
 GCS_PARTICIPANT = "gcs/255"
 #: Lockstep: how long (wall) the station waits for a vehicle's end-of-step marker.
 MARKER_WAIT_S = 10.0
+#: Lockstep: how long (wall) the station waits for the master's first grant.
+FIRST_GRANT_WAIT_S = 120.0
 
 
 def run_realtime(
@@ -37,7 +39,7 @@ def run_realtime(
         if should_stop() and not aborted:
             station.abort("interrupted: landing")
             aborted = True
-        if not station.tick((time.monotonic() - t_start) * speed, k):
+        if not station.tick((time.monotonic() - t_start) * speed):
             return
         k += 1
         next_wall = t_start + k * dt / speed
@@ -67,33 +69,22 @@ def run_lockstep(station: GroundStation, part: ClockParticipant, dead: Callable[
     by_sysid = {lk.target: lk for lk in links.values()}
     tracker = MarkerTracker()
     part.hello()
-    grant = None
-    for _ in range(1200):  # the vehicles learn our address from our datagrams: talk first
-        for lk in links.values():
-            lk.heartbeat()
-        try:
-            grant = part.next_grant(0.1)
-            break
-        except TimeoutError:
-            continue
+    grant = part.first_grant(FIRST_GRANT_WAIT_S, lambda: [lk.heartbeat() for lk in links.values()])
+    mav_links = [lk.link for lk in links.values()]
     while grant is not None:
         expect = grant.expect.get(GCS_PARTICIPANT, list(by_sysid))
-        deadline = time.monotonic() + MARKER_WAIT_S
-        while True:
-            for lk in links.values():
-                for m in lk.link.recv():
-                    tracker.add(m)
-            gone = {int(n.rsplit("/", 1)[1]) for n in dead()}
-            if tracker.complete([s for s in expect if s not in gone], grant.step):
-                break
-            if time.monotonic() > deadline:
-                break  # the master will declare the vehicle dead; go on as it does
-            select.select([lk.link.sock for lk in links.values()], [], [], 0.02)
+        # a vehicle whose marker does not come is declared dead by the master: go on as it does
+        tracker.collect(
+            mav_links,
+            lambda expect=expect: [s for s in expect if f"vehicle/{s}" not in dead()],
+            grant.step,
+            MARKER_WAIT_S,
+        )
         for m in tracker.take():
             lk = by_sysid.get(m.get_srcSystem())
             if lk is not None:
                 lk.absorb(m)
-        going = station.tick(grant.time_s, grant.step)
+        going = station.tick(grant.time_s)
         if station.flying_formation:
             for a in station.nodes:
                 station.node_publish(a, grant.step)

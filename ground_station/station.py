@@ -46,7 +46,7 @@ RETRY_S = 0.5
 #: GCS HEARTBEAT period to the vehicles [s].
 GCS_HEARTBEAT_S = 0.1
 #: How long the vehicles may take to accept their stream rates [s].
-CONNECT_TIMEOUT_S = 20.0
+CONFIGURE_TIMEOUT_S = 20.0
 TAKEOFF_TIMEOUT_S = 40.0
 LAND_TIMEOUT_S = 40.0
 ALT_TOLERANCE_M = 0.15
@@ -139,12 +139,11 @@ def gs_topics(agents) -> dict[str, tuple[str, dict]]:
 class _AgentSeq:
     """Per-vehicle sequencing state."""
 
-    last_sent_s: float = -math.inf
+    last_sent_s: float = -math.inf  # last command sent (retried every RETRY_S)
     configured: bool = False
-    interval_acks: int = 0
-    offboard_since_s: float | None = None
-    landing: bool = False
     hold_setpoint: tuple[float, ...] | None = None
+    heartbeats_seen: int = 0  # HEARTBEATs / all messages already reported to the supervisor
+    messages_seen: int = 0
 
 
 @dataclass
@@ -181,19 +180,17 @@ class GroundStation:
         m = self.mission
         self._zenoh = zenoh
         self.now_s = 0.0
-        self.tokens_seen: set[int] = set()
+        self.tokens_seen: set[int] = set()  # agents whose node token has been seen alive
         #: realtime: wall seconds from a telemetry datagram's arrival to the setpoint sent
-        self.processing_s: list[float] = []  # agents whose node token has been seen alive
+        self.processing_s: list[float] = []
         self.local = list(m.sysids if self.agents is None else self.agents)
         unknown = [a for a in self.local if a not in m.sysids]
         if unknown:
             raise ValueError(f"--agents: {unknown} not in the mission ({m.sysids})")
         urls = {a.sysid: a.mavlink for a in m.agents}
-        self.links = {
-            a: VehicleLink(urls[a], a, heartbeat_period_s=GCS_HEARTBEAT_S) for a in self.local
-        }
+        self.links = {a: VehicleLink(urls[a], a) for a in self.local}
         for lk in self.links.values():
-            lk.send_heartbeats = False
+            lk.send_heartbeats = False  # tick() beats on the ground-station clock
         K = controller_tf(m)
         self.nodes = {
             a: AgentNode(m, self.design, a, self.session, self.links[a], K) for a in self.local
@@ -210,7 +207,6 @@ class GroundStation:
             ),
             self.session.declare_subscriber(f"{m.swarm}/agent/*/output", self._on_output),
         ]
-        self._zenoh = zenoh
         self._log = (
             FlightLogWriter(
                 self.log_path,
@@ -225,8 +221,14 @@ class GroundStation:
         self._stage_since = 0.0
         self._last_topology_put = -math.inf
         self._faults = list(m.faults)
-        self.now_s = 0.0
         self._sup_seen = 0
+        self._stage_work = {
+            Stage.CONNECT: self._connect,
+            Stage.CONFIGURE: self._configure,
+            Stage.ARM: self._arm,
+            Stage.TAKEOFF: self._takeoff,
+            Stage.LAND: self._land,
+        }
         self.completed = False
         self.failure: str | None = None
         self.aborted: str | None = None
@@ -258,8 +260,7 @@ class GroundStation:
         return -math.inf if self.t0_s is None else self.now_s - self.t0_s
 
     def _event(self, kind: str, text: str, agent: int | None = None) -> None:
-        t = self.now_s - self.t0_s if self.t0_s is not None else self.now_s - 1e9
-        tm = round(t, 4) if self.t0_s is not None else None
+        tm = None if self.t0_s is None else round(self.now_s - self.t0_s, 4)
         rec = {
             "t_s": round(self.now_s, 4),
             "t_mission_s": tm,
@@ -288,6 +289,8 @@ class GroundStation:
             self.t_land_mission_s = self.now_s - self.t0_s
         self.stage = stage
         self._stage_since = self.now_s
+        for s in self.seq.values():  # the new stage's first command goes out at once
+            s.last_sent_s = -math.inf
         self._event("stage", f"{stage.value}{': ' + why if why else ''}")
 
     def _due(self, a: int) -> bool:
@@ -301,15 +304,7 @@ class GroundStation:
         self._topo_pub.put(topo.encode())
         self._last_topology_put = self.now_s
         if self._log is not None:
-            d = {
-                "version": topo.version,
-                "agents": list(topo.agents),
-                "edges": [list(e) for e in topo.edges],
-                "pinning": {str(k): v for k, v in topo.pinning.items()},
-                "sigma": {str(k): v for k, v in topo.sigma.items()},
-                "reason": topo.reason,
-            }
-            self._log.write("/gs/topology", self._ns(), d)
+            self._log.write("/gs/topology", self._ns(), topo.to_dict())
 
     @property
     def topology_version(self) -> int:
@@ -318,7 +313,7 @@ class GroundStation:
         return max((n.topology.version for n in self.nodes.values() if n.topology), default=-1)
 
     # ---------------------------------------------------------------- one control period
-    def tick(self, now_s: float, step: int = -1) -> bool:
+    def tick(self, now_s: float) -> bool:
         """One control period at ground-station time ``now_s``; False when the mission is over."""
         self.now_s = now_s
         if not self.lockstep:  # under lockstep the driver hands over each step's messages
@@ -336,14 +331,10 @@ class GroundStation:
                 self._topo_pub.put(self.supervisor.topology.encode())
                 self._last_topology_put = now_s
         try:
-            {
-                Stage.CONNECT: self._connect,
-                Stage.CONFIGURE: self._configure,
-                Stage.ARM: self._arm,
-                Stage.TAKEOFF: self._takeoff,
-                Stage.FORMATION: lambda: self._formation(step),
-                Stage.LAND: self._land,
-            }.get(self.stage, lambda: None)()
+            if self.stage is Stage.FORMATION:
+                self._formation()
+            elif self.stage is not Stage.DONE:
+                self._stage_work[self.stage]()
         except StartError as exc:
             self.failure = str(exc)
             self._event("error", str(exc))
@@ -354,13 +345,14 @@ class GroundStation:
         sup = self.supervisor
         for a, lk in self.links.items():
             st = lk.state
+            seq = self.seq[a]
             hb = st.latest.get("HEARTBEAT")
-            if hb is not None and st.counts.get("HEARTBEAT", 0) != getattr(lk, "_hb_seen", 0):
-                lk._hb_seen = st.counts["HEARTBEAT"]
+            if hb is not None and st.counts["HEARTBEAT"] != seq.heartbeats_seen:
+                seq.heartbeats_seen = st.counts["HEARTBEAT"]
                 sup.heartbeat(a, self.now_s, hb.system_status, hb.custom_mode)
             n = sum(st.counts.values())
-            if n != getattr(lk, "_n_seen", 0):
-                lk._n_seen = n
+            if n != seq.messages_seen:
+                seq.messages_seen = n
                 sup.heard(a, self.now_s)
         for a, out in list(self._remote.items()):
             if out.system_status >= 0 and math.isfinite(out.heartbeat_age_s):
@@ -398,7 +390,7 @@ class GroundStation:
                     lk.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mid, iv)
         if all(s.configured for s in self.seq.values()):
             self._set_stage(Stage.ARM)
-        elif self.now_s - self._stage_since > CONNECT_TIMEOUT_S:
+        elif self.now_s - self._stage_since > CONFIGURE_TIMEOUT_S:
             raise StartError("vehicles did not accept their stream rates")
 
     def _arm(self) -> None:
@@ -414,8 +406,6 @@ class GroundStation:
                 texts = "; ".join(t for _, t in lk.state.texts[-3:])
                 raise StartError(f"vehicle {a} refuses to arm ({texts})")
         if self._all(lambda a, lk: lk.armed):
-            for s in self.seq.values():
-                s.last_sent_s = -math.inf
             self._set_stage(Stage.TAKEOFF)
 
     def _altitude_ok(self, lk: VehicleLink) -> bool:
@@ -431,8 +421,6 @@ class GroundStation:
                 lk.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt)
         if self._all(lambda a, lk: lk.mode == MODE_HOLD and self._altitude_ok(lk)):
             self.t0_s = self.now_s
-            for s in self.seq.values():
-                s.last_sent_s = -math.inf
             self._set_stage(Stage.FORMATION, "mission clock starts")
         elif self.now_s - self._stage_since > TAKEOFF_TIMEOUT_S:
             raise StartError("take-off did not complete")
@@ -453,7 +441,7 @@ class GroundStation:
         what = f"{f.kind} {f.instance}" + (f" for {f.duration_s:g} s" if f.duration_s else "")
         self._event("fault", f"injected on vehicle {f.agent}: {what}", f.agent)
 
-    def _formation(self, step: int) -> None:
+    def _formation(self) -> None:
         """The station-wide part of a formation period: faults, supervisor, end of mission.
         The nodes run in :meth:`node_publish` / :meth:`node_control` (called by the driver:
         every period under lockstep, on each new telemetry sample in realtime)."""
@@ -471,8 +459,6 @@ class GroundStation:
                 self._event(ev.kind, ev.reason, ev.agent)
             self._sup_seen = len(sup.events)
         if tm >= m.duration_s:
-            for s in self.seq.values():
-                s.last_sent_s = -math.inf
             self._set_stage(Stage.LAND, f"mission time {m.duration_s:g} s reached")
 
     @property
@@ -570,8 +556,6 @@ class GroundStation:
             return
         self._event("abort", why)
         self.aborted = why
-        for s in self.seq.values():
-            s.last_sent_s = -math.inf
         self._set_stage(Stage.LAND, why)
 
     def close(self) -> None:

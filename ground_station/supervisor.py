@@ -47,7 +47,6 @@ class AgentHealth:
     lost: bool = False
     reason: str = ""
     ok_since_s: float | None = None
-    lost_at_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -93,7 +92,6 @@ class Supervisor:
             dict.fromkeys(m.sysids, self.sigma),
             "mission graph",
         )
-        self._pending: list[Topology] = []
 
     # ---------------------------------------------------------------- observations
     def heartbeat(self, agent: int, now_s: float, system_status: int, mode: int) -> None:
@@ -140,7 +138,7 @@ class Supervisor:
             h = self.health[a]
             why = self._fault(h, now_s)
             if not h.lost and why is not None:
-                h.lost, h.reason, h.lost_at_s, h.ok_since_s = True, why, now_s, None
+                h.lost, h.reason, h.ok_since_s = True, why, None
                 lost_now.append(a)
                 self.losses.append(Loss(a, h.last_heard_s, now_s, why))
                 self.events.append(Event(now_s, "lost", a, why))

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import signal
-import socket
 import subprocess
 import threading
 from dataclasses import dataclass, replace
@@ -22,7 +21,7 @@ from ground_station.mission import Mission
 from ground_station.run import GCS_PARTICIPANT, run_lockstep, run_realtime
 from ground_station.station import GroundStation
 from ground_station.summary import summarize, table, write_json
-from sitl.launch import free_udp_port, sitl_argv
+from sitl.launch import free_tcp_port, free_udp_port, sitl_argv
 from sitl.process import parse_clock
 from tiltswarm.lockstep import ClockMaster, ClockParticipant
 from tiltswarm.zenoh_util import open_session
@@ -30,12 +29,6 @@ from tiltswarm.zenoh_util import open_session
 #: Lockstep: a vehicle that has not acknowledged a step in this much wall time is dead.
 ACK_TIMEOUT_S = 3.0
 STOP_TIMEOUT_S = 10.0
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass

@@ -16,6 +16,13 @@ def tiltswarm_argv() -> list[str]:
     return [exe] if exe else [sys.executable, "-m", "tiltswarm"]
 
 
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (for a zenoh endpoint)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that is free now."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

@@ -7,9 +7,7 @@ marker on every link after each step. See :mod:`tiltswarm.lockstep` for the prot
 
 from __future__ import annotations
 
-import select
 import sys
-import time
 
 from tiltswarm.lockstep import ClockParticipant, MarkerTracker, marker
 from tiltswarm.zenoh_util import open_session
@@ -30,7 +28,6 @@ def run_lockstep(vehicle) -> None:
     tracker = MarkerTracker()
     vehicle.poll_in_ticks = False
     ph = vehicle.physics
-    socks = [lk.sock for lk in vehicle.links]
     try:
         part.hello()
         while vehicle.running and ph.time_s < cfg.duration_s:
@@ -38,24 +35,19 @@ def run_lockstep(vehicle) -> None:
             if grant is None:
                 break
             senders = grant.expect.get(name, [])
-            deadline = time.monotonic() + MARKER_TIMEOUT_S
-            while True:
-                for link in vehicle.links:
-                    for msg in link.recv():
-                        vehicle._reply_link[msg.get_srcSystem()] = link
-                        tracker.add(msg)
-                if tracker.complete(senders, grant.step - 1):
-                    break
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    missing = [s for s in senders if tracker.latest.get(s, -1) < grant.step - 1]
-                    print(
-                        f"tiltswarm sitl {cfg.sysid}: step {grant.step}: no marker from "
-                        f"{missing} in {MARKER_TIMEOUT_S} s, going on",
-                        file=sys.stderr,
-                    )
-                    break
-                select.select(socks, [], [], min(left, 0.05))
+            missing = tracker.collect(
+                vehicle.links,
+                lambda senders=senders: senders,
+                grant.step - 1,
+                MARKER_TIMEOUT_S,
+                lambda link, msg: vehicle._reply_link.__setitem__(msg.get_srcSystem(), link),
+            )
+            if missing:
+                print(
+                    f"tiltswarm sitl {cfg.sysid}: step {grant.step}: no marker from "
+                    f"{missing} in {MARKER_TIMEOUT_S} s, going on",
+                    file=sys.stderr,
+                )
             now = ph.time_s
             for msg in tracker.take():
                 vehicle.server.handle(msg, vehicle.link_for(msg).send, now)

@@ -328,7 +328,14 @@ class SitlVehicle:
             self._cmd_a = self.command.tilt_rad
         for ev in c.drain_events():
             self._log_event(ev.kind, ev.text, ev.severity, ev.mode.name)
+        received = self.server.drain_setpoints_received()  # drained with or without a log
         if self.log is not None:
+            for rx_s, stamp_ms in received:
+                self.log.write(
+                    "/vehicle/setpoint_rx",
+                    round(rx_s * 1e9),
+                    {"stamp_ms": stamp_ms, "age_ms": rx_s * 1e3 - stamp_ms},
+                )
             if self._ticks % self._log_every == 0:
                 self._log_tick(est, sp)
             if self._ticks % self.fc.rate_hz == 0:
@@ -383,12 +390,6 @@ class SitlVehicle:
         log, ph = self.log, self.physics
         assert log is not None
         t = self._now_ns()
-        for rx_s, stamp_ms in self.server.drain_setpoints_received():
-            log.write(
-                "/vehicle/setpoint_rx",
-                round(rx_s * 1e9),
-                {"stamp_ms": stamp_ms, "age_ms": rx_s * 1e3 - stamp_ms},
-            )
         if sp is not None:
             log.write(
                 "/vehicle/setpoint",

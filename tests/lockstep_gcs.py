@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import select
 import threading
-import time
 from collections.abc import Callable
 
 from ground_station.vehicle_link import VehicleLink
@@ -35,36 +33,19 @@ def run_lockstep_flight(
     def gcs() -> None:
         try:
             part.hello()
-            first = True
-            while True:
-                if first:  # the vehicle learns our address from our datagrams: talk until it runs
-                    g = None
-                    for _ in range(300):
-                        link.heartbeat()
-                        try:
-                            g = part.next_grant(0.1)
-                            break
-                        except TimeoutError:
-                            continue
-                    first = False
-                else:
-                    g = part.next_grant(30.0)
-                if g is None:
-                    return
-                deadline = time.monotonic() + 10.0
-                while True:
-                    for m in link.link.recv():
-                        tracker.add(m)
-                    if tracker.complete([sysid], g.step) or vname in master.dead:
-                        break
-                    if time.monotonic() > deadline:
-                        raise TimeoutError(f"no marker {g.step} from the vehicle")
-                    select.select([link.link.sock], [], [], 0.05)
+            g = part.first_grant(30.0, link.heartbeat)
+            while g is not None:
+                missing = tracker.collect(
+                    [link.link], lambda: [] if vname in master.dead else [sysid], g.step, 10.0
+                )
+                if missing:
+                    raise TimeoutError(f"no marker {g.step} from the vehicle")
                 for m in tracker.take():
                     link.absorb(m)
                 script(g.step, link)
                 link.send(marker(g.step, round(g.time_s * 1000)))
                 part.ack(g)
+                g = part.next_grant(30.0)
         except BaseException as exc:
             errors.append(exc)
 

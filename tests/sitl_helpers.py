@@ -5,21 +5,14 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import time
 from pathlib import Path
 
 from ground_station.vehicle_link import VehicleLink
-from sitl.launch import free_udp_port, sitl_argv, tiltswarm_argv
+from sitl.launch import free_tcp_port, free_udp_port, sitl_argv, tiltswarm_argv
 
 __all__ = ["Sitl", "free_tcp_port", "free_udp_port", "tiltswarm_cmd", "wait_until"]
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 tiltswarm_cmd = tiltswarm_argv

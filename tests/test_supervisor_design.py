@@ -167,14 +167,14 @@ def test_bad_faults_are_named(fault, needle):
 # ------------------------------------------------------------------------- zenoh liveliness
 def test_supervisor_sees_a_node_process_go(mission_design, tmp_path):
     from ground_station.station import GroundStation
-    from sitl.launch import free_udp_port
+    from sitl.launch import free_tcp_port, free_udp_port
     from tiltswarm.zenoh_util import open_session
 
     m, d = mission_design
     m = replace(
         m, agents=tuple(replace(a, mavlink=f"udpout:127.0.0.1:{free_udp_port()}") for a in m.agents)
     )
-    ep = f"tcp/127.0.0.1:{free_udp_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     s1 = open_session(listen=[ep])
     s2 = open_session(connect=[ep])
     here = GroundStation(m, d, s1, agents=[1, 2, 3])

@@ -210,16 +210,13 @@ def _cmd_gs(args: argparse.Namespace) -> int:
         supervise=not args.no_supervisor,
         log_path=Path(args.log) / "gs.mcap" if args.log else None,
     )
-    stop = {"flag": False}
-
     import signal
+    import threading
 
-    def on_sigint(signum, frame):
-        stop["flag"] = True
-
-    signal.signal(signal.SIGINT, on_sigint)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
     try:
-        run_realtime(station, 1.0, lambda: stop["flag"])
+        run_realtime(station, 1.0, stop.is_set)
     finally:
         station.close()
         session.close()
@@ -329,6 +326,17 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     return sitl_main(_sitl_config(args))
 
 
+def _zenoh_endpoint_args(p: argparse.ArgumentParser, purpose: str) -> None:
+    for flag, what in (("--zenoh-connect", "to connect to"), ("--zenoh-listen", "to listen on")):
+        p.add_argument(
+            flag,
+            action="append",
+            default=[],
+            metavar="ENDPOINT",
+            help=f"zenoh endpoint {what}{purpose}, e.g. tcp/127.0.0.1:7447",
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tiltswarm",
@@ -429,20 +437,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     st.add_argument("--duration", type=float, help="stop after this much simulation time [s]")
     st.add_argument("--swarm", default="tiltswarm", help="zenoh key prefix (lockstep clock)")
-    st.add_argument(
-        "--zenoh-connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="zenoh endpoint to connect to (lockstep), e.g. tcp/127.0.0.1:7447",
-    )
-    st.add_argument(
-        "--zenoh-listen",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="zenoh endpoint to listen on (lockstep)",
-    )
+    _zenoh_endpoint_args(st, " (lockstep)")
     st.set_defaults(func=_cmd_sitl)
 
     upp = sub.add_parser(
@@ -471,8 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     gsp.add_argument("mission", metavar="MISSION.toml", nargs="?", help="mission file")
     gsp.add_argument("--agents", help="comma-separated sysids whose nodes run here")
     gsp.add_argument("--no-supervisor", action="store_true", help="another process supervises")
-    gsp.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
-    gsp.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    _zenoh_endpoint_args(gsp, "")
     gsp.add_argument("--zenoh-mode", default="peer", help="peer or client (through a router)")
     gsp.add_argument("--log", metavar="DIR", help="write LOG/gs.mcap")
     gsp.add_argument("--summary-json", metavar="FILE", help="write the summary as JSON")

@@ -26,8 +26,10 @@ from __future__ import annotations
 
 import json
 import queue
+import select
 import threading
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 from tiltswarm.mavlink import CLOCK_MARKER_NAME, is_clock_marker, mav
@@ -65,8 +67,7 @@ def marker(step: int, time_ms: int):
     return mav.MAVLink_named_value_int_message(time_ms & 0xFFFFFFFF, MARKER_NAME, step)
 
 
-def is_marker(msg) -> bool:
-    return is_clock_marker(msg)
+is_marker = is_clock_marker
 
 
 @dataclass(frozen=True)
@@ -138,6 +139,21 @@ class ClockParticipant:
             self.last_step = g.step
             return g
 
+    def first_grant(self, timeout_s: float, meanwhile: Callable[[], None]) -> Grant | None:
+        """The first grant, calling ``meanwhile()`` every 0.1 s until it comes (a udpin peer
+        learns our address only from our datagrams: talk to it while the master waits).
+
+        Raises ``TimeoutError`` if none arrives in ``timeout_s`` of wall time.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            meanwhile()
+            try:
+                return self.next_grant(0.1)
+            except TimeoutError:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"{self.name}: no clock grant in {timeout_s} s") from None
+
     def ack(self, grant: Grant) -> None:
         self._pub.put(json.dumps({"step": grant.step, "phase": grant.phase}))
 
@@ -165,6 +181,34 @@ class MarkerTracker:
         """Every sender's marker ``step`` is in; ``step = -1``: every sender has been heard
         from (before step 0, when a udpin link learns its peers)."""
         return all(self.latest.get(s, -2) >= step for s in senders)
+
+    def collect(
+        self,
+        links: Sequence,
+        senders: Callable[[], Iterable[int]],
+        step: int,
+        timeout_s: float,
+        on_message: Callable | None = None,
+    ) -> list[int]:
+        """Read ``links`` (:class:`tiltswarm.mavlink.MavLink`) until every sender's marker
+        ``step`` is in, or ``timeout_s`` of wall time passes; returns the senders still missing.
+        ``senders()`` is asked again on each pass (a master may give up on one meanwhile);
+        ``on_message(link, msg)`` sees every message as it arrives."""
+        deadline = time.monotonic() + timeout_s
+        socks = [lk.sock for lk in links]
+        while True:
+            for lk in links:
+                for msg in lk.recv():
+                    if on_message is not None:
+                        on_message(lk, msg)
+                    self.add(msg)
+            expected = list(senders())
+            if self.complete(expected, step):
+                return []
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return [s for s in expected if self.latest.get(s, -2) < step]
+            select.select(socks, [], [], min(left, 0.05))
 
     def take(self) -> list:
         """Every pending message in (sender, arrival) order."""

@@ -134,17 +134,19 @@ class Topology:
     sigma: dict[int, float]
     reason: str = ""
 
+    def to_dict(self) -> dict:
+        """The JSON object of :meth:`encode` (also the ground-station log's record)."""
+        return {
+            "version": self.version,
+            "agents": list(self.agents),
+            "edges": [list(e) for e in self.edges],
+            "pinning": {str(k): v for k, v in self.pinning.items()},
+            "sigma": {str(k): v for k, v in self.sigma.items()},
+            "reason": self.reason,
+        }
+
     def encode(self) -> bytes:
-        return orjson.dumps(
-            {
-                "version": self.version,
-                "agents": list(self.agents),
-                "edges": [list(e) for e in self.edges],
-                "pinning": {str(k): v for k, v in self.pinning.items()},
-                "sigma": {str(k): v for k, v in self.sigma.items()},
-                "reason": self.reason,
-            }
-        )
+        return orjson.dumps(self.to_dict())
 
     @classmethod
     def decode(cls, data: bytes) -> Topology:
