@@ -374,7 +374,8 @@ def default_mission_doc() -> dict:
     1 pinned, the diamond then the triangle of Section 7.1 at 10 s with the leader switch
     (x-y offsets; the paper's attitude offsets of gamma = 2 rad are infeasible on an airframe
     and are left out), then, as in Section 7.3, a hardware fault on agent 4 at 25 s (a tilt
-    servo stuck: its vehicle lands) and the other five re-form. The vehicles take off from a
+    servo stuck: its vehicle lands) and the other five re-form; 45 s in all (a stuck servo is
+    noticed onboard only once it is commanded to move: 3-7 s in hover). The vehicles take off from a
     3 m circle around the diamond, so the formation law brings them in. Controller: the SPR
     lag k(s) = (s + 3) / (s + 1) on every channel, sigma from the SITL model (docs/formation.md).
     """
@@ -394,7 +395,7 @@ def default_mission_doc() -> dict:
         starts.append([round(3.0 * math.cos(a), 3), round(3.0 * math.sin(a), 3)])
     return {
         "name": "paper case study on the SITL",
-        "duration_s": 40.0,
+        "duration_s": 45.0,
         "law": {"form": "incremental", "sigma": "auto", "gain_margin": 2.0},
         "controller": dict.fromkeys(CHANNELS, k),
         "agents": [{"sysid": i + 1, "start": starts[i]} for i in range(n)],
