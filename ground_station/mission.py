@@ -373,9 +373,11 @@ def default_mission_doc() -> dict:
     """The paper's case study adapted to the SITL: six agents, the graph of eq. (38) with agent
     1 pinned, the diamond then the triangle of Section 7.1 at 10 s with the leader switch
     (x-y offsets; the paper's attitude offsets of gamma = 2 rad are infeasible on an airframe
-    and are left out), then, as in Section 7.3, a hardware fault on agent 4 at 25 s (a tilt
-    servo stuck: its vehicle lands) and the other five re-form; 45 s in all (a stuck servo is
-    noticed onboard only once it is commanded to move: 3-7 s in hover). The vehicles take off from a
+    and are left out), then, as in Section 7.3, a hardware fault on agent 4 at 25 s (its state
+    estimate freezes: the vehicle detects it in 0.2 s and descends blind) and the other five
+    re-form; 45 s in all. (A stuck tilt servo, the first choice, is benign at the hover tilt
+    and was noticed onboard after 1.5 s in one run, 7 s in another and not at all in a third.)
+    The vehicles take off from a
     3 m circle around the diamond, so the formation law brings them in. Controller: the SPR
     lag k(s) = (s + 3) / (s + 1) on every channel, sigma from the SITL model (docs/formation.md).
     """
@@ -409,7 +411,7 @@ def default_mission_doc() -> dict:
             {"t": 10.0, "name": "triangle", "offsets": triangle},
         ],
         "health": {"heartbeat_rate_hz": 10.0, "missed_heartbeats": 3},
-        "faults": [{"t": 25.0, "agent": 4, "kind": "tilt", "instance": 1}],
+        "faults": [{"t": 25.0, "agent": 4, "kind": "sensor"}],
     }
 
 

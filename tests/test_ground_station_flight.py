@@ -85,8 +85,8 @@ def test_default_mission_hardware_fault_excludes_agent_4(default_run):
     assert "lost" in topo[-1]["reason"]
     v4 = read_flight_log(log / "vehicle4.mcap")
     texts = [m.data["text"] for m in v4.topic("/vehicle/events")]
-    assert "mode LAND: hardware fault: tilt servo 1 stuck" in texts  # it landed itself
-    assert texts[-1] == "disarmed: landed"
+    assert "mode LAND: blind descent" in texts  # it came down by itself
+    assert texts[-1] == "disarmed: blind descent finished"
 
 
 def test_kill_and_link_drop(tmp_path):
