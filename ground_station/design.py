@@ -30,8 +30,9 @@ indented around that pole (:func:`ground_station.loci.sigma_star`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -162,6 +163,8 @@ class Design:
     model_source: str
     channels: dict[str, ChannelDesign] = field(default_factory=dict)
     _loops: dict = field(default_factory=dict, repr=False)
+    link_delay_s: float = 0.0  # simulated link latency in the loop delay [s]
+    warnings: tuple[str, ...] = ()  # said before take-off (slow or close to the limit)
 
     @property
     def settle_estimate_s(self) -> float:
@@ -201,6 +204,9 @@ class Design:
             "law": self.law,
             "dt_s": self.dt_s,
             "delay_steps": self.delay_steps,
+            "delay_s": self.delay_steps * self.dt_s,
+            "link_delay_s": self.link_delay_s,
+            "warnings": list(self.warnings),
             "sigma": self.sigma,
             "sigma_star": self.sigma_star,
             "gain_margin": self.gain_margin,
@@ -236,8 +242,11 @@ def design(mission: Mission, delay_steps: int | None = None) -> Design:
     """
     from ground_station.loci import PropertyError, sigma_star
 
+    link_delay_s = mission.links.loop_delay_s(mission.sysids)
     if delay_steps is None:
-        delay_steps = max(1, round(mission.delay_s / mission.control_period_s))
+        # the design delay plus the simulated link latency the loop will meet (telemetry
+        # down, neighbour outputs over zenoh, setpoints up: latency + jitter)
+        delay_steps = max(1, round((mission.delay_s + link_delay_s) / mission.control_period_s))
     source = mission.model or str(builtin_model_path())
     model = load_model(source)
     dt = mission.control_period_s
@@ -280,13 +289,15 @@ def design(mission: Mission, delay_steps: int | None = None) -> Design:
         if sigma >= s_star:
             raise DesignError(
                 f"law.sigma = {sigma:g} is not below sigma* = {s_star:.4g} "
-                f"(channel {limiting}): the formation would be unstable"
+                f"(channel {limiting}) with a loop delay of {delay_steps * dt * 1e3:.0f} ms"
+                + (f" ({link_delay_s * 1e3:.0f} ms of it link latency)" if link_delay_s else "")
+                + ": the formation would be unstable (delay margin too small)"
             )
     radii = {
         ch: spectral_radius(sigma * lams, *loops[ch], mission.law, delay_steps) for ch in CHANNELS
     }
     chans = {ch: ChannelDesign(ch, *found[ch], radii[ch]) for ch in CHANNELS}
-    return Design(
+    d = Design(
         mission.law,
         dt,
         delay_steps,
@@ -298,4 +309,25 @@ def design(mission: Mission, delay_steps: int | None = None) -> Design:
         source,
         chans,
         loops,
+        link_delay_s,
     )
+    return replace(d, warnings=_warnings(mission, d))
+
+
+def _warnings(mission: Mission, d: Design) -> tuple[str, ...]:
+    """What the pilot should hear before take-off: the loop is stable, but slow or close."""
+    out = []
+    if d.link_delay_s > 0:
+        out.append(
+            f"link latency adds {d.link_delay_s * 1e3:.0f} ms to the loop delay "
+            f"({d.delay_steps} periods in all): sigma* is {d.sigma_star:.3g}"
+        )
+    times = [t for t, _ in mission.formation] + [mission.duration_s]
+    shortest = min((b - a for a, b in pairwise(times)), default=math.inf)
+    if d.settle_estimate_s > shortest:
+        out.append(
+            f"delay margin too small for the mission: the slowest linear mode settles in "
+            f"{d.settle_estimate_s:.0f} s, longer than the shortest formation phase "
+            f"({shortest:g} s)"
+        )
+    return tuple(out)

@@ -25,6 +25,9 @@ Layout::
     [[faults]]   t = 25.0;  agent = 4;  kind = "tilt";  instance = 1;  duration_s = 0
                  # kind: kill (SIGKILL of the SITL), link (its MAVLink cut for duration_s),
                  # rotor / tilt / sensor (MAV_CMD_INJECT_FAILURE)
+    [links]      seed = 7;  mavlink = { loss_pct = 20 };  zenoh = { latency_ms = 50 }
+                 # simulated impairment of every link (tiltswarm.impair: loss, burst,
+                 # latency, jitter, reorder, blackouts; [links.agent.N]; [[links.partition]])
 
 Times are mission time: simulation seconds since the formation flight started (after every
 vehicle has taken off).
@@ -40,6 +43,9 @@ from pathlib import Path
 import numpy as np
 
 from ground_station.loci import GraphError, laplacian_from_adjacency, pinned_laplacian
+from tiltswarm.impair import LinkPlan, LinkSpecError
+
+NO_IMPAIRMENT = LinkPlan()
 
 CHANNELS = ("x", "y", "z", "phi", "theta", "psi")
 TOP_KEYS = {
@@ -55,6 +61,7 @@ TOP_KEYS = {
     "health",
     "faults",
     "duration_s",
+    "links",
 }
 FAULT_KINDS = ("kill", "link", "rotor", "tilt", "sensor")
 MIN_SEPARATION_M = 0.5
@@ -110,6 +117,7 @@ class Mission:
     delay_s: float = DEFAULT_DESIGN_DELAY_S
     connect_timeout_s: float = 20.0
     formation_names: tuple[str, ...] = ()
+    links: LinkPlan = NO_IMPAIRMENT
 
     @property
     def heartbeat_window_s(self) -> float:
@@ -318,6 +326,13 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
     swarm = doc.get("swarm", "tiltswarm")
     if not isinstance(swarm, str) or not swarm or "/" in swarm:
         raise MissionError(f"swarm: a non-empty name without '/', got {swarm!r}")
+    links = doc.get("links", {})
+    if not isinstance(links, dict):
+        raise MissionError("links: expected a table")
+    try:
+        plan = LinkPlan.from_mapping(links, ids)
+    except LinkSpecError as exc:
+        raise MissionError(str(exc)) from None
     m = Mission(
         name=str(doc.get("name", source)),
         swarm=swarm,
@@ -340,6 +355,7 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
         delay_s=delay_s,
         connect_timeout_s=connect_s,
         formation_names=tuple(n for _, _, n in forms),
+        links=plan,
     )
     try:
         m.pinned_laplacian()

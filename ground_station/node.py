@@ -31,6 +31,10 @@ from tiltswarm.swarm_keys import (
     topology_key,
 )
 
+#: A neighbour output older than this (ground-station time since it was delivered) is
+#: left out of the law: ten control periods at 50 Hz, three missed samples at 10 Hz.
+NEIGHBOUR_STALE_S = 0.3
+
 
 def controller_tf(mission: Mission):
     """The mission's diagonal K(s) as one python-control system."""
@@ -59,7 +63,14 @@ class NodeStep:
 
 class AgentNode:
     def __init__(
-        self, mission: Mission, design: Design, agent: int, session, link: VehicleLink, K=None
+        self,
+        mission: Mission,
+        design: Design,
+        agent: int,
+        session,
+        link: VehicleLink,
+        K=None,
+        clock=None,
     ) -> None:
         import zenoh
 
@@ -76,8 +87,23 @@ class AgentNode:
         self._offset_key: tuple[int, int] | None = None
         self._offset: tuple[float, ...] = ()
         self.rejected = 0  # neighbour / topology samples that did not decode
+        self.rejected_stale = 0  # neighbour outputs older than one already in hand
         self._lock = threading.Lock()
         self._outputs: dict[int, AgentOutput] = {}
+        #: step of the latest output that arrived from each agent (delivered or not: the
+        #: lockstep wait counts arrivals, the simulated impairment decides delivery)
+        self._arrived: dict[int, int] = {}
+        self._delivered_at: dict[int, float] = {}  # agent -> ground-station time
+        #: simulated impairment of the zenoh link from each other agent to this node, and
+        #: its clock ``() -> (ground-station time, mission time)``
+        self.clock = clock if clock is not None else (lambda: (0.0, 0.0))
+        plan = mission.links
+        self.impaired = {
+            j: il
+            for j in mission.sysids
+            if j != agent and (il := plan.zenoh_link(j, agent)) is not None
+        }
+        self.stale_neighbours: set[int] = set()
         self.topology: Topology | None = None
         self._topology_cv = threading.Condition(self._lock)
         self._pub = _reliable_publisher(session, output_key(mission.swarm, agent))
@@ -99,10 +125,31 @@ class AgentNode:
                 self.rejected += 1
             return
         with self._topology_cv:
-            prev = self._outputs.get(out.agent)
-            if prev is None or (out.step, out.time_s) >= (prev.step, prev.time_s):
-                self._outputs[out.agent] = out
+            self._arrived[out.agent] = max(self._arrived.get(out.agent, -1), out.step)
+            il = self.impaired.get(out.agent)
+            if il is None:
+                self._deliver(out, self.clock()[0])
+            else:
+                now, window = self.clock()
+                for o in il.offer(out, now, window):
+                    self._deliver(o, now)
             self._topology_cv.notify_all()
+
+    def _deliver(self, out: AgentOutput, now_s: float) -> None:
+        prev = self._outputs.get(out.agent)
+        if prev is None or (out.step, out.time_s) >= (prev.step, prev.time_s):
+            self._outputs[out.agent] = out
+            self._delivered_at[out.agent] = now_s
+        else:
+            self.rejected_stale += 1  # overtaken: an older output after a newer one
+
+    def release(self, now_s: float) -> None:
+        """Deliver the impaired zenoh outputs whose simulated latency has passed."""
+        with self._lock:
+            for il in self.impaired.values():
+                if il.queued:
+                    for o in il.due(now_s):
+                        self._deliver(o, now_s)
 
     def _on_topology(self, sample) -> None:
         try:
@@ -167,10 +214,7 @@ class AgentNode:
         return (
             topo is not None
             and topo.version >= version
-            and all(
-                (o := self._outputs.get(j)) is not None and o.step >= step
-                for j in self.neighbours(topo)
-            )
+            and all(self._arrived.get(j, -1) >= step for j in self.neighbours(topo))
         )
 
     def wait_ready(self, step: int, version: int, timeout_s: float) -> bool:
@@ -189,9 +233,18 @@ class AgentNode:
     def control(self, t_mission_s: float, reference) -> NodeStep | None:
         """u_i for the coming period from the latest inputs; None before telemetry."""
         meas = self.measured_output()
+        now = self.clock()[0]
+        self.release(now)
         with self._lock:
             topo = self.topology
-            outs = dict(self._outputs)
+            # a neighbour not heard from for NEIGHBOUR_STALE_S counts as absent (its last
+            # output would pull this agent towards where that neighbour used to be)
+            outs = {
+                j: o
+                for j, o in self._outputs.items()
+                if now - self._delivered_at.get(j, now) <= NEIGHBOUR_STALE_S
+            }
+            self.stale_neighbours = set(self._outputs) - set(outs)
         if meas is None or topo is None:
             return None
         y = meas[1]

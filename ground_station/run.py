@@ -32,7 +32,6 @@ def run_realtime(
     dt = station.mission.control_period_s
     links = station.links
     socks = [lk.link.sock for lk in links.values()]
-    seen = dict.fromkeys(links, -1)
     t_start = time.monotonic()
     k, aborted = 0, False
     while True:
@@ -53,10 +52,8 @@ def run_realtime(
                 lk.poll()
             if not station.flying_formation:
                 continue
-            for a, lk in links.items():
-                p = lk.state.latest.get("LOCAL_POSITION_NED")
-                if p is not None and p.time_boot_ms != seen[a]:
-                    seen[a] = p.time_boot_ms
+            for a in links:
+                if station.new_telemetry(a):
                     station.node_publish(a, k)
                     station.node_control(a)
                     station.processing_s.append(time.monotonic() - t_rx)
@@ -73,6 +70,7 @@ def run_lockstep(station: GroundStation, part: ClockParticipant, dead: Callable[
     mav_links = [lk.link for lk in links.values()]
     while grant is not None:
         expect = grant.expect.get(GCS_PARTICIPANT, list(by_sysid))
+        station.now_s = grant.time_s  # the impaired links receive at the granted time
         # a vehicle whose marker does not come is declared dead by the master: go on as it does
         tracker.collect(
             mav_links,
@@ -90,7 +88,10 @@ def run_lockstep(station: GroundStation, part: ClockParticipant, dead: Callable[
                 station.node_publish(a, grant.step)
             station.node_wait(grant.step)
             for a in station.nodes:
-                station.node_control(a)
+                # as in realtime: the law runs on a new measurement (a lost telemetry sample
+                # leaves the vehicle on its last setpoint instead of a step from a stale y)
+                if station.new_telemetry(a):
+                    station.node_control(a)
         ms = round(grant.time_s * 1000)
         for lk in links.values():
             lk.send(marker(grant.step, ms))

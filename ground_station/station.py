@@ -132,6 +132,21 @@ def gs_topics(agents) -> dict[str, tuple[str, dict]]:
             },
         ),
     )
+    topics["/gs/links"] = (
+        "tiltswarm.gs.Links",
+        _obj(
+            "simulated link impairment, cumulative per link (once a second)",
+            {
+                "links": {
+                    "type": "object",
+                    "description": "link name (mavlink/<agent>/up|down, zenoh/<j>-><i>) -> "
+                    "offered, delivered, lost_random, lost_burst, lost_blackout, "
+                    "lost_partition, delayed, reordered, loss_pct [%], mean_delay_ms [ms], "
+                    "delay_max_s [s]",
+                }
+            },
+        ),
+    )
     return topics
 
 
@@ -144,6 +159,8 @@ class _AgentSeq:
     hold_setpoint: tuple[float, ...] | None = None
     heartbeats_seen: int = 0  # HEARTBEATs / all messages already reported to the supervisor
     messages_seen: int = 0
+    stale: set[int] = field(default_factory=set)  # neighbours the node leaves out (silent)
+    law_stamp_ms: int = -1  # telemetry stamp the law last ran on
 
 
 @dataclass
@@ -191,10 +208,26 @@ class GroundStation:
         self.links = {a: VehicleLink(urls[a], a) for a in self.local}
         for lk in self.links.values():
             lk.send_heartbeats = False  # tick() beats on the ground-station clock
+        #: simulated link impairment, applied here at both ends of each vehicle's link
+        #: (telemetry as it arrives, commands and setpoints as they leave) and at each
+        #: node's receiving end of the zenoh links
+        self.impaired: dict[str, object] = {}
+        plan = m.links
+        for a, lk in self.links.items():
+            lk.link.impair_clock = self.link_clock
+            lk.link.impair_rx = plan.mavlink_link(a, "down")
+            lk.link.impair_tx = plan.mavlink_link(a, "up")
+            for il in (lk.link.impair_rx, lk.link.impair_tx):
+                if il is not None:
+                    self.impaired[il.name] = il
         K = controller_tf(m)
         self.nodes = {
-            a: AgentNode(m, self.design, a, self.session, self.links[a], K) for a in self.local
+            a: AgentNode(m, self.design, a, self.session, self.links[a], K, self.link_clock)
+            for a in self.local
         }
+        for n in self.nodes.values():
+            self.impaired.update({il.name: il for il in n.impaired.values()})
+        self._last_links_log = -math.inf
         self.seq = {a: _AgentSeq() for a in self.local}
         self.supervisor = (
             Supervisor(m, self.design.sigma, self.design.check) if self.supervise else None
@@ -255,6 +288,15 @@ class GroundStation:
             self._remote[out.agent] = out
 
     # ---------------------------------------------------------------- helpers
+    def link_clock(self) -> tuple[float, float]:
+        """Clock of the simulated link impairment: (ground-station time for latency,
+        mission time for blackouts and partitions)."""
+        return self.now_s, self.t_mission_s
+
+    def link_stats(self) -> dict[str, dict]:
+        """Per impaired link: what the impairment did (tiltswarm.impair.LinkStats)."""
+        return {name: il.stats.to_dict() for name, il in sorted(self.impaired.items())}
+
     @property
     def t_mission_s(self) -> float:
         return -math.inf if self.t0_s is None else self.now_s - self.t0_s
@@ -319,6 +361,11 @@ class GroundStation:
         if not self.lockstep:  # under lockstep the driver hands over each step's messages
             for lk in self.links.values():
                 lk.poll()
+        for lk in self.links.values():
+            lk.link.flush()  # impaired commands / setpoints whose latency has passed
+        if self._log is not None and self.impaired and now_s - self._last_links_log >= 1.0:
+            self._last_links_log = now_s
+            self._log.write("/gs/links", self._ns(), {"links": self.link_stats()})
         if now_s - self._last_hb_sent >= GCS_HEARTBEAT_S - 1e-9:
             for lk in self.links.values():
                 lk.heartbeat()
@@ -465,6 +512,16 @@ class GroundStation:
     def flying_formation(self) -> bool:
         return self.stage is Stage.FORMATION
 
+    def new_telemetry(self, a: int) -> bool:
+        """A LOCAL_POSITION_NED of vehicle ``a`` newer than the last one the law ran on
+        (marks it as used)."""
+        p = self.links[a].state.latest.get("LOCAL_POSITION_NED")
+        s = self.seq[a]
+        if p is None or p.time_boot_ms == s.law_stamp_ms:
+            return False
+        s.law_stamp_ms = p.time_boot_ms
+        return True
+
     def node_publish(self, a: int, step: int) -> None:
         """Node ``a`` puts its output (with its vehicle's health) on zenoh."""
         age = math.inf
@@ -487,6 +544,13 @@ class GroundStation:
         node, lk, s = self.nodes[a], self.links[a], self.seq[a]
         was_flying = node.topology is not None and node.topology.sigma.get(a, 0.0) > 0
         res = node.control(tm, r)
+        if node.stale_neighbours != s.stale:
+            gone, back = node.stale_neighbours - s.stale, s.stale - node.stale_neighbours
+            if gone:
+                self._event("stale", f"node {a}: no output from {sorted(gone)}: left out", a)
+            if back:
+                self._event("fresh", f"node {a}: outputs from {sorted(back)} again", a)
+            s.stale = set(node.stale_neighbours)
         if res is None:
             return
         flying = res.sigma > 0

@@ -8,7 +8,10 @@ Publishes: :class:`~tiltswarm.swarm_keys.Topology` decisions (the caller puts th
 
 An agent is *lost* when any of these holds (the first one found is the reason):
 
-- no HEARTBEAT for ``missed_heartbeats / heartbeat_rate_hz`` seconds (the mission's window);
+- the link silent - no HEARTBEAT nor any other message - for ``missed_heartbeats /
+  heartbeat_rate_hz`` seconds (the mission's window: a random loss of a few heartbeats on a
+  lossy link is not a loss while the telemetry streams get through);
+- no HEARTBEAT (which carries the status) for three windows while other messages arrive;
 - its vehicle reports ``system_status`` EMERGENCY (hardware fault) or CRITICAL (a failsafe);
 - its node's liveliness token is gone;
 - its vehicle left OFFBOARD (it is not flying the formation law any more).
@@ -34,6 +37,9 @@ from tiltswarm.swarm_keys import Topology
 
 MAV_STATE_ACTIVE, MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY = 4, 5, 6
 MODE_OFFBOARD = 3
+#: Telemetry that keeps coming while the HEARTBEATs (with the vehicle's status) do not: lost
+#: after this many windows.
+HEARTBEAT_WINDOWS = 3
 
 
 @dataclass
@@ -118,9 +124,12 @@ class Supervisor:
 
     def _fault(self, h: AgentHealth, now_s: float) -> str | None:
         window = self.mission.heartbeat_window_s
-        if now_s - h.last_heartbeat_s > window:
+        if now_s - h.last_heard_s > window:
+            since = now_s - h.last_heard_s
+            return f"link silent: nothing for {since:.2f} s (window {window:.2f} s)"
+        if now_s - h.last_heartbeat_s > HEARTBEAT_WINDOWS * window:
             since = now_s - h.last_heartbeat_s
-            return f"heartbeat: none for {since:.2f} s (window {window:.2f} s)"
+            return f"heartbeat: none for {since:.2f} s while other messages arrive"
         if h.system_status == MAV_STATE_EMERGENCY:
             return "vehicle EMERGENCY (hardware fault)"
         if h.system_status == MAV_STATE_CRITICAL:

@@ -45,6 +45,8 @@ class VehicleState:
     params: dict[str, float] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
     heartbeat_wall_s: float = -math.inf
+    #: stamped messages that arrived after a newer one of their type (kept out of latest)
+    out_of_order: int = 0
     #: every message of the types named in ``VehicleLink(history=...)``, in arrival order
     history: dict[str, list] = field(default_factory=dict)
 
@@ -97,6 +99,12 @@ class VehicleLink:
         """Take one message from the vehicle into :attr:`state`."""
         st = self.state
         t = m.get_type()
+        prev = st.latest.get(t)
+        stamp = getattr(m, "time_boot_ms", None)
+        if prev is not None and stamp is not None and 0 < prev.time_boot_ms - stamp < 10_000:
+            st.out_of_order += 1  # overtaken on the way: older than the one in hand
+            st.counts[t] = st.counts.get(t, 0) + 1
+            return
         st.latest[t] = m
         st.counts[t] = st.counts.get(t, 0) + 1
         if t in st.history:

@@ -153,6 +153,7 @@ class MavlinkServer:
         self._pos_target: Setpoint6 | None = None
         self._pos_follow = (False, False, False, False)  # x, y, z, yaw follow the estimate
         self._att_target: tuple[float, float, float] | None = None
+        self._last_stamp: dict[tuple, int] = {}  # (kind, sender) -> last setpoint stamp [ms]
         self._text_queue: list[tuple[int, str]] = []
         self.telemetry = Telemetry()
 
@@ -303,7 +304,24 @@ class MavlinkServer:
         self.fc.rejected_setpoints += 1
         self.fc.last_rejection = f"setpoint rejected: {what}"
 
+    def _out_of_order(self, kind: str, msg) -> bool:
+        """A setpoint older than the last one of its kind from the same sender (overtaken on
+        a reordering link) is refused; a jump back of more than 10 s is a sender restart."""
+        key = (kind, msg.get_srcSystem(), msg.get_srcComponent())
+        stamp = msg.time_boot_ms
+        last = self._last_stamp.get(key)
+        if stamp > 0 and last is not None and 0 < last - stamp < 10_000:
+            self._bad_setpoint(
+                f"{msg.get_type()} stamped {stamp} ms after one stamped {last} ms",
+                "setpoint: out of order",
+            )
+            return True
+        self._last_stamp[key] = stamp
+        return False
+
     def _position_target(self, msg, reply: Send, now_s: float) -> None:
+        if self._out_of_order("position", msg):
+            return
         if msg.coordinate_frame != mav.MAV_FRAME_LOCAL_NED:
             self._bad_setpoint(
                 f"frame {msg.coordinate_frame} (only MAV_FRAME_LOCAL_NED)",
@@ -350,6 +368,8 @@ class MavlinkServer:
         self._publish_setpoint()
 
     def _attitude_target(self, msg, reply: Send, now_s: float) -> None:
+        if self._out_of_order("attitude", msg):
+            return
         if msg.type_mask & mav.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
             self._att_target = None
             return

@@ -96,7 +96,7 @@ def test_kill_and_link_drop(tmp_path):
     cut, kill = summary["losses"]
     window = mission.heartbeat_window_s + mission.control_period_s
     # the link cut: excluded within the window, re-admitted once the link is back (25 s)
-    assert cut["agent"] == 2 and cut["reason"].startswith("heartbeat")
+    assert cut["agent"] == 2 and cut["reason"].startswith("link silent")
     assert cut["detect_latency_s"] <= window + 1e-6
     assert 25.0 < cut["t_rejoined_s"] <= 25.0 + 2.0
     # kill -9: detected within the heartbeat window plus one control period; five re-form

@@ -150,6 +150,11 @@ class MavLink:
             self.mav.signing.timestamp = signing_timestamp()
         self.stats = LinkStats()
         self.cut = False  # link-cut fault: drop everything both ways
+        #: simulated impairment (tiltswarm.impair) of what we receive / send, and its clock
+        #: ``() -> (now_s, window_s)``; the lockstep clock's markers are never impaired
+        self.impair_rx = None
+        self.impair_tx = None
+        self.impair_clock = None
 
     @property
     def signing(self) -> bool:
@@ -174,6 +179,20 @@ class MavLink:
         self.mav.total_bytes_sent += len(buf)
         if self.cut and not is_clock_marker(msg):
             return
+        if self.impair_tx is not None and not is_clock_marker(msg):
+            now, window = self.impair_clock()
+            for b in self.impair_tx.offer(buf, now, window):
+                self._sendto(b)
+            return
+        self._sendto(buf)
+
+    def flush(self) -> None:
+        """Send the impaired messages whose (simulated) latency has passed."""
+        if self.impair_tx is not None and self.impair_tx.queued:
+            for b in self.impair_tx.due(self.impair_clock()[0]):
+                self._sendto(b)
+
+    def _sendto(self, buf: bytes) -> None:
         for peer in self.peers:
             try:
                 self.sock.sendto(buf, peer)
@@ -206,7 +225,18 @@ class MavLink:
                 if len(self.peers) >= _MAX_PEERS:
                     self.peers.pop(0)
                 self.peers.append(addr)
-            out.extend(self._parse(data))
+            msgs = self._parse(data)
+            if self.impair_rx is None:
+                out.extend(msgs)
+                continue
+            now, window = self.impair_clock()
+            for m in msgs:
+                if is_clock_marker(m):
+                    out.append(m)
+                else:
+                    out.extend(self.impair_rx.offer(m, now, window))
+        if self.impair_rx is not None and self.impair_rx.queued:
+            out.extend(self.impair_rx.due(self.impair_clock()[0]))
         return out
 
     def _parse(self, data: bytes) -> list:
