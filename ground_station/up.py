@@ -4,7 +4,8 @@ Starts one ``tiltswarm sitl`` per mission agent (each on a free loopback UDP por
 start position, logging to ``LOG/vehicle<N>.mcap``), a zenoh peer session on a free loopback
 TCP port, the ground station (nodes + supervisor, ``LOG/gs.mcap``) and, with
 ``--clock lockstep``, the clock master; flies the mission; lands; stops every process (also on
-Ctrl-C, after landing); writes the summary and the figures.
+Ctrl-C, after landing); writes the summary and the figures. ``zenoh_auth`` (``--zenoh-auth``)
+protects the session and goes to the vehicles with ``--zenoh-connect``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from ground_station.summary import summarize, table, write_json
 from sitl.launch import free_tcp_port, free_udp_port, sitl_argv
 from sitl.process import parse_clock
 from tiltswarm.lockstep import ClockMaster, ClockParticipant
-from tiltswarm.zenoh_util import open_session
+from tiltswarm.zenoh_util import ZenohAuth, open_session
 
 #: Lockstep: a vehicle that has not acknowledged a step in this much wall time is dead.
 ACK_TIMEOUT_S = 3.0
@@ -38,7 +39,9 @@ class UpResult:
     returncodes: dict[int, int | None]
 
 
-def _start_vehicles(mission: Mission, clock: str, log_dir: Path, endpoint: str, seed: int):
+def _start_vehicles(
+    mission: Mission, clock: str, log_dir: Path, endpoint: str, seed: int, auth_file=None
+):
     procs, agents = {}, []
     for a in mission.agents:
         port = free_udp_port()
@@ -51,6 +54,8 @@ def _start_vehicles(mission: Mission, clock: str, log_dir: Path, endpoint: str, 
         ]
         if clock == "lockstep":
             extra += ["--zenoh-connect", endpoint]
+            if auth_file is not None:
+                extra += ["--zenoh-auth", str(auth_file)]
         out = open(log_dir / f"vehicle{a.sysid}.out", "wb")  # noqa: SIM115 (closed in _stop)
         procs[a.sysid] = (
             subprocess.Popen(
@@ -88,6 +93,7 @@ def up(
     seed: int = 0,
     the_design: Design | None = None,
     echo=print,
+    zenoh_auth: ZenohAuth | None = None,
 ) -> UpResult:
     kind, speed = parse_clock(clock)
     log_dir = Path(log_dir)
@@ -98,9 +104,16 @@ def up(
         f"(limiting channel {d.limiting_channel}), slowest linear mode 2 % in "
         f"{d.settle_estimate_s:.2f} s"
     )
+    for w in d.warnings:
+        echo(f"design warning: {w}")
+    if mission.links.active:
+        echo(f"simulated link impairment: {mission.links.describe()}")
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    session = open_session(listen=[endpoint])
-    procs, flown = _start_vehicles(mission, kind, log_dir, endpoint, seed)
+    if zenoh_auth is not None and zenoh_auth.source is None:
+        raise ValueError("zenoh_auth: the vehicles need the file it was loaded from (source)")
+    session = open_session(listen=[endpoint], auth=zenoh_auth)
+    auth_file = zenoh_auth.source if zenoh_auth is not None else None
+    procs, flown = _start_vehicles(mission, kind, log_dir, endpoint, seed, auth_file)
     stop_flag = threading.Event()
     old = signal.getsignal(signal.SIGINT)
 

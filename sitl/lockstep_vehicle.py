@@ -22,7 +22,7 @@ def run_lockstep(vehicle) -> None:
     cfg = vehicle.cfg
     if not cfg.zenoh_connect and not cfg.zenoh_listen:
         raise ValueError("--clock lockstep needs --zenoh-connect or --zenoh-listen")
-    session = open_session(cfg.zenoh_listen, cfg.zenoh_connect)
+    session = open_session(cfg.zenoh_listen, cfg.zenoh_connect, auth=cfg.zenoh_auth)
     name = f"vehicle/{cfg.sysid}"
     part = ClockParticipant(session, cfg.swarm, name, phase=0)
     tracker = MarkerTracker()

@@ -32,6 +32,7 @@ from tiltswarm.flightlog import VEHICLE_TOPICS, FlightLogWriter
 from tiltswarm.mavlink import MavLink, mav
 from tiltswarm.params import ParamError, ParamTable
 from tiltswarm.rotation import euler_from_quat
+from tiltswarm.zenoh_util import ZenohAuth
 
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 
@@ -99,6 +100,7 @@ class VehicleConfig:
     swarm: str = "tiltswarm"
     zenoh_connect: list[str] = field(default_factory=list)
     zenoh_listen: list[str] = field(default_factory=list)
+    zenoh_auth: ZenohAuth | None = None  # --zenoh-auth (lockstep clock session)
 
 
 def parse_clock(text: str) -> tuple[str, float]:

@@ -2,6 +2,7 @@
 
 import math
 from dataclasses import replace
+from itertools import pairwise
 
 import pytest
 
@@ -71,7 +72,7 @@ def test_latency_with_jitter_keeps_order_unless_reordering():
     out = _run(ImpairedLink("z", replace(spec, reorder_pct=10.0, reorder_ms=100.0), seed=2), 2000)
     order = [m for _, m in out]
     assert sorted(order) == list(range(2000))  # nothing lost
-    overtaken = sum(1 for x, y in zip(order, order[1:], strict=False) if y < x)
+    overtaken = sum(1 for x, y in pairwise(order) if y < x)
     assert 100 < overtaken < 300
 
 

@@ -160,10 +160,38 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_mission(path):
-    from ground_station.mission import default_mission, load_mission
+def _load_mission(path, links=()):
+    """The mission file (or the built-in mission), with ``--link`` items over its [links]."""
+    from dataclasses import replace
 
-    return default_mission() if path is None else load_mission(path)
+    from ground_station.mission import default_mission, load_mission
+    from tiltswarm.impair import LinkSpecError
+
+    m = default_mission() if path is None else load_mission(path)
+    if links:
+        try:
+            m = replace(m, links=m.links.with_cli(links, m.sysids))
+        except LinkSpecError as exc:
+            raise CliError(str(exc)) from None
+    return m
+
+
+def _link_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--link",
+        action="append",
+        default=[],
+        metavar="WHICH:SPEC",
+        help="simulated link impairment over the mission's [links] (repeatable): WHICH is all, "
+        "mavlink, zenoh or an agent id; SPEC e.g. loss=20,burst=2:30,latency=200,jitter=50,"
+        "reorder=5,blackout=22+3 (percent, ms, mission seconds)",
+    )
+
+
+def _zenoh_auth(args: argparse.Namespace):
+    from tiltswarm.zenoh_util import zenoh_auth_from
+
+    return zenoh_auth_from(args.zenoh_auth)
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
@@ -171,7 +199,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
     from sitl.process import parse_clock
 
     parse_clock(args.clock)
-    mission = _load_mission(args.mission)
+    auth = _zenoh_auth(args)
+    mission = _load_mission(args.mission, args.link)
     res = up(
         mission,
         args.clock,
@@ -179,6 +208,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         args.summary_json,
         None if args.no_figures else Path(args.figures or Path(args.log) / "figures"),
         args.seed,
+        zenoh_auth=auth,
     )
     if not res.summary["completed"]:
         print(f"tiltswarm: mission not completed: {res.summary['failure']}", file=sys.stderr)
@@ -193,7 +223,8 @@ def _cmd_gs(args: argparse.Namespace) -> int:
     from ground_station.summary import summarize, table, write_json
     from tiltswarm.zenoh_util import open_session
 
-    mission = _load_mission(args.mission)
+    auth = _zenoh_auth(args)
+    mission = _load_mission(args.mission, args.link)
     agents = None
     if args.agents:
         try:
@@ -201,7 +232,7 @@ def _cmd_gs(args: argparse.Namespace) -> int:
         except ValueError:
             raise CliError(f"--agents {args.agents!r}: expected sysids like 1,2,3") from None
     d = design(mission)
-    session = open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_mode)
+    session = open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_mode, auth)
     station = GroundStation(
         mission,
         d,
@@ -317,6 +348,7 @@ def _sitl_config(args: argparse.Namespace):
         swarm=args.swarm,
         zenoh_connect=args.zenoh_connect,
         zenoh_listen=args.zenoh_listen,
+        zenoh_auth=_zenoh_auth(args),
     )
 
 
@@ -335,6 +367,17 @@ def _zenoh_endpoint_args(p: argparse.ArgumentParser, purpose: str) -> None:
             metavar="ENDPOINT",
             help=f"zenoh endpoint {what}{purpose}, e.g. tcp/127.0.0.1:7447",
         )
+    _zenoh_auth_arg(p)
+
+
+def _zenoh_auth_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--zenoh-auth",
+        metavar="FILE",
+        help="zenoh user/password authentication: USER:PASSWORD lines (the first is this "
+        "process's, all are accepted from peers) or a .toml with user, password, "
+        "dictionary_file; default $TILTSWARM_ZENOH_AUTH, else none",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -454,6 +497,8 @@ def build_parser() -> argparse.ArgumentParser:
     upp.add_argument("--figures", metavar="DIR", help="figure folder (default LOG/figures)")
     upp.add_argument("--no-figures", action="store_true", help="write no figures")
     upp.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the vehicles")
+    _zenoh_auth_arg(upp)
+    _link_arg(upp)
     upp.set_defaults(func=_cmd_up)
 
     gsp = sub.add_parser(
@@ -470,6 +515,7 @@ def build_parser() -> argparse.ArgumentParser:
     gsp.add_argument("--zenoh-mode", default="peer", help="peer or client (through a router)")
     gsp.add_argument("--log", metavar="DIR", help="write LOG/gs.mcap")
     gsp.add_argument("--summary-json", metavar="FILE", help="write the summary as JSON")
+    _link_arg(gsp)
     gsp.set_defaults(func=_cmd_gs)
 
     an = sub.add_parser(

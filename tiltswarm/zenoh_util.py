@@ -4,12 +4,124 @@ Endpoints are zenoh locators such as ``tcp/127.0.0.1:7447``. Peers find each oth
 through the endpoints they are given (``connect``) or offer (``listen``); multicast scouting is
 off so that a test or a swarm never picks up a stranger on the LAN. To go through a zenoh
 router instead, give the router's endpoint as ``connect`` and ``mode="client"``.
+
+Access control (:class:`ZenohAuth`, ``--zenoh-auth FILE``): zenoh's user/password
+authentication, ``transport/auth/usrpwd/{user,password,dictionary_file}``. A session with it
+presents ``user``/``password`` to every peer it opens a link to and accepts a link only from a
+peer whose ``user:password`` is a line of its ``dictionary_file``; a session without it cannot
+link to one with it in either direction (checked with eclipse-zenoh 1.10), so a stranger on the
+network neither hears the swarm nor talks to it.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+#: Environment variable naming the credentials file when ``--zenoh-auth`` is not given.
+AUTH_ENV = "TILTSWARM_ZENOH_AUTH"
+
+
+@dataclass(frozen=True)
+class ZenohAuth:
+    """Credentials of this process (``user``, ``password``) and the file of the
+    ``user:password`` lines it accepts from peers (``dictionary_file``); ``source`` is the
+    file they were read from, to hand to child processes. The password is kept out of
+    ``repr``."""
+
+    user: str
+    password: str = field(repr=False)
+    dictionary_file: Path
+    source: Path | None = None
+
+    def json5(self) -> dict[str, str]:
+        """The ``key -> json5`` entries of the zenoh configuration."""
+        return {
+            "transport/auth/usrpwd/user": json.dumps(self.user),
+            "transport/auth/usrpwd/password": json.dumps(self.password),
+            "transport/auth/usrpwd/dictionary_file": json.dumps(str(self.dictionary_file)),
+        }
+
+
+def _read_text(path: Path, what: str) -> str:
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ValueError(f"{what} {str(path)!r}: no such file") from None
+    except IsADirectoryError:
+        raise ValueError(f"{what} {str(path)!r}: is a directory, not a file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{what} {str(path)!r}: cannot read it: {type(exc).__name__}") from None
+
+
+def _credential_lines(path: Path, what: str) -> list[tuple[str, str]]:
+    """The ``(user, password)`` of every non-blank line, checked the way zenoh reads its
+    dictionary file (split at the first ``:``, both parts non-empty; no comments). Errors name
+    the line, never its content."""
+    pairs = []
+    for n, raw in enumerate(_read_text(path, what).splitlines(), 1):
+        line = raw.strip()
+        if not line:
+            continue
+        user, sep, password = line.partition(":")
+        if not sep or not user or not password:
+            raise ValueError(
+                f"{what} {str(path)!r} line {n}: expected USER:PASSWORD "
+                "(non-empty user and password, no comments)"
+            )
+        pairs.append((user, password))
+    if not pairs:
+        raise ValueError(f"{what} {str(path)!r}: no USER:PASSWORD line")
+    return pairs
+
+
+def load_zenoh_auth(path: Path | str) -> ZenohAuth:
+    """Credentials from a file, in one of two forms.
+
+    ``NAME.toml``: ``user = "..."``, ``password = "..."``, ``dictionary_file = "..."`` (the
+    accepted ``user:password`` lines; a relative path is relative to the TOML file).
+
+    Any other name: ``user:password`` lines (zenoh's dictionary format); the first line is this
+    process's credentials and the whole file is the dictionary, so one file shared by every
+    process of the swarm is enough.
+
+    Raises ``ValueError`` naming the file and what is wrong with it.
+    """
+    path = Path(path)
+    what = "--zenoh-auth"
+    if path.suffix.lower() != ".toml":
+        user, password = _credential_lines(path, what)[0]
+        return ZenohAuth(user, password, path.resolve(), path.resolve())
+    import tomllib
+
+    try:
+        doc = tomllib.loads(_read_text(path, what))
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{what} {str(path)!r}: not valid TOML: {exc}") from None
+    unknown = sorted(set(doc) - {"user", "password", "dictionary_file"})
+    if unknown:
+        raise ValueError(f"{what} {str(path)!r}: unknown key {unknown[0]!r}")
+    for key in ("user", "password", "dictionary_file"):
+        if not isinstance(doc.get(key), str) or not doc[key]:
+            raise ValueError(f"{what} {str(path)!r}: {key} must be a non-empty string")
+    if ":" in doc["user"]:
+        raise ValueError(f"{what} {str(path)!r}: user must not contain ':'")
+    dictionary = Path(doc["dictionary_file"])
+    if not dictionary.is_absolute():
+        dictionary = path.parent / dictionary
+    _credential_lines(dictionary, f"{what} {str(path)!r}: dictionary_file")
+    return ZenohAuth(doc["user"], doc["password"], dictionary.resolve(), path.resolve())
+
+
+def zenoh_auth_from(path: Path | str | None) -> ZenohAuth | None:
+    """``load_zenoh_auth(path)``; without a path, the file named by ``$TILTSWARM_ZENOH_AUTH``
+    (unset or empty: no authentication)."""
+    if path is None:
+        path = os.environ.get(AUTH_ENV) or None
+    return None if path is None else load_zenoh_auth(path)
 
 
 def session_config(
@@ -17,8 +129,10 @@ def session_config(
     connect: Sequence[str] = (),
     mode: str = "peer",
     extra_json5: dict[str, str] | None = None,
+    auth: ZenohAuth | None = None,
 ):
-    """A ``zenoh.Config`` for the given endpoints (``extra_json5``: more ``key -> json5``)."""
+    """A ``zenoh.Config`` for the given endpoints (``extra_json5``: more ``key -> json5``;
+    ``auth``: user/password authentication, none by default)."""
     import zenoh
 
     if mode not in ("peer", "client"):
@@ -34,12 +148,22 @@ def session_config(
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/gossip/enabled", "true")
+    if auth is not None:
+        # zenoh reports a bad dictionary only when the session opens, and less clearly
+        _credential_lines(Path(auth.dictionary_file), "zenoh dictionary_file")
+        for k, v in auth.json5().items():
+            c.insert_json5(k, v)
     for k, v in (extra_json5 or {}).items():
         c.insert_json5(k, v)
     return c
 
 
-def open_session(listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "peer"):
+def open_session(
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    mode: str = "peer",
+    auth: ZenohAuth | None = None,
+):
     import zenoh
 
-    return zenoh.open(session_config(listen, connect, mode))
+    return zenoh.open(session_config(listen, connect, mode, auth=auth))
