@@ -244,7 +244,8 @@ class AgentNode:
                 for j, o in self._outputs.items()
                 if now - self._delivered_at.get(j, now) <= NEIGHBOUR_STALE_S
             }
-            self.stale_neighbours = set(self._outputs) - set(outs)
+            silent = set(self._outputs) - set(outs)
+            self.stale_neighbours = set(self.neighbours(topo)) & silent if topo else silent
         if meas is None or topo is None:
             return None
         y = meas[1]

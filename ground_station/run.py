@@ -50,6 +50,8 @@ def run_realtime(
             station.now_s = (time.monotonic() - t_start) * speed
             for lk in links.values():
                 lk.poll()
+            if station.supervisor is not None:
+                station.observe()  # stamped on arrival, not at the next tick
             if not station.flying_formation:
                 continue
             for a in links:
@@ -66,7 +68,10 @@ def run_lockstep(station: GroundStation, part: ClockParticipant, dead: Callable[
     by_sysid = {lk.target: lk for lk in links.values()}
     tracker = MarkerTracker()
     part.hello()
-    grant = part.first_grant(FIRST_GRANT_WAIT_S, lambda: [lk.heartbeat() for lk in links.values()])
+    # the vehicles learn where we are from these (clock start-up: not impaired)
+    grant = part.first_grant(
+        FIRST_GRANT_WAIT_S, lambda: [lk.heartbeat(impair=False) for lk in links.values()]
+    )
     mav_links = [lk.link for lk in links.values()]
     while grant is not None:
         expect = grant.expect.get(GCS_PARTICIPANT, list(by_sysid))

@@ -135,7 +135,8 @@ def gs_topics(agents) -> dict[str, tuple[str, dict]]:
     topics["/gs/links"] = (
         "tiltswarm.gs.Links",
         _obj(
-            "simulated link impairment, cumulative per link (once a second)",
+            "simulated link impairment per link and refused inputs per agent, cumulative "
+            "(once a second and at the end)",
             {
                 "links": {
                     "type": "object",
@@ -143,7 +144,13 @@ def gs_topics(agents) -> dict[str, tuple[str, dict]]:
                     "offered, delivered, lost_random, lost_burst, lost_blackout, "
                     "lost_partition, delayed, reordered, loss_pct [%], mean_delay_ms [ms], "
                     "delay_max_s [s]",
-                }
+                },
+                "rejected": {
+                    "type": "object",
+                    "description": "agent -> inputs refused by reason (mavlink_bad_frames, "
+                    "mavlink_bad_signature, telemetry_out_of_order, zenoh_undecodable, "
+                    "zenoh_overtaken), cumulative",
+                },
             },
         ),
     )
@@ -183,6 +190,7 @@ class GroundStation:
     log_path: Path | None = None
     kill_hook: Callable[[int], None] | None = None
     lockstep: bool = False
+    signing_key: bytes | None = None  # MAVLink 2 signing secret shared with the vehicles
     samples: list[Sample] = field(default_factory=list)
     events: list[dict] = field(default_factory=list)
     injected: dict[int, float] = field(default_factory=dict)  # agent -> fault time
@@ -205,7 +213,7 @@ class GroundStation:
         if unknown:
             raise ValueError(f"--agents: {unknown} not in the mission ({m.sysids})")
         urls = {a.sysid: a.mavlink for a in m.agents}
-        self.links = {a: VehicleLink(urls[a], a) for a in self.local}
+        self.links = {a: VehicleLink(urls[a], a, signing_key=self.signing_key) for a in self.local}
         for lk in self.links.values():
             lk.send_heartbeats = False  # tick() beats on the ground-station clock
         #: simulated link impairment, applied here at both ends of each vehicle's link
@@ -297,6 +305,26 @@ class GroundStation:
         """Per impaired link: what the impairment did (tiltswarm.impair.LinkStats)."""
         return {name: il.stats.to_dict() for name, il in sorted(self.impaired.items())}
 
+    def _log_links(self) -> None:
+        self._last_links_log = self.now_s
+        self._log.write(
+            "/gs/links", self._ns(), {"links": self.link_stats(), "rejected": self.rejected()}
+        )
+
+    def rejected(self) -> dict[str, dict[str, int]]:
+        """Per agent: inputs this ground station refused (cumulative), by reason."""
+        out = {}
+        for a, lk in self.links.items():
+            node = self.nodes.get(a)
+            out[str(a)] = {
+                "mavlink_bad_frames": lk.link.stats.bad_frames,
+                "mavlink_bad_signature": lk.link.stats.bad_signature,
+                "telemetry_out_of_order": lk.state.out_of_order,
+                "zenoh_undecodable": node.rejected if node else 0,
+                "zenoh_overtaken": node.rejected_stale if node else 0,
+            }
+        return out
+
     @property
     def t_mission_s(self) -> float:
         return -math.inf if self.t0_s is None else self.now_s - self.t0_s
@@ -363,15 +391,14 @@ class GroundStation:
                 lk.poll()
         for lk in self.links.values():
             lk.link.flush()  # impaired commands / setpoints whose latency has passed
-        if self._log is not None and self.impaired and now_s - self._last_links_log >= 1.0:
-            self._last_links_log = now_s
-            self._log.write("/gs/links", self._ns(), {"links": self.link_stats()})
+        if self._log is not None and now_s - self._last_links_log >= 1.0:
+            self._log_links()
         if now_s - self._last_hb_sent >= GCS_HEARTBEAT_S - 1e-9:
             for lk in self.links.values():
                 lk.heartbeat()
             self._last_hb_sent = now_s
         if self.supervisor is not None:
-            self._observe()
+            self.observe()
             if self.supervisor.topology.version == 0 and self._last_topology_put == -math.inf:
                 self._publish_topology(self.supervisor.topology)
             elif now_s - self._last_topology_put >= 1.0:  # for nodes that join late
@@ -388,7 +415,9 @@ class GroundStation:
             self.stage = Stage.DONE
         return self.stage is not Stage.DONE
 
-    def _observe(self) -> None:
+    def observe(self) -> None:
+        """Hand the supervisor what arrived (stamped with the ground-station time now: the
+        realtime driver calls this as messages arrive, :meth:`tick` once a period)."""
         sup = self.supervisor
         for a, lk in self.links.items():
             st = lk.state
@@ -410,6 +439,19 @@ class GroundStation:
         return all(pred(a, lk) for a, lk in self.links.items())
 
     def _connect(self) -> None:
+        if self.signing_key is None:
+            signed = [
+                a
+                for a, lk in self.links.items()
+                if "HEARTBEAT" in lk.state.latest
+                and lk.state.latest["HEARTBEAT"]._header.incompat_flags & mav.MAVLINK_IFLAG_SIGNED
+            ]
+            if signed:
+                raise StartError(
+                    f"vehicle {', '.join(map(str, signed))} signs its MAVLink (MAVLink 2 "
+                    "signing) and refuses unsigned commands: give the ground station the key "
+                    "(--signing-key or TILTSWARM_SIGNING_KEY)"
+                )
         if self._all(lambda a, lk: "HEARTBEAT" in lk.state.latest):
             self._set_stage(Stage.CONFIGURE)
         elif self.now_s - self._stage_since > self.mission.connect_timeout_s:
@@ -629,6 +671,9 @@ class GroundStation:
             with contextlib.suppress(Exception):  # the session may already be closing
                 s.undeclare()
         self._topo_pub.undeclare()
+        if self._log is not None:
+            with contextlib.suppress(Exception):  # the last counts, whatever stopped us
+                self._log_links()
         for lk in self.links.values():
             lk.close()
         if self._log is not None:

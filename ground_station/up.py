@@ -11,6 +11,7 @@ protects the session and goes to the vehicles with ``--zenoh-connect``.
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import subprocess
 import threading
@@ -40,9 +41,19 @@ class UpResult:
 
 
 def _start_vehicles(
-    mission: Mission, clock: str, log_dir: Path, endpoint: str, seed: int, auth_file=None
+    mission: Mission,
+    clock: str,
+    log_dir: Path,
+    endpoint: str,
+    seed: int,
+    auth_file=None,
+    signing_key: bytes | None = None,
 ):
     procs, agents = {}, []
+    env = dict(os.environ)
+    env.pop("TILTSWARM_SIGNING_KEY", None)
+    if signing_key is not None:  # in the environment, not on the command line (ps shows it)
+        env["TILTSWARM_SIGNING_KEY"] = signing_key.hex()
     for a in mission.agents:
         port = free_udp_port()
         extra = [
@@ -62,6 +73,7 @@ def _start_vehicles(
                 sitl_argv(a.sysid, port, clock, log_dir, extra),
                 stdout=out,
                 stderr=subprocess.STDOUT,
+                env=env,
             ),
             out,
         )
@@ -94,6 +106,7 @@ def up(
     the_design: Design | None = None,
     echo=print,
     zenoh_auth: ZenohAuth | None = None,
+    signing_key: bytes | None = None,
 ) -> UpResult:
     kind, speed = parse_clock(clock)
     log_dir = Path(log_dir)
@@ -113,7 +126,7 @@ def up(
         raise ValueError("zenoh_auth: the vehicles need the file it was loaded from (source)")
     session = open_session(listen=[endpoint], auth=zenoh_auth)
     auth_file = zenoh_auth.source if zenoh_auth is not None else None
-    procs, flown = _start_vehicles(mission, kind, log_dir, endpoint, seed, auth_file)
+    procs, flown = _start_vehicles(mission, kind, log_dir, endpoint, seed, auth_file, signing_key)
     stop_flag = threading.Event()
     old = signal.getsignal(signal.SIGINT)
 
@@ -134,6 +147,7 @@ def up(
             log_path=log_dir / "gs.mcap",
             lockstep=kind == "lockstep",
             kill_hook=lambda a: procs[a][0].kill(),
+            signing_key=signing_key,
         )
         if kind == "lockstep":
             vehicles = [f"vehicle/{a}" for a in flown.sysids]

@@ -90,17 +90,35 @@ def test_default_mission_hardware_fault_excludes_agent_4(default_run):
 
 
 def test_kill_and_link_drop(tmp_path):
+    """Scenario: one agent's link blacked out for 3 s (the simulated impairment of its MAVLink
+    link, both ways): the vehicle holds, the supervisor excludes it, the others re-form; when the
+    link returns it rejoins and the full formation is restored. Then a kill -9."""
     mission = load_mission(MISSIONS / "link_drop_and_kill.toml")
     summary, log = _up(tmp_path, str(MISSIONS / "link_drop_and_kill.toml"))
     assert summary["completed"]
     cut, kill = summary["losses"]
     window = mission.heartbeat_window_s + mission.control_period_s
-    # the link cut: excluded within the window, re-admitted once the link is back (25 s)
+    # the blackout (22-25 s): excluded within the window, re-admitted once the link is back
     assert cut["agent"] == 2 and cut["reason"].startswith("link silent")
-    assert cut["detect_latency_s"] <= window + 1e-6
+    assert 22.0 - 0.03 <= cut["t_lost_s"] <= 22.0
+    assert cut["t_detected_s"] - 22.0 <= window + 1e-6
     assert 25.0 < cut["t_rejoined_s"] <= 25.0 + 2.0
+    _settled(_phase(summary, "2 rejoined"))  # the full formation is restored
+    v2 = read_flight_log(log / "vehicle2.mcap")
+    t0 = summary["mission_start_s"]
+    holds = [
+        m.time_s - t0
+        for m in v2.topic("/vehicle/events")
+        if m.data["text"] == "mode HOLD: offboard setpoints lost"
+    ]
+    assert any(22.0 < t < 25.0 for t in holds), holds  # the vehicle held on its own
+    links = read_flight_log(log / "gs.mcap").topic("/gs/links")[-1].data["links"]
+    # telemetry down (> 100 messages/s), the ground station's 10 Hz heartbeats up
+    for d, rate in (("down", 100), ("up", 10)):
+        assert links[f"mavlink/2/{d}"]["lost_blackout"] >= 0.9 * 3.0 * rate, links
+        assert links[f"mavlink/2/{d}"]["lost"] == links[f"mavlink/2/{d}"]["lost_blackout"]
     # kill -9: detected within the heartbeat window plus one control period; five re-form
-    assert kill["agent"] == 5 and kill["t_lost_s"] == pytest.approx(32.0, abs=0.03)
+    assert kill["agent"] == 5 and kill["t_lost_s"] == pytest.approx(38.0, abs=0.03)
     assert kill["detect_latency_s"] <= window + 1e-6
     assert kill["t_reformed_s"] - kill["t_detected_s"] <= 10.0
     _settled(_phase(summary, "without 5"))

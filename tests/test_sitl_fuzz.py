@@ -1,4 +1,5 @@
-"""A flying vehicle under a storm of random and mutated MAVLink frames."""
+"""A flying vehicle under a storm of random and mutated MAVLink frames: >= 100,000 of them,
+and its position stays within 5 cm of where it hovered undisturbed just before."""
 
 import math
 import socket
@@ -12,7 +13,8 @@ from tiltswarm.flightlog import read_flight_log
 
 pytestmark = pytest.mark.slow
 
-N_FRAMES = 12_000
+N_FRAMES = 100_000
+BATCH = 500  # frames between two looks at the vehicle's position
 
 
 def test_fuzzed_vehicle_holds_position_and_obeys_land(tmp_path):
@@ -22,20 +24,25 @@ def test_fuzzed_vehicle_holds_position_and_obeys_land(tmp_path):
     try:
         g = s.gcs
         s.fly_to_hover(2.0)
-        p0 = g.wait_message("LOCAL_POSITION_NED")
-        hold = (p0.x, p0.y, p0.z)
+        # the undisturbed run: the same hover for 2 s before the storm
+        quiet = []
+        for _ in range(40):
+            p = g.wait_message("LOCAL_POSITION_NED")
+            quiet.append((p.x, p.y, p.z))
+        hold = tuple(sum(c) / len(c) for c in zip(*quiet, strict=True))
+        quiet_worst = max(math.dist(q, hold) for q in quiet)
         worst = 0.0
         for i, frame in enumerate(frames):
             sock.sendto(frame, ("127.0.0.1", s.port))
-            if i % 200 == 199:  # a flood, but paced so that the vehicle reads most of it
+            if i % BATCH == BATCH - 1:  # a flood, but paced so that the vehicle reads most of it
                 p = g.wait_message("LOCAL_POSITION_NED")
                 worst = max(worst, math.dist((p.x, p.y, p.z), hold))
         for _ in range(50):
             p = g.wait_message("LOCAL_POSITION_NED")
             worst = max(worst, math.dist((p.x, p.y, p.z), hold))
         assert s.alive(), s.stderr()
-        print(f"worst drift under fuzzing: {worst:.4f} m")
-        assert worst < 0.05, f"drifted {worst:.3f} m from the hold point"
+        print(f"undisturbed: {quiet_worst:.4f} m; worst under fuzzing: {worst:.4f} m")
+        assert worst < 0.05, f"drifted {worst:.3f} m from the undisturbed hover"
         assert g.mode == FlightMode.HOLD and g.armed
         assert g.land().accepted
         g.wait_for("landed and disarmed", lambda st: not g.armed, 40)

@@ -176,6 +176,37 @@ def _load_mission(path, links=()):
     return m
 
 
+SIGNING_KEY_ENV = "TILTSWARM_SIGNING_KEY"
+
+
+def _signing_key(args: argparse.Namespace) -> bytes | None:
+    """``--signing-key HEX``, else the ``TILTSWARM_SIGNING_KEY`` environment variable (which
+    keeps the secret off command lines: ``tiltswarm up`` hands it to its vehicles that way)."""
+    import os
+
+    text = args.signing_key
+    what = "--signing-key"
+    if text is None and os.environ.get(SIGNING_KEY_ENV):
+        text, what = os.environ[SIGNING_KEY_ENV], SIGNING_KEY_ENV
+    if text is None:
+        return None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        raise CliError(f"{what}: not a hexadecimal string") from None
+    if len(key) != 32:
+        raise CliError(f"{what}: need 32 bytes (64 hex digits), got {len(key)}")
+    return key
+
+
+def _signing_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--signing-key",
+        metavar="HEX",
+        help=f"MAVLink 2 signing secret (32 bytes; default: ${SIGNING_KEY_ENV})",
+    )
+
+
 def _link_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--link",
@@ -201,6 +232,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     parse_clock(args.clock)
     auth = _zenoh_auth(args)
     mission = _load_mission(args.mission, args.link)
+    key = _signing_key(args)
     res = up(
         mission,
         args.clock,
@@ -209,6 +241,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         None if args.no_figures else Path(args.figures or Path(args.log) / "figures"),
         args.seed,
         zenoh_auth=auth,
+        signing_key=key,
     )
     if not res.summary["completed"]:
         print(f"tiltswarm: mission not completed: {res.summary['failure']}", file=sys.stderr)
@@ -240,6 +273,7 @@ def _cmd_gs(args: argparse.Namespace) -> int:
         agents,
         supervise=not args.no_supervisor,
         log_path=Path(args.log) / "gs.mcap" if args.log else None,
+        signing_key=_signing_key(args),
     )
     import signal
     import threading
@@ -313,14 +347,7 @@ def _sitl_config(args: argparse.Namespace):
         raise CliError(f"--home {args.home!r}: latitude or longitude out of range")
     start = _floats(args.start, (2, 3), "--start")
     start = (start[0], start[1], start[2] if len(start) == 3 else 0.0)
-    key = None
-    if args.signing_key is not None:
-        try:
-            key = bytes.fromhex(args.signing_key)
-        except ValueError:
-            raise CliError("--signing-key: not a hexadecimal string") from None
-        if len(key) != 32:
-            raise CliError(f"--signing-key: need 32 bytes (64 hex digits), got {len(key)}")
+    key = _signing_key(args)
     params = {}
     for item in args.param:
         name, sep, value = item.partition("=")
@@ -463,7 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     st.add_argument("--yaw-deg", type=float, default=0.0, help="start heading [deg]")
     st.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
-    st.add_argument("--signing-key", metavar="HEX", help="MAVLink 2 signing secret (32 bytes)")
+    _signing_arg(st)
     st.add_argument(
         "--param",
         action="append",
@@ -499,6 +526,7 @@ def build_parser() -> argparse.ArgumentParser:
     upp.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the vehicles")
     _zenoh_auth_arg(upp)
     _link_arg(upp)
+    _signing_arg(upp)
     upp.set_defaults(func=_cmd_up)
 
     gsp = sub.add_parser(
@@ -516,6 +544,7 @@ def build_parser() -> argparse.ArgumentParser:
     gsp.add_argument("--log", metavar="DIR", help="write LOG/gs.mcap")
     gsp.add_argument("--summary-json", metavar="FILE", help="write the summary as JSON")
     _link_arg(gsp)
+    _signing_arg(gsp)
     gsp.set_defaults(func=_cmd_gs)
 
     an = sub.add_parser(

@@ -171,15 +171,16 @@ class MavLink:
         self.sock.close()
 
     # ------------------------------------------------------------------------------------
-    def send(self, msg) -> None:
-        """Encode and send one message to every peer (no peer yet: dropped)."""
+    def send(self, msg, impair: bool = True) -> None:
+        """Encode and send one message to every peer (no peer yet: dropped). ``impair=False``:
+        past the simulated impairment (the lockstep clock's start-up greeting)."""
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
         self.mav.total_bytes_sent += len(buf)
         if self.cut and not is_clock_marker(msg):
             return
-        if self.impair_tx is not None and not is_clock_marker(msg):
+        if impair and self.impair_tx is not None and not is_clock_marker(msg):
             now, window = self.impair_clock()
             for b in self.impair_tx.offer(buf, now, window):
                 self._sendto(b)
