@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from ground_station.mission import load_mission
+from tests.conftest import up_run
 from tests.sitl_helpers import tiltswarm_cmd
 from tiltswarm.flightlog import read_flight_log
 
@@ -17,26 +18,7 @@ SLOT_TOLERANCE_M = 0.05
 
 
 def _up(tmp_path: Path, *mission: str) -> tuple[dict, Path]:
-    log = tmp_path / "logs"
-    summary = tmp_path / "summary.json"
-    r = subprocess.run(
-        [
-            *tiltswarm_cmd(),
-            "up",
-            *mission,
-            "--clock",
-            "lockstep",
-            "--log",
-            str(log),
-            "--summary-json",
-            str(summary),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=400,
-    )
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    return json.loads(summary.read_text()), log
+    return up_run(tmp_path, *mission)
 
 
 def _phase(summary: dict, name: str) -> dict:
@@ -59,8 +41,8 @@ def _logs_readable(log: Path, agents) -> None:
 
 
 @pytest.fixture(scope="module")
-def default_run(tmp_path_factory):
-    return _up(tmp_path_factory.mktemp("up-default"))
+def default_run(default_up_run):
+    return default_up_run
 
 
 def test_default_mission_reaches_each_formation(default_run):

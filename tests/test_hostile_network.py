@@ -1,0 +1,235 @@
+"""The swarm on a hostile network: ``tiltswarm up`` on real processes under the lockstep clock
+with the simulated link impairment (tiltswarm.impair) and faults; every figure is read from the
+summary JSON and the MCAP logs the run leaves.
+
+Every scenario also checks that no process crashed, that each MCAP file reads back (a killed
+vehicle's to within its last second), and that every refused input left a counted trace."""
+
+import json
+import re
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ground_station.mission import default_mission, load_mission
+from tests.sitl_helpers import tiltswarm_cmd
+from tiltswarm.flightlog import read_flight_log
+
+pytestmark = pytest.mark.slow
+MISSIONS = Path(__file__).parent / "missions"
+SLOT_TOLERANCE_M = 0.05
+
+
+def up(tmp_path: Path, *args: str) -> tuple[dict, Path, str]:
+    log = tmp_path / "logs"
+    summary = tmp_path / "summary.json"
+    r = subprocess.run(
+        [
+            *tiltswarm_cmd(),
+            "up",
+            *args,
+            "--clock",
+            "lockstep",
+            "--log",
+            str(log),
+            "--no-figures",
+            "--summary-json",
+            str(summary),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return json.loads(summary.read_text()), log, r.stdout
+
+
+def phase(summary: dict, name: str) -> dict:
+    return next(p for p in summary["phases"] if p["name"] == name)
+
+
+def settled(p: dict) -> None:
+    assert p["settle_s"] is not None, p
+    assert p["t_start_s"] + p["settle_s"] < p["t_end_s"], p
+    assert p["err_max_m"] <= SLOT_TOLERANCE_M, p
+
+
+def intact(summary: dict, log: Path, killed: dict[int, float] | None = None) -> dict:
+    """No crash, every log readable (a killed vehicle's to within a second of the kill);
+    returns the ground station's last /gs/links record."""
+    killed = killed or {}
+    for a in summary["agents"]:
+        code = summary["vehicle_exit_codes"][str(a)]
+        out = (log / f"vehicle{a}.out").read_text(errors="replace")
+        assert "Traceback" not in out, out[-2000:]
+        v = read_flight_log(log / f"vehicle{a}.mcap")
+        if a in killed:
+            assert code == -9
+            assert v.last_time_s >= summary["mission_start_s"] + killed[a] - 1.0
+        else:
+            assert code == 0, (a, out[-2000:])
+            assert v.complete, (a, v.problem)
+            assert len(v.topic("/vehicle/link")) > 10
+    gs = read_flight_log(log / "gs.mcap")
+    assert gs.complete, gs.problem
+    return gs.topic("/gs/links")[-1].data
+
+
+def test_twenty_percent_loss_everywhere(tmp_path, default_up_run):
+    """20 % random loss on every link for the whole mission: the formation error stays within
+    twice the nominal run's; no agent is lost but the built-in mission's faulty one."""
+    nominal, _ = default_up_run
+    summary, log, _ = up(tmp_path, "--link", "all:loss=20")
+    assert summary["completed"]
+    assert [x["agent"] for x in summary["losses"]] == [4]  # only the hardware fault
+    for name in ("diamond", "triangle", "without 4"):
+        p, p0 = phase(summary, name), phase(nominal, name)
+        settled(p)
+        assert p["err_rms_m"] <= 2.0 * p0["err_rms_m"], (p, p0)
+        assert p["settle_s"] <= 2.0 * p0["settle_s"], (p, p0)
+    rec = intact(summary, log)
+    links = rec["links"]
+    assert len(links) == 6 * 2 + 6 * 5  # MAVLink up + down per agent, zenoh node to node
+    for name, st in links.items():
+        assert st["offered"] > 100, name
+        assert 17.0 < st["loss_pct"] < 23.0, (name, st)
+        assert st["lost"] == st["lost_random"]
+
+
+def test_latency_and_jitter_everywhere(tmp_path):
+    """200 ms +- 50 ms latency on every link (2 % reordered): the design step counts the link
+    latency in the loop delay, lowers sigma and warns before take-off that the formation will
+    be slow; the formation stays stable (measured: errors shrink, nobody is lost)."""
+    summary, log, out = up(tmp_path, "--link", "all:latency=200,jitter=50,reorder=2")
+    assert re.search(r"design warning: link latency adds 75\d ms", out), out[:2000]
+    assert "design warning: delay margin too small" in out
+    d = summary["design"]
+    assert d["link_delay_s"] == pytest.approx(0.75, abs=0.005) and d["sigma"] < 0.2
+    assert summary["completed"]
+    assert [x["agent"] for x in summary["losses"]] == [4]
+    gs = read_flight_log(log / "gs.mcap")
+    # stable: each flying agent's distance from its slot shrinks over the last formation
+    # phase (no growing oscillation), and never exceeds the largest formation move
+    t_fault = 25.0
+    for a in (1, 2, 3, 5, 6):
+        rec = [m.data for m in gs.topic(f"/gs/agent{a}") if m.data["flying"]]
+        t = np.array([r["t_mission_s"] for r in rec])
+        e = np.array([r["err_m"] for r in rec])
+        assert e.max() < 4.0, a  # the largest formation move is 3.6 m
+        late = e[t > summary["phases"][-1]["t_end_s"] - 3.0]
+        early = e[(t > t_fault + 1.0) & (t < t_fault + 4.0)]
+        assert late.max() < early.max(), a
+    rec = intact(summary, log)
+    for name, st in rec["links"].items():
+        assert 0.19 < st["mean_delay_ms"] / 1e3 < 0.23, (name, st)
+        assert st["delay_max_s"] <= 0.25 + 0.04 + 0.021, (name, st)  # + reorder hold + step
+    # overtaken setpoints and telemetry were refused, and counted where they arrived
+    by_reason = {}
+    for a in summary["agents"]:
+        link = read_flight_log(log / f"vehicle{a}.mcap").topic("/vehicle/link")[-1].data
+        for k, v in link["by_reason"].items():
+            by_reason[k] = by_reason.get(k, 0) + v
+    assert by_reason.get("setpoint: out of order", 0) > 0
+    assert sum(r["telemetry_out_of_order"] for r in rec["rejected"].values()) > 0
+    assert sum(r["zenoh_overtaken"] for r in rec["rejected"].values()) > 0
+
+
+@pytest.fixture(scope="module")
+def losses_run(tmp_path_factory):
+    return up(tmp_path_factory.mktemp("losses"), str(MISSIONS / "hostile_losses.toml"))
+
+
+def test_rotor_failure_alarm_excluded_lands_others_reform(losses_run):
+    summary, log, _ = losses_run
+    assert summary["completed"]
+    rotor = summary["losses"][0]
+    assert rotor["agent"] == 4 and "EMERGENCY" in rotor["reason"]
+    assert rotor["t_lost_s"] == pytest.approx(12.0, abs=0.03)
+    assert rotor["detect_latency_s"] <= 0.5
+    v4 = read_flight_log(log / "vehicle4.mcap")
+    texts = [m.data["text"] for m in v4.topic("/vehicle/events")]
+    assert any(t.startswith("mode LAND: hardware fault: rotor 2") for t in texts), texts
+    assert texts[-1] == "disarmed: landed"
+    assert v4.topic("/vehicle/state")[-1].data["on_ground"]
+    gs = read_flight_log(log / "gs.mcap")
+    topo = [m.data for m in gs.topic("/gs/topology")]
+    after = next(t for t in topo if "lost [4]" in t["reason"])
+    assert after["sigma"]["4"] == 0.0 and all(4 not in e[:2] for e in after["edges"])
+    intact(summary, log, killed={1: 20.0, 3: 36.0, 5: 36.0})
+
+
+def test_pinned_agent_lost_another_is_pinned_and_tracks(losses_run):
+    summary, log, _ = losses_run
+    pinned = next(x for x in summary["losses"] if x["agent"] == 1)
+    assert pinned["detect_latency_s"] <= 0.3 + 0.02 + 1e-6
+    gs = read_flight_log(log / "gs.mcap")
+    topo = next(m.data for m in gs.topic("/gs/topology") if "lost [1]" in m.data["reason"])
+    assert topo["pinning"]["1"] == 0.0
+    assert sum(g > 0 for g in topo["pinning"].values()) >= 1  # someone else follows the leader
+    # the leader reference moves at 25 s, after the loss: the four track it into their slots
+    p = phase(summary, "without 1")
+    settled(p)
+    assert p["t_start_s"] + p["settle_s"] > 25.0
+    mission = load_mission(MISSIONS / "hostile_losses.toml")
+    r = np.array(mission.reference_at(30.0)[:3])
+    for a in (2, 3, 5, 6):
+        last = [m.data for m in gs.topic(f"/gs/agent{a}") if m.data["t_mission_s"] < 36.0][-1]
+        assert np.allclose(last["slot"][:3], r + np.array(last["h"][:3]))
+        assert last["err_m"] < SLOT_TOLERANCE_M, (a, last)
+
+
+def test_two_agents_lost_at_the_same_instant(losses_run):
+    summary, log, _ = losses_run
+    both = [x for x in summary["losses"] if x["agent"] in (3, 5)]
+    assert len(both) == 2
+    assert all(x["t_lost_s"] == pytest.approx(36.0, abs=0.03) for x in both)
+    assert all(x["detect_latency_s"] <= 0.3 + 0.02 + 1e-6 for x in both)
+    gs = read_flight_log(log / "gs.mcap")
+    topo = [m.data for m in gs.topic("/gs/topology")]
+    final = topo[-1]
+    assert "lost [3, 5]" in final["reason"]  # one decision for both
+    assert {a for a, s in final["sigma"].items() if s > 0} == {"2", "6"}
+    settled(phase(summary, "without 5"))
+
+
+def test_zenoh_partition_for_five_seconds_then_healed(tmp_path):
+    summary, log, _ = up(tmp_path, str(MISSIONS / "zenoh_partition.toml"))
+    assert summary["completed"] and summary["losses"] == []  # nobody is lost to a partition
+    settled(phase(summary, "diamond"))
+    tri = phase(summary, "triangle")
+    settled(tri)  # the whole formation restored after the heal at 19 s
+    assert tri["t_start_s"] + tri["settle_s"] > 19.0
+    # while split: the half with the pinned agent 1 goes on into its slots, the other half
+    # (no pinned agent, no neighbour outputs from across) holds together: nobody runs off
+    gs = read_flight_log(log / "gs.mcap")
+    for a in range(1, 7):
+        rec = [m.data for m in gs.topic(f"/gs/agent{a}")]
+        t = np.array([r["t_mission_s"] for r in rec])
+        e = np.array([r["err_m"] for r in rec])
+        at = {x: float(np.interp(x, t, e)) for x in (14.0, 19.0)}
+        split = e[(t >= 14.0) & (t <= 19.0)]
+        if a in (1, 2, 3):
+            assert at[19.0] < 0.25, (a, at)
+        else:
+            assert split.max() <= at[14.0] + 0.05, (a, at)
+    rec = intact(summary, log)
+    links = rec["links"]
+    # the cut edges of the graph, both ways (2-4, 2-5, 3-5, 3-6): 5 s of 50 Hz outputs each
+    for j, i in ((2, 4), (4, 2), (2, 5), (5, 2), (3, 5), (5, 3), (3, 6), (6, 3)):
+        st = links[f"zenoh/{j}->{i}"]
+        assert 0.9 * 250 <= st["lost_partition"] <= 1.1 * 250, (j, i, st)
+    within = links["zenoh/1->2"]
+    assert within["lost"] == 0
+    events = summary["events"]
+    stale = [e for e in events if e["kind"] == "stale"]
+    fresh = [e for e in events if e["kind"] == "fresh"]
+    assert stale and all(14.0 <= e["t_mission_s"] <= 14.5 for e in stale)
+    assert fresh and all(19.0 <= e["t_mission_s"] <= 19.5 for e in fresh)
+    assert {e["agent"] for e in stale} == {2, 3, 4, 5, 6}  # 1 has no neighbour across
+    assert {e["agent"] for e in fresh} == {2, 3, 4, 5, 6}
+
+
+def test_default_mission_has_no_impairment():
+    assert not default_mission().links.active
