@@ -24,6 +24,7 @@ the slot r + h_i, the formation error), ``/gs/reference``, ``/gs/topology``, ``/
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -252,7 +253,16 @@ class GroundStation:
             FlightLogWriter(
                 self.log_path,
                 gs_topics(m.sysids),
-                metadata={"mission": m.name},
+                metadata={
+                    "mission": m.name,
+                    # what a report needs to rebuild the phases from this log alone
+                    "formations": json.dumps(
+                        [[t, n] for (t, _), n in zip(m.formation, m.formation_names, strict=True)]
+                    ),
+                    "duration_s": str(m.duration_s),
+                    "heartbeat_window_s": str(m.heartbeat_window_s),
+                    "links": json.dumps(m.links.to_dict()),
+                },
                 flush_clock=(lambda: self.now_s) if self.lockstep else None,
             )
             if self.log_path is not None

@@ -7,6 +7,12 @@ re-admitted agent; a phase lasts until the next one or the end of the formation 
 :data:`SETTLE_TOLERANCE_M` of its slot ``r + h_i`` to the end of the phase; ``err_rms_m`` and
 ``err_max_m`` cover the rest of the phase after settling. Times are mission time (simulation
 seconds since the formation flight began).
+
+A loss was *lost* at the first fault injected on that agent since its previous loss (if one was
+injected before the detection), else when the agent was last heard; ``detect_latency_s`` runs
+from there to the supervisor's decision. The computation works on plain records
+(:func:`formation_summary`): the live summary feeds it from the station, ``tiltswarm report``
+(:mod:`ground_station.report`) from the logs, so both give the same numbers.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -21,37 +28,42 @@ import numpy as np
 SETTLE_TOLERANCE_M = 0.05
 
 
-def _phase_starts(station) -> list[tuple[float, str]]:
-    m = station.mission
-    t0 = station.t0_s or 0.0
-    starts = [
-        (t, name)
-        for (t, _), name in zip(m.formation, m.formation_names, strict=True)
-        if t < m.duration_s
-    ]
-    if station.supervisor is not None:
-        for loss in station.supervisor.losses:
-            starts.append((loss.t_detected_s - t0, f"without {loss.agent}"))
-            if loss.t_rejoined_s is not None:
-                starts.append((loss.t_rejoined_s - t0, f"{loss.agent} rejoined"))
+# ---------------------------------------------------------------- the one implementation
+# over plain records (mission time, seconds): the live summary feeds it from the station, the
+# after-the-fact report (ground_station/report.py) from the logs.
+
+
+def phase_starts(
+    formation_steps: Iterable[tuple[float, str]], duration_s: float, loss_records: Iterable[dict]
+) -> list[tuple[float, str]]:
+    """``(t, name)`` of every phase: each formation step before ``duration_s``, each loss
+    detection (``without N``) and each rejoin (``N rejoined``), in time order.
+
+    ``loss_records``: dicts with ``agent``, ``t_detected_s`` and ``t_rejoined_s`` (or None).
+    """
+    starts = [(t, name) for t, name in formation_steps if t < duration_s]
+    for loss in loss_records:
+        starts.append((loss["t_detected_s"], f"without {loss['agent']}"))
+        if loss.get("t_rejoined_s") is not None:
+            starts.append((loss["t_rejoined_s"], f"{loss['agent']} rejoined"))
     return sorted(starts)
 
 
-def phases(station) -> list[dict]:
+def phase_table(
+    samples: Iterable[tuple[float, float, bool]], starts: list[tuple[float, str]], end_s: float
+) -> list[dict]:
+    """The phases (module doc) from every agent's ``(t_s, err_m, flying)`` per control period,
+    the phase starts (:func:`phase_starts`) and the end of the formation flight."""
     by_t: dict[float, list] = defaultdict(list)
-    for s in station.samples:
-        if s.flying:
-            by_t[round(s.t_s, 6)].append(s.err_m)
+    for t_s, err_m, flying in samples:
+        if flying:
+            by_t[round(t_s, 6)].append(err_m)
     times = np.array(sorted(by_t))
     worst = np.array([max(by_t[t]) for t in times]) if times.size else np.zeros(0)
-    starts = _phase_starts(station)
-    end = station.mission.duration_s
-    if station.t_land_mission_s is not None:
-        end = min(end, station.t_land_mission_s)
-    starts = [(t, n) for t, n in starts if t < end]
+    starts = [(t, n) for t, n in starts if t < end_s]
     out = []
     for k, (t_start, name) in enumerate(starts):
-        t_end = starts[k + 1][0] if k + 1 < len(starts) else end
+        t_end = starts[k + 1][0] if k + 1 < len(starts) else end_s
         sel = (times >= t_start - 1e-9) & (times < t_end - 1e-9)
         ts, ws = times[sel], worst[sel]
         rec = {
@@ -75,42 +87,122 @@ def phases(station) -> list[dict]:
     return out
 
 
-def losses(station, phase_list: list[dict]) -> list[dict]:
-    if station.supervisor is None:
-        return []
-    t0 = station.t0_s or 0.0
+def loss_table(
+    loss_records: Iterable[dict], faults: Iterable[tuple[float, int]], phase_list: list[dict]
+) -> list[dict]:
+    """One row per loss. ``loss_records`` (in detection order): dicts with ``agent``,
+    ``t_last_heard_s``, ``t_detected_s``, ``reason``, ``t_rejoined_s`` (or None); ``faults``:
+    ``(t_s, agent)`` of every fault injected.
+
+    ``t_lost_s`` is the first fault injected on the agent since its previous loss was detected
+    and at or before this detection, if there is one; else the last time the agent was heard.
+    ``t_reformed_s``: when the phase the loss opened settled (None: it did not).
+    """
+    faults = sorted(faults)
+    prev_detected: dict[int, float] = {}
     out = []
-    for loss in station.supervisor.losses:
-        t_det = loss.t_detected_s - t0
-        t_heard = loss.t_last_heard_s - t0
-        injected = station.injected.get(loss.agent)
-        t_lost = injected if injected is not None and injected <= t_det + 1e-9 else t_heard
+    for loss in loss_records:
+        a, t_det, t_heard = loss["agent"], loss["t_detected_s"], loss["t_last_heard_s"]
+        since = prev_detected.get(a, -math.inf)
+        injected = [t for t, fa in faults if fa == a and since < t <= t_det + 1e-9]
+        prev_detected[a] = t_det
+        t_lost = injected[0] if injected else t_heard
         ph = next(
             (
                 p
                 for p in phase_list
-                if p["name"] == f"without {loss.agent}" and abs(p["t_start_s"] - t_det) < 1e-3
+                if p["name"] == f"without {a}" and abs(p["t_start_s"] - t_det) < 1e-3
             ),
             None,
         )
         reformed = None
         if ph is not None and ph["settle_s"] is not None:
             reformed = round(ph["t_start_s"] + ph["settle_s"], 4)
+        t_rej = loss.get("t_rejoined_s")
         out.append(
             {
-                "agent": loss.agent,
+                "agent": a,
                 "t_lost_s": round(t_lost, 4),
                 "t_last_heard_s": round(t_heard, 4),
                 "t_detected_s": round(t_det, 4),
                 "detect_latency_s": round(t_det - t_lost, 4),
                 "t_reformed_s": reformed,
-                "reason": loss.reason,
-                "t_rejoined_s": None
-                if loss.t_rejoined_s is None
-                else round(loss.t_rejoined_s - t0, 4),
+                "reason": loss["reason"],
+                "t_rejoined_s": None if t_rej is None else round(t_rej, 4),
             }
         )
     return out
+
+
+def formation_summary(
+    samples: Iterable[tuple[float, float, bool]],
+    formation_steps: Iterable[tuple[float, str]],
+    duration_s: float,
+    end_s: float,
+    loss_records: list[dict],
+    faults: Iterable[tuple[float, int]],
+) -> dict:
+    """``{"phases", "losses"}`` of the summary from plain records (see the functions above)."""
+    ph = phase_table(samples, phase_starts(formation_steps, duration_s, loss_records), end_s)
+    return {"phases": ph, "losses": loss_table(loss_records, faults, ph)}
+
+
+# ---------------------------------------------------------------- from a live ground station
+
+
+def _station_losses(station) -> list[dict]:
+    if station.supervisor is None:
+        return []
+    t0 = station.t0_s or 0.0
+    return [
+        {
+            "agent": loss.agent,
+            "t_last_heard_s": loss.t_last_heard_s - t0,
+            "t_detected_s": loss.t_detected_s - t0,
+            "reason": loss.reason,
+            "t_rejoined_s": None if loss.t_rejoined_s is None else loss.t_rejoined_s - t0,
+        }
+        for loss in station.supervisor.losses
+    ]
+
+
+def _station_faults(station) -> list[tuple[float, int]]:
+    """Every fault injected: the event log's (rounded) times, the first of each agent exact."""
+    faults = [
+        (e["t_mission_s"], e["agent"])
+        for e in station.events
+        if e["kind"] == "fault" and e["agent"] is not None and e["t_mission_s"] is not None
+    ]
+    for a, t in station.injected.items():
+        mine = [f for f in faults if f[1] == a]
+        if mine:
+            faults.remove(min(mine))
+        faults.append((t, a))
+    return sorted(faults)
+
+
+def _station_end_s(station) -> float:
+    end = station.mission.duration_s
+    if station.t_land_mission_s is not None:
+        end = min(end, station.t_land_mission_s)
+    return end
+
+
+def _station_steps(station) -> list[tuple[float, str]]:
+    m = station.mission
+    return [(t, name) for (t, _), name in zip(m.formation, m.formation_names, strict=True)]
+
+
+def phases(station) -> list[dict]:
+    starts = phase_starts(
+        _station_steps(station), station.mission.duration_s, _station_losses(station)
+    )
+    samples = ((s.t_s, s.err_m, s.flying) for s in station.samples)
+    return phase_table(samples, starts, _station_end_s(station))
+
+
+def losses(station, phase_list: list[dict]) -> list[dict]:
+    return loss_table(_station_losses(station), _station_faults(station), phase_list)
 
 
 def summarize(station, extra: dict | None = None) -> dict:
@@ -133,29 +225,35 @@ def _f(x, fmt: str) -> str:
     return "-" if x is None else format(x, fmt)
 
 
-def table(summary: dict) -> str:
-    lines = [
-        f"mission {summary['mission']!r}: agents {summary['agents']}",
-        f"{'phase':<16}{'start s':>9}{'settle s':>10}{'err rms cm':>12}{'err max cm':>12}",
-    ]
-    for p in summary["phases"]:
+def formation_lines(phase_list: list[dict], loss_list: list[dict]) -> list[str]:
+    """The phase table and, if any agent was lost, the loss table (text lines)."""
+    lines = [f"{'phase':<16}{'start s':>9}{'settle s':>10}{'err rms cm':>12}{'err max cm':>12}"]
+    for p in phase_list:
         rms = None if p["err_rms_m"] is None else 100 * p["err_rms_m"]
         mx = None if p["err_max_m"] is None else 100 * p["err_max_m"]
         lines.append(
             f"{p['name']:<16}{p['t_start_s']:>9.2f}{_f(p['settle_s'], '.2f'):>10}"
             f"{_f(rms, '.2f'):>12}{_f(mx, '.2f'):>12}"
         )
-    if summary["losses"]:
+    if loss_list:
         lines.append(
             f"{'lost agent':<12}{'lost s':>8}{'detected s':>12}{'latency s':>11}"
             f"{'re-formed s':>13}  reason"
         )
-        for loss in summary["losses"]:
+        for loss in loss_list:
             lines.append(
                 f"{loss['agent']:<12}{loss['t_lost_s']:>8.2f}{loss['t_detected_s']:>12.2f}"
                 f"{loss['detect_latency_s']:>11.3f}{_f(loss['t_reformed_s'], '.2f'):>13}"
                 f"  {loss['reason']}"
             )
+    return lines
+
+
+def table(summary: dict) -> str:
+    lines = [
+        f"mission {summary['mission']!r}: agents {summary['agents']}",
+        *formation_lines(summary["phases"], summary["losses"]),
+    ]
     d = summary["design"]
     lines.append(
         f"sigma {d['sigma']:.3f} (sigma* {d['sigma_star']:.3f}, limiting channel "

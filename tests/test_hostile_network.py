@@ -233,3 +233,20 @@ def test_zenoh_partition_for_five_seconds_then_healed(tmp_path):
 
 def test_default_mission_has_no_impairment():
     assert not default_mission().links.active
+
+
+def test_impaired_lockstep_runs_are_identical(tmp_path):
+    """Seeded impairment under the lockstep clock: two runs of the same mission and seed give
+    the same flight, message for message, and the same fate to every message of every link."""
+    runs = [up(tmp_path / f"run{k}", str(MISSIONS / "short_impaired.toml")) for k in (0, 1)]
+    (s0, log0, _), (s1, log1, _) = runs
+    assert s0["phases"] == s1["phases"] and s0["losses"] == s1["losses"] == []
+    l0, l1 = (intact(s, lg) for s, lg, _ in runs)
+    assert l0 == l1
+    assert all(st["lost_burst"] > 0 for n, st in l0["links"].items() if n.startswith("mavlink"))
+    assert sum(st["reordered"] for st in l0["links"].values()) > 0
+    for a in (1, 4):
+        v0, v1 = (read_flight_log(lg / f"vehicle{a}.mcap") for lg in (log0, log1))
+        out0 = [(m.time_s, m.data) for m in v0.topic("/vehicle/output")]
+        out1 = [(m.time_s, m.data) for m in v1.topic("/vehicle/output")]
+        assert len(out0) > 1000 and out0 == out1

@@ -325,6 +325,21 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    from ground_station.report import ReportError, report
+
+    mission = None
+    if args.mission is not None:
+        from ground_station.mission import load_mission
+
+        mission = load_mission(args.mission)
+    try:
+        report(args.logdir, args.json, args.figures, mission)
+    except ReportError as exc:
+        raise CliError(str(exc)) from None
+    return 0
+
+
 def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
     try:
         vals = tuple(float(x) for x in text.split(","))
@@ -556,6 +571,21 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("mission", metavar="MISSION.toml")
     an.add_argument("--json", help="write the design as JSON")
     an.set_defaults(func=_cmd_analyze)
+
+    rp = sub.add_parser(
+        "report",
+        help="what happened in a run, from its MCAP logs alone",
+        description="Events, formation phases and losses (as the summary), link statistics, "
+        "setpoint latency, vehicle events, touchdown speeds and log integrity of a tiltswarm "
+        "up / gs / sitl log folder (gs.mcap, vehicle<N>.mcap; any may be missing or cut short).",
+    )
+    rp.add_argument("logdir", metavar="LOGDIR", help="the run's log folder")
+    rp.add_argument("--json", metavar="FILE", help="write the report as JSON")
+    rp.add_argument("--figures", metavar="DIR", help="write figures (PNG + JSON) here")
+    rp.add_argument(
+        "--mission", metavar="MISSION.toml", help="the mission flown (formation step names)"
+    )
+    rp.set_defaults(func=_cmd_report)
     return parser
 
 
