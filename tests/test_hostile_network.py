@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from ground_station.mission import default_mission, load_mission
+from ground_station.report import build_report, read_logs
 from tests.sitl_helpers import tiltswarm_cmd
 from tiltswarm.flightlog import read_flight_log
 
@@ -74,6 +75,13 @@ def intact(summary: dict, log: Path, killed: dict[int, float] | None = None) -> 
             assert len(v.topic("/vehicle/link")) > 10
     gs = read_flight_log(log / "gs.mcap")
     assert gs.complete, gs.problem
+    # tiltswarm report tells the same story from the logs alone
+    doc = build_report(read_logs(log))
+    assert [p["name"] for p in doc["phases"]] == [p["name"] for p in summary["phases"]]
+    for p, q in zip(doc["phases"], summary["phases"], strict=True):
+        assert p["settle_s"] == q["settle_s"] and p["err_max_m"] == pytest.approx(q["err_max_m"])
+    assert [x["agent"] for x in doc["losses"]] == [x["agent"] for x in summary["losses"]]
+    assert doc["gs_links"]["rejected"] == gs.topic("/gs/links")[-1].data["rejected"]
     return gs.topic("/gs/links")[-1].data
 
 
