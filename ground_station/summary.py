@@ -217,6 +217,9 @@ def summarize(station, extra: dict | None = None) -> dict:
         "failure": station.failure or station.aborted,
         "design": station.design.to_dict(),
         "events": station.events,
+        "links": station.mission.links.to_dict(),  # the simulated impairment flown
+        "link_stats": station.link_stats(),
+        "rejected": station.rejected(),
         **(extra or {}),
     }
 

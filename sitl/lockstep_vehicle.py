@@ -31,7 +31,15 @@ def run_lockstep(vehicle) -> None:
     try:
         part.hello()
         while vehicle.running and ph.time_s < cfg.duration_s:
-            grant = part.next_grant(GRANT_TIMEOUT_S)
+            try:
+                grant = part.next_grant(GRANT_TIMEOUT_S, lambda: not vehicle.running)
+            except TimeoutError:
+                print(
+                    f"tiltswarm sitl {cfg.sysid}: no clock grant in {GRANT_TIMEOUT_S:g} s: the "
+                    "clock master is gone (simulation time cannot go on); stopping",
+                    file=sys.stderr,
+                )
+                break
             if grant is None:
                 break
             senders = grant.expect.get(name, [])

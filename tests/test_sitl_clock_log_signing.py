@@ -156,3 +156,34 @@ def test_signing_rejects_unsigned_and_wrongly_signed_accepts_signed(tmp_path):
         s.stop()
     links = read_flight_log(s.log_path).topic("/vehicle/link")
     assert links[-1].data["bad_signature"] >= 10  # every refused frame is counted
+
+
+def test_lockstep_vehicle_without_a_clock_stops_on_sigterm(tmp_path):
+    """A lockstep vehicle waiting for a grant that never comes still obeys SIGTERM at once
+    (it used to wait out its 30 s grant timeout) and leaves a complete log."""
+    import signal
+
+    from sitl.launch import sitl_argv
+
+    port = free_udp_port()
+    log_dir = tmp_path / "logs"
+    argv = sitl_argv(
+        1, port, "lockstep", log_dir, ["--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}"]
+    )
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not (log_dir / "vehicle1.mcap").exists():  # up and waiting for its first grant
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            time.sleep(0.05)
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(5.0)
+        stopped_s = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, proc.stderr.read()
+    assert stopped_s < 2.0
+    assert read_flight_log(log_dir / "vehicle1.mcap").complete

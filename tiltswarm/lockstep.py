@@ -115,16 +115,22 @@ class ClockParticipant:
         """Announce readiness (an ack of step -1); repeat until the first grant arrives."""
         self._pub.put(json.dumps({"step": -1, "phase": self.phase}))
 
-    def next_grant(self, timeout_s: float) -> Grant | None:
-        """The next grant for this participant; None when the master says stop.
+    def next_grant(
+        self, timeout_s: float, should_stop: Callable[[], bool] | None = None
+    ) -> Grant | None:
+        """The next grant for this participant; None when the master says stop (or
+        ``should_stop()`` holds: a SIGTERM while waiting).
 
         Raises ``TimeoutError`` if none arrives in ``timeout_s`` of wall time.
         """
         deadline = time.monotonic() + timeout_s
         while True:
+            if should_stop is not None and should_stop():
+                return None
+            left = max(0.0, deadline - time.monotonic())
             try:
                 g = self._q.get(
-                    timeout=0.1 if self.last_step < 0 else max(0.0, deadline - time.monotonic())
+                    timeout=0.1 if self.last_step < 0 or should_stop else min(left, 60.0)
                 )
             except queue.Empty:
                 if time.monotonic() > deadline:
