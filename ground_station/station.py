@@ -466,10 +466,15 @@ class GroundStation:
             self._set_stage(Stage.CONFIGURE)
         elif self.now_s - self._stage_since > self.mission.connect_timeout_s:
             missing = [a for a, lk in self.links.items() if "HEARTBEAT" not in lk.state.latest]
+            hint = "is tiltswarm sitl running on its MAVLink URL?"
+            if self.signing_key is None:
+                hint += (
+                    " A vehicle that signs (MAVLink 2 signing) answers only a ground station "
+                    "with its key: --signing-key or TILTSWARM_SIGNING_KEY"
+                )
             raise StartError(
                 f"vehicle {', '.join(map(str, missing))} unreachable: no HEARTBEAT in "
-                f"{self.mission.connect_timeout_s:g} s (is tiltswarm sitl running on its MAVLink "
-                "URL?)"
+                f"{self.mission.connect_timeout_s:g} s ({hint})"
             )
 
     def _configure(self) -> None:

@@ -11,32 +11,20 @@ back up to about the kill.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import signal
-import subprocess
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import pytest
-import tomli_w
 
-from ground_station.vehicle_link import VehicleLink
 from onboard.commander import FlightMode
 from onboard.params import vehicle_params
-from sitl.launch import free_tcp_port, free_udp_port, sitl_argv, tiltswarm_argv
+from tests.swarm_harness import ALT_M, SLOTS, Swarm, stderr_ok
 from tiltswarm.flightlog import read_flight_log
-from tiltswarm.mavlink import mav
 
 pytestmark = pytest.mark.slow
 
-ALT_M = 1.5
-#: formation slots (north, east) around the reference, and the take-off points (0.4 m out)
-SLOTS = {1: (1.0, 0.0), 2: (-0.5, 0.866), 3: (-0.5, -0.866)}
-STARTS = {a: (1.4 * n, 1.4 * e) for a, (n, e) in SLOTS.items()}
-OBSERVER_SYSID = 250  # not the ground station's 255: the vehicles reply to it on its own link
 PARAMS = vehicle_params()
 FS_SP_TIMEOUT = PARAMS["FS_SP_TIMEOUT"]
 FS_GCS_TIMEOUT = PARAMS["FS_GCS_TIMEOUT"]
@@ -45,175 +33,40 @@ FS_GCS_LAND_T = PARAMS["FS_GCS_LAND_T"]
 FLY_BEFORE_KILL_S = 2.5
 
 
-def _mission(gs_ports: dict[int, int], swarm: str) -> dict:
-    k = {"num": [1.0, 3.0], "den": [1.0, 1.0]}
-    return {
-        "name": "ground station kill -9",
-        "swarm": swarm,
-        "duration_s": 60.0,  # the station is killed long before it would land the formation
-        "law": {"form": "incremental", "sigma": "auto", "gain_margin": 2.0},
-        "controller": dict.fromkeys(("x", "y", "z", "phi", "theta", "psi"), k),
-        "agents": [
-            {"sysid": a, "mavlink": f"udpout:127.0.0.1:{gs_ports[a]}", "start": list(STARTS[a])}
-            for a in SLOTS
-        ],
-        "graph": {"edges": [[1, 2, 1.0], [2, 3, 1.0], [1, 3, 1.0]], "pinning": {"1": 1.0}},
-        "reference": [{"t": 0.0, "r": [0.0, 0.0, -ALT_M, 0.0, 0.0, 0.0]}],
-        "formation": [
-            {
-                "t": 0.0,
-                "name": "triangle",
-                "offsets": {str(a): [n, e, 0.0, 0.0, 0.0, 0.0] for a, (n, e) in SLOTS.items()},
-            }
-        ],
-        "health": {"heartbeat_rate_hz": 10.0, "missed_heartbeats": 3},
-    }
-
-
-@dataclass
-class Observer:
-    """A passive MAVLink listener on a vehicle's second link: it announces itself with a
-    non-GCS HEARTBEAT (the vehicle answers only peers that have talked to it) and records the
-    wall time of every mode change it sees."""
-
-    sysid: int
-    port: int
-    link: VehicleLink = field(init=False)
-    modes: list[tuple[float, int, bool]] = field(default_factory=list)  # wall, mode, armed
-    _last_beat: float = -math.inf
-
-    def __post_init__(self) -> None:
-        self.link = VehicleLink(f"udpout:127.0.0.1:{self.port}", self.sysid, sysid=OBSERVER_SYSID)
-        self.link.send_heartbeats = False
-
-    def poll(self) -> None:
-        now = time.monotonic()
-        if now - self._last_beat >= 0.5:
-            self._last_beat = now
-            self.link.send(
-                mav.MAVLink_heartbeat_message(
-                    mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3
-                )
-            )
-        self.link.poll()
-        hb = self.link.state.latest.get("HEARTBEAT")
-        if hb is not None and (
-            not self.modes or self.modes[-1][1:] != (hb.custom_mode, self.link.armed)
-        ):
-            self.modes.append((self.link.state.heartbeat_wall_s, hb.custom_mode, self.link.armed))
-
-    @property
-    def mode(self) -> int | None:
-        return self.link.mode
-
-    @property
-    def armed(self) -> bool:
-        return self.link.armed
-
-    @property
-    def altitude_m(self) -> float:
-        p = self.link.position_ned
-        return math.nan if p is None else -p[2]
-
-    def first(self, mode: int, after: float) -> float | None:
-        return next((t for t, m, _ in self.modes if m == mode and t >= after), None)
-
-
-def _stderr_ok(path: Path) -> str:
-    text = path.read_text(errors="replace")
-    assert "Traceback" not in text, f"{path.name}:\n{text[-3000:]}"
-    return text
-
-
 def test_gs_kill_9_every_vehicle_holds_then_lands(tmp_path):
-    gs_ports = {a: free_udp_port() for a in SLOTS}
-    obs_ports = {a: free_udp_port() for a in SLOTS}
-    zenoh_port = free_tcp_port()
-    mission = tmp_path / "mission.toml"
-    mission.write_text(tomli_w.dumps(_mission(gs_ports, f"gskill{zenoh_port}")))
-    vlog, gslog = tmp_path / "vehicles", tmp_path / "gs"
-    files, vehicles, observers = [], {}, {}
-    gs = None
-
-    def err_file(name: str):
-        f = open(tmp_path / name, "wb")  # noqa: SIM115 (closed in the finally below)
-        files.append(f)
-        return f
-
-    def poll_all() -> None:
-        for o in observers.values():
-            o.poll()
-        for a, p in vehicles.items():
-            assert p.poll() is None, f"vehicle {a} exited: {(tmp_path / f'v{a}.err').read_text()}"
-
-    def wait(what: str, pred, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            poll_all()
-            if pred():
-                return
-            assert time.monotonic() < deadline, f"{what} within {timeout_s} s: " + ", ".join(
-                f"{a}: mode {o.mode}, {o.altitude_m:.2f} m" for a, o in observers.items()
-            )
-            time.sleep(0.01)
-
-    try:
-        for a, (n, e) in STARTS.items():
-            extra = ["--mavlink", f"udpin:127.0.0.1:{obs_ports[a]}", f"--start={n},{e}"]
-            extra += ["--seed", str(a)]
-            vehicles[a] = subprocess.Popen(
-                sitl_argv(a, gs_ports[a], "realtime", vlog, extra),
-                stdout=subprocess.DEVNULL,
-                stderr=err_file(f"v{a}.err"),
-                start_new_session=True,
-            )
-            observers[a] = Observer(a, obs_ports[a])
-        wait("a HEARTBEAT from every vehicle", lambda: all(o.modes for o in observers.values()), 30)
+    with Swarm(tmp_path) as sw:
+        # the station is killed long before it would land the formation
+        mission = sw.write_mission("ground station kill -9", 60.0, "gskill")
+        sw.start_vehicles()
+        observers = sw.observers
+        sw.wait_heartbeats()
         assert all(o.mode == FlightMode.DISARMED for o in observers.values())
-        gs_argv = [*tiltswarm_argv(), "gs", str(mission), "--log", str(gslog)]
-        gs_argv += ["--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}"]
-        gs = subprocess.Popen(
-            gs_argv,
-            stdout=err_file("gs.out"),
-            stderr=err_file("gs.err"),
-            start_new_session=True,
-        )
+        gs = sw.start_gs(mission)
 
         def formation_flies() -> bool:
-            assert gs.poll() is None, (tmp_path / "gs.err").read_text()[-3000:]
+            assert gs.poll() is None, sw.gs_text()[-3000:]
             return all(
                 o.mode == FlightMode.OFFBOARD and abs(o.altitude_m - ALT_M) < 0.2
                 for o in observers.values()
             )
 
-        wait("every vehicle OFFBOARD at altitude", formation_flies, 45)
+        sw.wait("every vehicle OFFBOARD at altitude", formation_flies, 45)
         t_offboard = min(o.first(FlightMode.OFFBOARD, 0.0) for o in observers.values())
-        wait("formation flight", lambda: time.monotonic() - t_offboard >= FLY_BEFORE_KILL_S, 10)
+        sw.wait("formation flight", lambda: time.monotonic() - t_offboard >= FLY_BEFORE_KILL_S, 10)
         assert formation_flies()
         t_kill = time.monotonic()
         os.kill(gs.pid, signal.SIGKILL)
         assert gs.wait(10) == -signal.SIGKILL
-        wait("every vehicle disarmed", lambda: not any(o.armed for o in observers.values()), 40)
+        sw.wait("every vehicle disarmed", lambda: not any(o.armed for o in observers.values()), 40)
         t_down = time.monotonic()
-        for p in vehicles.values():
-            p.send_signal(signal.SIGTERM)
-        codes = {a: p.wait(15) for a, p in vehicles.items()}
-    finally:
-        for p in [*vehicles.values(), gs]:
-            if p is not None and p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait(10)
-        for o in observers.values():
-            o.link.close()
-        for f in files:
-            f.close()
+        codes = sw.stop_vehicles()
+    vlog, gslog = sw.vlog, sw.gslog
 
     assert codes == dict.fromkeys(SLOTS, 0), codes
-    _stderr_ok(tmp_path / "gs.err")
+    stderr_ok(tmp_path / "gs.err")
     report = [f"kill -> all disarmed {t_down - t_kill:.1f} s wall"]
     for a, o in observers.items():
-        _stderr_ok(tmp_path / f"v{a}.err")
+        stderr_ok(tmp_path / f"v{a}.err")
         # wall clock (the observer's link): OFFBOARD -> HOLD -> FAILSAFE -> LAND -> disarmed
         t_hold, t_fs = o.first(FlightMode.HOLD, t_kill), o.first(FlightMode.FAILSAFE, t_kill)
         t_land = o.first(FlightMode.LAND, t_kill)

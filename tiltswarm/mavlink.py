@@ -34,6 +34,26 @@ def is_clock_marker(msg) -> bool:
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, the MAVLink signing timestamp origin
 
 
+class _MAVLink(mavlink2.MAVLink):
+    """pymavlink's MAVLink with one fix to signing: the stream timestamp is kept only when the
+    signature is good. pymavlink records a frame's timestamp before it checks the signature,
+    so a single forged frame that claims a peer's address with a later timestamp made every
+    genuine frame of that peer "old" (MAVLink's signing rules update it only on a good
+    signature)."""
+
+    def check_signature(self, msgbuf, srcSystem, srcComponent) -> bool:  # noqa: N803
+        key = (msgbuf[-13], srcSystem, srcComponent)
+        stamps = self.signing.stream_timestamps
+        before = stamps.get(key)
+        ok = super().check_signature(msgbuf, srcSystem, srcComponent)
+        if not ok:
+            if before is None:
+                stamps.pop(key, None)
+            else:
+                stamps[key] = before
+        return ok
+
+
 class LinkUrlError(ValueError):
     """A connection string that is not ``udpin:HOST:PORT`` or ``udpout:HOST:PORT``."""
 
@@ -139,7 +159,7 @@ class MavLink:
             self.sock.bind(("127.0.0.1" if host.startswith("127.") else "0.0.0.0", 0))
             self.peers = [(host, port)]
         self.sock.setblocking(False)
-        self.mav = mavlink2.MAVLink(None, source_system, source_component)
+        self.mav = _MAVLink(None, source_system, source_component)
         self.mav.robust_parsing = True
         if signing_key is not None:
             if len(signing_key) != 32:
@@ -222,11 +242,13 @@ class MavLink:
                 continue
             self.stats.rx_datagrams += 1
             self.stats.rx_bytes += len(data)
-            if self.mode == "udpin" and addr not in self.peers:
+            msgs = self._parse(data)
+            # a peer is whoever sent a frame we accept (with signing: a good signature), so
+            # strangers cannot crowd the ground station out of the peer list
+            if msgs and self.mode == "udpin" and addr not in self.peers:
                 if len(self.peers) >= _MAX_PEERS:
                     self.peers.pop(0)
                 self.peers.append(addr)
-            msgs = self._parse(data)
             if self.impair_rx is None:
                 out.extend(msgs)
                 continue
