@@ -10,8 +10,9 @@ moment a real :class:`ground_station.supervisor.Supervisor` declares the agent l
   (HEARTBEAT at the rate, LOCAL_POSITION_NED and ATTITUDE at 50 Hz); the supervisor is built
   from the built-in mission cut down to that one agent with ``[health] heartbeat_rate_hz =
   RATE, missed_heartbeats = 3`` and is driven as ``ground_station.run.run_realtime`` drives the
-  station: a tick every control period (20 ms), heartbeats and other messages stamped with the
-  tick time as ``GroundStation._observe`` does.
+  station: a tick every control period (20 ms) and, in between, the links polled as soon as a
+  datagram arrives and what came in handed over by the real ``GroundStation.observe``, stamped
+  with its arrival time (the supervisor still decides only at ticks, as in ``run_realtime``).
   The process is killed (SIGKILL) at a uniformly random phase after a heartbeat arrived.
 * **heartbeat, silent link**: the vehicle stays alive but cuts its MAVLink both ways
   (``MAV_CMD_INJECT_FAILURE``, ``FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL``, for window + 0.25 s),
@@ -19,7 +20,9 @@ moment a real :class:`ground_station.supervisor.Supervisor` declares the agent l
   latency runs from the arrival of the last message before the silence (the COMMAND_ACK of the
   cut, or telemetry the vehicle sent before its next link poll applied it); ``from_ack`` and
   ``from_command`` give it from the ACK and from the command sent. One vehicle process per rate
-  serves every cut; each cut gets a fresh supervisor.
+  serves every cut; each cut gets a fresh supervisor. With arrival stamps a cut is declared
+  at the first tick more than the window after the last message, so within window + one
+  control period + how late that tick ran (``detecting_tick_late``: the scheduling delay).
 * **zenoh liveliness**: a child Python process opens a peer session (explicit
   ``tcp/127.0.0.1`` endpoints, connecting to this process's listening session) and declares
   ``tiltswarm/agent/<id>/alive``, as a ground-station node does; this process subscribes
@@ -30,11 +33,12 @@ moment a real :class:`ground_station.supervisor.Supervisor` declares the agent l
   partitioned node (socket open, nothing sent) is noticed only when the zenoh lease expires
   (``--frozen N`` measures that with SIGSTOP; ``lease_s`` is the configured lease).
 
-The vehicles sit disarmed on the ground, so the supervisor is given their heartbeats with
-``mode = OFFBOARD``: only its MAVLink rule (whatever ``ground_station/supervisor.py`` says at
-run time - nothing heard for the window, or no HEARTBEAT for it; the JSON counts the reasons it
-gave) or the liveliness token decides. In the liveliness case the heartbeat window is 500 s
-(0.2 Hz, 100 missed) so that only the token does.
+The vehicles sit disarmed on the ground, so the supervisor (:class:`BenchSupervisor`) takes
+their heartbeats with ``mode = OFFBOARD``: only its MAVLink rule (whatever
+``ground_station/supervisor.py`` says at run time - nothing heard for the window, or no
+HEARTBEAT for it; the JSON counts the reasons it gave) or the liveliness token decides. In
+the liveliness case the heartbeat window is 500 s (0.2 Hz, 100 missed) so that only the token
+does.
 
 Targets: a killed process detected in <= 0.5 s; a silent link within 3 missed heartbeats plus
 one control period (3 / rate + 20 ms). Fixed windows for comparison (cited, not measured):
@@ -69,6 +73,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import write_result
 from ground_station.mission import Mission, default_mission_doc, parse_mission
+from ground_station.station import GroundStation, _AgentSeq
 from ground_station.supervisor import MAV_STATE_ACTIVE, MODE_OFFBOARD, Supervisor
 from ground_station.vehicle_link import VehicleLink
 from sitl.launch import free_tcp_port, free_udp_port, sitl_argv
@@ -147,41 +152,63 @@ class Gate:
         cls.sigma, cls.check = d.sigma, d.check
 
 
+class BenchSupervisor(Supervisor):
+    """The real supervisor, told every heartbeat is in OFFBOARD (the vehicles sit disarmed)."""
+
+    def heartbeat(self, agent: int, now_s: float, system_status: int, mode: int) -> None:
+        super().heartbeat(agent, now_s, system_status, MODE_OFFBOARD)
+
+
 def new_supervisor(mission: Mission) -> Supervisor:
-    return Supervisor(mission, Gate.sigma, Gate.check)
+    return BenchSupervisor(mission, Gate.sigma, Gate.check)
+
+
+class StationView:
+    """What ``GroundStation.observe`` reads of its station, and that method itself: the bench
+    hands messages to the supervisor through the ground station's own code path."""
+
+    observe = GroundStation.observe
+
+    def __init__(self, sup: Supervisor, links: dict[int, VehicleLink]) -> None:
+        self.supervisor, self.links = sup, links
+        # what is in already was handed over before (the trials prime the supervisor)
+        self.seq = {
+            a: _AgentSeq(
+                heartbeats_seen=lk.state.counts.get("HEARTBEAT", 0),
+                messages_seen=sum(lk.state.counts.values()),
+            )
+            for a, lk in links.items()
+        }
+        self._remote: dict = {}  # no zenoh node outputs here
+        self.now_s = 0.0
 
 
 class Loop:
     """A supervisor driven as ``run_realtime`` drives the station: a tick every control period
-    (poll the links, observe as ``GroundStation._observe`` does, ``update``) and the links read
-    as soon as a datagram arrives in between. ``hooks(now)`` run after every poll."""
+    (poll the links, ``GroundStation.observe``, ``update``) and, in between, the links read as
+    soon as a datagram arrives and observed at once, stamped with the arrival time (the
+    ``time.monotonic()`` taken before the poll). ``hooks(now)`` run after every poll, with that
+    stamp."""
 
     def __init__(self, sup: Supervisor, links: dict[int, VehicleLink]) -> None:
         self.sup, self.links = sup, links
         self.period_s = sup.mission.control_period_s
-        self.hb_seen = {a: lk.state.counts.get("HEARTBEAT", 0) for a, lk in links.items()}
-        self.msg_seen = {a: sum(lk.state.counts.values()) for a, lk in links.items()}
+        self.station = StationView(sup, links)
         self.hooks: list[Callable[[float], None]] = []
+        #: how late (after its due time) the last tick ran: the one that declared a loss,
+        #: once ``run`` returns True
+        self.tick_late_s = 0.0
 
-    def _poll(self) -> None:
+    def _poll(self, now: float) -> None:
+        self.station.now_s = now
         for lk in self.links.values():
             lk.poll()
-        now = time.monotonic()
+        self.station.observe()  # stamped on arrival, as run_realtime does
         for h in self.hooks:
             h(now)
 
     def tick(self, now: float) -> None:
-        self._poll()
-        for a, lk in self.links.items():
-            st = lk.state
-            hb = st.latest.get("HEARTBEAT")
-            if hb is not None and st.counts["HEARTBEAT"] != self.hb_seen[a]:
-                self.hb_seen[a] = st.counts["HEARTBEAT"]
-                self.sup.heartbeat(a, now, hb.system_status, MODE_OFFBOARD)  # disarmed: see doc
-            n = sum(st.counts.values())
-            if n != self.msg_seen[a]:
-                self.msg_seen[a] = n
-                self.sup.heard(a, now)
+        self._poll(now)
         self.sup.update(now)
 
     def run(
@@ -197,6 +224,7 @@ class Loop:
         k, due = 0, None
         while True:
             now = time.monotonic()
+            self.tick_late_s = now - (t0 + k * self.period_s)  # scheduling delay of this tick
             self.tick(now)
             if done():
                 return True
@@ -219,7 +247,7 @@ class Loop:
                 if socks:
                     ready, _, _ = select.select(socks, [], [], wait)
                     if ready:
-                        self._poll()
+                        self._poll(time.monotonic())
                 else:
                     time.sleep(wait)
 
@@ -378,6 +406,7 @@ def silent_trial(v: Vehicle, rate_hz: float, rng: random.Random, cut_s: float) -
         "ack_seen": "t_ack" in rec,
         "messages_after_ack": n_seen[0] - rec["n_at_ack"] if "t_ack" in rec else None,
         "cut_after_ack_s": rec["t_last_rx"] - t_ack,
+        "tick_late_s": loop.tick_late_s,
         "reason": loss.reason,
     }
 
@@ -420,6 +449,8 @@ def heartbeat_runs(rate_hz: float, kills: int, silent: int, tmp: Path, seed: int
         sl["from_ack"] = stats([r["from_ack_s"] for r in silent_rows])
         sl["from_command"] = stats([r["from_command_s"] for r in silent_rows])
         sl["last_message_after_ack"] = stats([r["cut_after_ack_s"] for r in silent_rows])
+        # the detecting tick ran this late: latency <= window + control period + this
+        sl["detecting_tick_late"] = stats([r["tick_late_s"] for r in silent_rows])
         sl["acks_seen"] = sum(r["ack_seen"] for r in silent_rows)
         sl["messages_after_ack"] = sum(r["messages_after_ack"] or 0 for r in silent_rows)
         sl["cut_s"] = window + CUT_MARGIN_S

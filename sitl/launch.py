@@ -36,10 +36,19 @@ def sitl_argv(
     clock: str = "realtime",
     log_dir: Path | str | None = None,
     extra: Sequence[str] = (),
+    host: str = "127.0.0.1",
 ) -> list[str]:
-    """Command line of one vehicle listening on ``udpin:127.0.0.1:<port>``
-    (``log_dir`` None: no flight log)."""
-    argv = [*tiltswarm_argv(), "sitl", "--sysid", str(sysid), "--clock", clock,
-            "--mavlink", f"udpin:127.0.0.1:{port}"]  # fmt: skip
+    """Command line of one vehicle listening on ``udpin:<host>:<port>``
+    (``log_dir`` None: no flight log; ``host``: e.g. its address in a network namespace)."""
+    argv = [
+        *tiltswarm_argv(),
+        "sitl",
+        "--sysid",
+        str(sysid),
+        "--clock",
+        clock,
+        "--mavlink",
+        f"udpin:{host}:{port}",
+    ]
     argv += ["--log", str(log_dir)] if log_dir is not None else ["--no-log"]
     return [*argv, *extra]

@@ -41,7 +41,7 @@ class _MAVLink(mavlink2.MAVLink):
     genuine frame of that peer "old" (MAVLink's signing rules update it only on a good
     signature)."""
 
-    def check_signature(self, msgbuf, srcSystem, srcComponent) -> bool:  # noqa: N803
+    def check_signature(self, msgbuf, srcSystem, srcComponent) -> bool:
         key = (msgbuf[-13], srcSystem, srcComponent)
         stamps = self.signing.stream_timestamps
         before = stamps.get(key)
