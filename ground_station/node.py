@@ -32,7 +32,7 @@ from tiltswarm.swarm_keys import (
 )
 
 #: A neighbour output older than this (ground-station time since it was delivered) is
-#: left out of the law: ten control periods at 50 Hz, three missed samples at 10 Hz.
+#: left out of the law: fifteen control periods at 50 Hz, three missed samples at 10 Hz.
 NEIGHBOUR_STALE_S = 0.3
 
 

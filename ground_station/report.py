@@ -381,6 +381,8 @@ def formation_report(gs: FlightLog, events: list[dict], mission=None) -> dict:
     for row, rec in zip(fs["losses"], losses, strict=True):
         row["t_last_heard_from"] = rec["t_last_heard_from"]
     window = next((float(m.group(1)) for e in events if (m := _WINDOW.search(e["text"]))), None)
+    if window is None and gs.metadata.get("heartbeat_window_s"):
+        window = float(gs.metadata["heartbeat_window_s"])
     if window is None and known is not None:
         window = known.heartbeat_window_s
     return {
@@ -411,11 +413,13 @@ def gs_links(gs: FlightLog) -> dict | None:
         if st.get("loss_pct") is None:
             st["loss_pct"] = 100.0 * lost / st["offered"] if st.get("offered") else 0.0
         links[name] = st
+    plan = gs.metadata.get("links")
     return {
         "t_s": round(last.time_s, 4),
         "records": len(msgs),
         "links": links,
         "rejected": last.data.get("rejected"),
+        "plan": json.loads(plan) if plan else None,  # the impairment configured
     }
 
 

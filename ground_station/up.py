@@ -40,6 +40,19 @@ class UpResult:
     returncodes: dict[int, int | None]
 
 
+def preflight(mission: Mission, d: Design, echo=print) -> None:
+    """What the pilot hears before take-off: the design, its warnings, the link impairment."""
+    echo(
+        f"design: sigma {d.sigma:.3f} = sigma* {d.sigma_star:.3f} / {d.gain_margin:g} "
+        f"(limiting channel {d.limiting_channel}), slowest linear mode 2 % in "
+        f"{d.settle_estimate_s:.2f} s"
+    )
+    for w in d.warnings:
+        echo(f"design warning: {w}")
+    if mission.links.active:
+        echo(f"simulated link impairment: {mission.links.describe()}")
+
+
 def _start_vehicles(
     mission: Mission,
     clock: str,
@@ -112,15 +125,7 @@ def up(
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     d = the_design or design(mission)
-    echo(
-        f"design: sigma {d.sigma:.3f} = sigma* {d.sigma_star:.3f} / {d.gain_margin:g} "
-        f"(limiting channel {d.limiting_channel}), slowest linear mode 2 % in "
-        f"{d.settle_estimate_s:.2f} s"
-    )
-    for w in d.warnings:
-        echo(f"design warning: {w}")
-    if mission.links.active:
-        echo(f"simulated link impairment: {mission.links.describe()}")
+    preflight(mission, d, echo)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     if zenoh_auth is not None and zenoh_auth.source is None:
         raise ValueError("zenoh_auth: the vehicles need the file it was loaded from (source)")

@@ -192,6 +192,7 @@ class SitlVehicle:
                     "home": ",".join(map(str, cfg.home)),
                     "sim_rate_hz": self.physics.rate_hz,
                     "smc_rate_hz": self.fc.rate_hz,
+                    "signing": "on" if cfg.signing_key is not None else "off",
                 },
                 flush_clock=(lambda: self.physics.time_s) if cfg.clock == "lockstep" else None,
             )

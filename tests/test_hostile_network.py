@@ -203,7 +203,10 @@ def test_two_agents_lost_at_the_same_instant(losses_run):
 
 
 def test_zenoh_partition_for_five_seconds_then_healed(tmp_path):
-    summary, log, _ = up(tmp_path, str(MISSIONS / "zenoh_partition.toml"))
+    """The zenoh peer graph split into two halves for 5 s, then healed (flown with MAVLink 2
+    signing on, as ``tiltswarm up --signing-key`` sets it up for every vehicle)."""
+    key = bytes(range(100, 132)).hex()
+    summary, log, _ = up(tmp_path, str(MISSIONS / "zenoh_partition.toml"), "--signing-key", key)
     assert summary["completed"] and summary["losses"] == []  # nobody is lost to a partition
     settled(phase(summary, "diamond"))
     tri = phase(summary, "triangle")
@@ -230,6 +233,11 @@ def test_zenoh_partition_for_five_seconds_then_healed(tmp_path):
         assert 0.9 * 250 <= st["lost_partition"] <= 1.1 * 250, (j, i, st)
     within = links["zenoh/1->2"]
     assert within["lost"] == 0
+    for a in summary["agents"]:  # every vehicle signed, and nothing was refused either way
+        v = read_flight_log(log / f"vehicle{a}.mcap")
+        assert v.metadata["signing"] == "on"
+        assert v.topic("/vehicle/link")[-1].data["bad_signature"] == 0
+        assert rec["rejected"][str(a)]["mavlink_bad_signature"] == 0
     events = summary["events"]
     stale = [e for e in events if e["kind"] == "stale"]
     fresh = [e for e in events if e["kind"] == "fresh"]

@@ -264,7 +264,10 @@ def _cmd_gs(args: argparse.Namespace) -> int:
             agents = [int(a) for a in args.agents.split(",")]
         except ValueError:
             raise CliError(f"--agents {args.agents!r}: expected sysids like 1,2,3") from None
+    from ground_station.up import preflight
+
     d = design(mission)
+    preflight(mission, d)
     session = open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_mode, auth)
     station = GroundStation(
         mission,
