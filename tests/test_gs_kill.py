@@ -18,6 +18,7 @@ import time
 
 import pytest
 
+from ground_station.report import build_report, read_logs
 from onboard.commander import FlightMode
 from onboard.params import vehicle_params
 from tests.swarm_harness import ALT_M, SLOTS, Swarm, stderr_ok
@@ -118,6 +119,15 @@ def test_gs_kill_9_every_vehicle_holds_then_lands(tmp_path):
             f"{drift:.3f} m, descent vd max {max(descent):.3f} m/s, touchdown |vd| "
             f"{touchdown:.3f} m/s, LAND->on ground {t_ground - v_land:.2f} s"
         )
+
+    # tiltswarm report on the vehicles' logs alone tells the same touchdowns
+    doc = build_report(read_logs(vlog))
+    for a in SLOTS:
+        td = doc["vehicles"][str(a)]["touchdown"]
+        assert not td["airborne_at_end"] and td["max_abs_vd_m_s"] <= 0.5, (a, td)
+        assert doc["vehicles"][str(a)]["log"]["complete"], a
+    gs_doc = build_report(read_logs(gslog))  # and on the killed ground station's cut log
+    assert gs_doc["completed"] is not True and gs_doc["phases"], gs_doc["notes"]
 
     gs_log = read_flight_log(gslog / "gs.mcap")  # cut short by the kill
     assert {f"/gs/agent{a}" for a in SLOTS} <= gs_log.topics, gs_log.topics

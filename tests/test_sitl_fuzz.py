@@ -6,6 +6,7 @@ import socket
 
 import pytest
 
+from ground_station.report import build_report, read_logs
 from onboard.commander import FlightMode
 from tests.fuzz_frames import fuzz_frames
 from tests.sitl_helpers import Sitl
@@ -60,3 +61,8 @@ def test_fuzzed_vehicle_holds_position_and_obeys_land(tmp_path):
         link["by_reason"]
     )
     assert len(link["by_reason"]) < 40  # counted by category, not one key per value
+    # tiltswarm report on the vehicle's log: the same counts, the landing
+    doc = build_report(read_logs(s.log_dir))
+    (v,) = doc["vehicles"].values()
+    assert v["link"]["bad_frames"] == link["bad_frames"] and v["log"]["complete"]
+    assert v["touchdown"]["max_abs_vd_m_s"] <= 0.5
