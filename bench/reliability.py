@@ -324,15 +324,21 @@ class Pool:
 
 
 # ---------------------------------------------------------------------------- heartbeat runs
-def kill_trial(v: Vehicle, rate_hz: float, rng: random.Random) -> dict:
-    v.configure(rate_hz)
+def _trial(v: Vehicle, rate_hz: float, rng: random.Random):
+    """A fresh supervisor told of the heartbeat that has just arrived (configure /
+    wait_message return on one), its loop, and when the failure is due: a random phase of
+    one heartbeat period after that heartbeat."""
     lk = v.link
     sup = new_supervisor(lone_mission(v.sysid, rate_hz, MISSED))
     hb = lk.state.latest["HEARTBEAT"]
     sup.heartbeat(v.sysid, lk.state.heartbeat_wall_s, hb.system_status, MODE_OFFBOARD)
     loop = Loop(sup, {v.sysid: lk})
-    # a heartbeat has just arrived (configure / wait_message return on it): the phase runs from it
-    t_ref, phase, rec = lk.state.heartbeat_wall_s, rng.uniform(0.0, 1.0 / rate_hz), {}
+    return lk, sup, loop, lk.state.heartbeat_wall_s, rng.uniform(0.0, 1.0 / rate_hz), {}
+
+
+def kill_trial(v: Vehicle, rate_hz: float, rng: random.Random) -> dict:
+    v.configure(rate_hz)
+    lk, sup, loop, t_ref, phase, rec = _trial(v, rate_hz, rng)
 
     def due() -> float:
         return t_ref + phase
@@ -351,14 +357,8 @@ def kill_trial(v: Vehicle, rate_hz: float, rng: random.Random) -> dict:
 
 
 def silent_trial(v: Vehicle, rate_hz: float, rng: random.Random, cut_s: float) -> dict:
-    lk = v.link
-    lk.wait_message("HEARTBEAT", timeout_s=cut_s + 3.0 / rate_hz + 10.0)  # link up again
-    sup = new_supervisor(lone_mission(v.sysid, rate_hz, MISSED))
-    hb = lk.state.latest["HEARTBEAT"]
-    sup.heartbeat(v.sysid, lk.state.heartbeat_wall_s, hb.system_status, MODE_OFFBOARD)
-    loop = Loop(sup, {v.sysid: lk})
-    # a heartbeat has just arrived (configure / wait_message return on it): the phase runs from it
-    t_ref, phase, rec = lk.state.heartbeat_wall_s, rng.uniform(0.0, 1.0 / rate_hz), {}
+    v.link.wait_message("HEARTBEAT", timeout_s=cut_s + 3.0 / rate_hz + 10.0)  # link up again
+    lk, sup, loop, t_ref, phase, rec = _trial(v, rate_hz, rng)
 
     def due() -> float:
         return t_ref + phase

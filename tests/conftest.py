@@ -20,31 +20,43 @@ def hovering():
     return make
 
 
-def up_run(tmp_path: Path, *mission: str) -> tuple[dict, Path]:
-    """``tiltswarm up [MISSION] --clock lockstep`` with logs (and figures) in ``tmp_path/logs``:
-    (the summary JSON, the log folder). Fails the test if the mission is not completed."""
+def up_cmd(*args: str) -> list[str]:
+    """``tiltswarm up ARGS --clock lockstep`` (the rest of the command line follows)."""
     from tests.sitl_helpers import tiltswarm_cmd
 
+    return [*tiltswarm_cmd(), "up", *args, "--clock", "lockstep"]
+
+
+def up_out(tmp_path: Path, *args: str) -> tuple[dict, Path, str]:
+    """``tiltswarm up ARGS --clock lockstep`` with logs in ``tmp_path/logs``: (the summary JSON,
+    the log folder, what it printed). Fails the test if ``up`` fails."""
     log = tmp_path / "logs"
     summary = tmp_path / "summary.json"
     r = subprocess.run(
-        [
-            *tiltswarm_cmd(),
-            "up",
-            *mission,
-            "--clock",
-            "lockstep",
-            "--log",
-            str(log),
-            "--summary-json",
-            str(summary),
-        ],
+        [*up_cmd(*args), "--log", str(log), "--summary-json", str(summary)],
         capture_output=True,
         text=True,
-        timeout=400,
+        timeout=600,
     )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    return json.loads(summary.read_text()), log
+    return json.loads(summary.read_text()), log, r.stdout
+
+
+def up_run(tmp_path: Path, *mission: str) -> tuple[dict, Path]:
+    """:func:`up_out` with figures (in ``LOG/figures``), without the printout."""
+    summary, log, _ = up_out(tmp_path, *mission)
+    return summary, log
+
+
+def phase(summary: dict, name: str) -> dict:
+    return next(p for p in summary["phases"] if p["name"] == name)
+
+
+def settled(p: dict, tolerance_m: float = 0.05) -> None:
+    """The phase settled before its end, every agent within ``tolerance_m`` after."""
+    assert p["settle_s"] is not None, p
+    assert p["t_start_s"] + p["settle_s"] < p["t_end_s"], p
+    assert p["err_max_m"] <= tolerance_m, p
 
 
 @pytest.fixture(scope="session")

@@ -8,8 +8,7 @@ from pathlib import Path
 import pytest
 
 from ground_station.mission import load_mission
-from tests.conftest import up_run
-from tests.sitl_helpers import tiltswarm_cmd
+from tests.conftest import phase, settled, up_cmd, up_run
 from tiltswarm.flightlog import read_flight_log
 
 pytestmark = pytest.mark.slow
@@ -21,14 +20,12 @@ def _up(tmp_path: Path, *mission: str) -> tuple[dict, Path]:
     return up_run(tmp_path, *mission)
 
 
-def _phase(summary: dict, name: str) -> dict:
-    return next(p for p in summary["phases"] if p["name"] == name)
+_phase = phase
 
 
 def _settled(p: dict) -> None:
-    assert p["settle_s"] is not None, p
-    assert p["t_start_s"] + p["settle_s"] < p["t_end_s"], p
-    assert p["err_max_m"] <= SLOT_TOLERANCE_M and p["err_rms_m"] < 0.03, p
+    settled(p, SLOT_TOLERANCE_M)
+    assert p["err_rms_m"] < 0.03, p
 
 
 def _logs_readable(log: Path, agents) -> None:
@@ -117,17 +114,7 @@ def test_ctrl_c_lands_every_vehicle_first(tmp_path):
     log = tmp_path / "logs"
     summary = tmp_path / "summary.json"
     proc = subprocess.Popen(
-        [
-            *tiltswarm_cmd(),
-            "up",
-            "--clock",
-            "lockstep",
-            "--log",
-            str(log),
-            "--no-figures",
-            "--summary-json",
-            str(summary),
-        ],
+        [*up_cmd(), "--log", str(log), "--no-figures", "--summary-json", str(summary)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -5,9 +5,7 @@ summary JSON and the MCAP logs the run leaves.
 Every scenario also checks that no process crashed, that each MCAP file reads back (a killed
 vehicle's to within its last second), and that every refused input left a counted trace."""
 
-import json
 import re
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -15,46 +13,16 @@ import pytest
 
 from ground_station.mission import default_mission, load_mission
 from ground_station.report import build_report, read_logs
-from tests.sitl_helpers import tiltswarm_cmd
+from tests.conftest import phase, settled, up_out
 from tiltswarm.flightlog import read_flight_log
 
 pytestmark = pytest.mark.slow
 MISSIONS = Path(__file__).parent / "missions"
-SLOT_TOLERANCE_M = 0.05
+SLOT_TOLERANCE_M = 0.05  # the summary's settling band
 
 
 def up(tmp_path: Path, *args: str) -> tuple[dict, Path, str]:
-    log = tmp_path / "logs"
-    summary = tmp_path / "summary.json"
-    r = subprocess.run(
-        [
-            *tiltswarm_cmd(),
-            "up",
-            *args,
-            "--clock",
-            "lockstep",
-            "--log",
-            str(log),
-            "--no-figures",
-            "--summary-json",
-            str(summary),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    return json.loads(summary.read_text()), log, r.stdout
-
-
-def phase(summary: dict, name: str) -> dict:
-    return next(p for p in summary["phases"] if p["name"] == name)
-
-
-def settled(p: dict) -> None:
-    assert p["settle_s"] is not None, p
-    assert p["t_start_s"] + p["settle_s"] < p["t_end_s"], p
-    assert p["err_max_m"] <= SLOT_TOLERANCE_M, p
+    return up_out(tmp_path, *args, "--no-figures")
 
 
 def intact(summary: dict, log: Path, killed: dict[int, float] | None = None) -> dict:

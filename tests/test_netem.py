@@ -95,26 +95,25 @@ class NsVehicle:
         ]
 
 
-@pytest.fixture
-def ns_only(request):
-    """A namespace with a veth pair to this one (deleted at teardown, even on failure)."""
-    reason = netns.probe(netem=False)
+def _namespace(request, netem: bool):
+    reason = netns.probe(netem=netem)
     if reason is not None:
         pytest.skip(reason)
     ns = netns.Netns()
     request.addfinalizer(ns.delete)
     return ns.create()
+
+
+@pytest.fixture
+def ns_only(request):
+    """A namespace with a veth pair to this one (deleted at teardown, even on failure)."""
+    return _namespace(request, netem=False)
 
 
 @pytest.fixture
 def ns_netem(request):
     """The same, where ``tc netem`` works too."""
-    reason = netns.probe(netem=True)
-    if reason is not None:
-        pytest.skip(reason)
-    ns = netns.Netns()
-    request.addfinalizer(ns.delete)
-    return ns.create()
+    return _namespace(request, netem=True)
 
 
 @pytest.fixture
