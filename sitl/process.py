@@ -506,9 +506,12 @@ class SitlVehicle:
 
         The loop sleeps in ``WAKE_PERIOD_S`` batches of wall time: each wake-up costs about
         0.1 ms of CPU on the project's machine, with cold caches on top, so waking at every
-        2.5 ms control tick would cost more than the simulation itself. A message wakes the
-        loop at once; the simulation catches up to the present and the message is handled at
-        the first control tick on the way.
+        2.5 ms control tick would cost more than the simulation itself. A batch ends early
+        when a telemetry message falls due, so telemetry leaves at its timestamp (the streams'
+        periods are multiples of the batch: no more wake-ups than before, and the ground
+        station's setpoint comes back within a few ms instead of up to a batch later). A
+        message wakes the loop at once; the simulation catches up to the present and the
+        message is handled at the first control tick on the way.
         """
         ph = self.physics
         dt = ph.dt
@@ -528,7 +531,14 @@ class SitlVehicle:
             if ph.time_s + 0.5 * dt < target:
                 continue  # behind the clock: no sleep
             next_tick_sim = (ph.steps // self.divisor + 1) * self.divisor * dt
-            wake = max(wall0 + (next_tick_sim - sim0) / factor, now + WAKE_PERIOD_S)
+            # sleep a batch, but wake for the next telemetry message that falls due, so it
+            # leaves at its timestamp (a 50 Hz stream: as many wake-ups as the batches); the
+            # tick at time T runs once the clock is half a step past it
+            due_sim = max(self.server.next_due_s(), next_tick_sim) + 0.6 * dt
+            wake = max(
+                wall0 + (next_tick_sim - sim0) / factor,
+                min(now + WAKE_PERIOD_S, wall0 + (due_sim - sim0) / factor),
+            )
             timeout = wake - time.monotonic()
             if timeout > 0:
                 readable, _, _ = select.select(socks, [], [], timeout)
