@@ -2,6 +2,7 @@
 
 import json
 import subprocess
+from pathlib import Path
 
 from ground_station.design import builtin_model_path
 from sitl.launch import free_udp_port
@@ -62,3 +63,30 @@ def test_analyze_prints_the_design(tmp_path):
     d = json.loads((tmp_path / "d.json").read_text())
     assert d["sigma"] == d["sigma_star"] / 2 and d["limiting_channel"] in d["channels"]
     assert "sigma* (sampled" in r.stdout
+
+
+def test_bad_link_impairment_is_one_line_before_anything_starts(tmp_path):
+    for args, needle in (
+        (["--link", "all:loss=200"], "all.loss_pct: 200.0 must be a percentage"),
+        (["--link", "bogus"], "expected WHICH:SPEC"),
+        (["--link", "9:loss=5"], "agent 9 is not in the mission"),
+        (["--signing-key", "abc"], "--signing-key"),
+    ):
+        r = _run("up", *args, "--log", str(tmp_path / "logs"))
+        assert r.returncode == 2, (args, r.stderr)
+        assert needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+        assert not (tmp_path / "logs").exists()
+    p = tmp_path / "m.toml"
+    p.write_text(
+        (Path(__file__).parent / "missions" / "zenoh_partition.toml")
+        .read_text()
+        .replace("groups = [[1, 2, 3], [4, 5, 6]]", "groups = [[1, 2], [2, 3]]")
+    )
+    r = _run("up", str(p), "--log", str(tmp_path / "logs"))
+    assert r.returncode == 2 and "agent 2 twice" in r.stderr, r.stderr
+
+
+def test_report_names_an_empty_folder(tmp_path):
+    r = _run("report", str(tmp_path))
+    assert r.returncode == 2 and str(tmp_path) in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
