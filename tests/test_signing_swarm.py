@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
+from ground_station.report import build_report, read_logs
 from ground_station.vehicle_link import GCS_SYSID, VehicleLink
 from onboard.commander import FlightMode
 from tests.sitl_helpers import Sitl
@@ -292,6 +293,11 @@ def test_ground_station_with_the_key_flies_while_strangers_hammer(tmp_path):
     assert not [e for e in summary["events"] if e["kind"] in ("lost", "error", "abort")]
     gs_log = read_flight_log(sw.gslog / "gs.mcap")
     assert gs_log.complete, gs_log.problem
+    # tiltswarm report on the station's log alone: the same phase
+    doc = build_report(read_logs(sw.gslog))
+    assert [(p["name"], p["settle_s"]) for p in doc["phases"]] == [
+        (p["name"], p["settle_s"]) for p in summary["phases"]
+    ]
     rejected = gs_log.topic("/gs/links")[-1].data["rejected"]
     for a in SLOTS:  # the station refused none of its vehicles' frames
         assert rejected[str(a)]["mavlink_bad_signature"] == 0, rejected
