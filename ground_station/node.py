@@ -242,10 +242,12 @@ class AgentNode:
             outs = {
                 j: o
                 for j, o in self._outputs.items()
-                if now - self._delivered_at.get(j, now) <= NEIGHBOUR_STALE_S
+                if now - self._delivered_at[j] <= NEIGHBOUR_STALE_S
             }
-            silent = set(self._outputs) - set(outs)
-            self.stale_neighbours = set(self.neighbours(topo)) & silent if topo else silent
+            if topo is not None:
+                self.stale_neighbours = set(self.neighbours(topo)) & (
+                    set(self._outputs) - set(outs)
+                )
         if meas is None or topo is None:
             return None
         y = meas[1]

@@ -38,6 +38,7 @@ from ground_station.mission import Fault, Mission
 from ground_station.node import AgentNode, controller_tf
 from ground_station.supervisor import Supervisor, offsets_for
 from ground_station.vehicle_link import VehicleLink
+from sitl.launch import SIGNING_KEY_ENV
 from tiltswarm.flightlog import FlightLogWriter, _num, _obj, _vec
 from tiltswarm.mavlink import mav
 from tiltswarm.swarm_keys import AgentOutput, PayloadError, Topology, agent_of_key, topology_key
@@ -220,22 +221,15 @@ class GroundStation:
         #: simulated link impairment, applied here at both ends of each vehicle's link
         #: (telemetry as it arrives, commands and setpoints as they leave) and at each
         #: node's receiving end of the zenoh links
-        self.impaired: dict[str, object] = {}
-        plan = m.links
         for a, lk in self.links.items():
             lk.link.impair_clock = self.link_clock
-            lk.link.impair_rx = plan.mavlink_link(a, "down")
-            lk.link.impair_tx = plan.mavlink_link(a, "up")
-            for il in (lk.link.impair_rx, lk.link.impair_tx):
-                if il is not None:
-                    self.impaired[il.name] = il
+            lk.link.impair_rx = m.links.mavlink_link(a, "down")
+            lk.link.impair_tx = m.links.mavlink_link(a, "up")
         K = controller_tf(m)
         self.nodes = {
             a: AgentNode(m, self.design, a, self.session, self.links[a], K, self.link_clock)
             for a in self.local
         }
-        for n in self.nodes.values():
-            self.impaired.update({il.name: il for il in n.impaired.values()})
         self._last_links_log = -math.inf
         self.seq = {a: _AgentSeq() for a in self.local}
         self.supervisor = (
@@ -312,8 +306,10 @@ class GroundStation:
         return self.now_s, self.t_mission_s
 
     def link_stats(self) -> dict[str, dict]:
-        """Per impaired link: what the impairment did (tiltswarm.impair.LinkStats)."""
-        return {name: il.stats.to_dict() for name, il in sorted(self.impaired.items())}
+        """Per impaired link: what the impairment did (tiltswarm.impair.ImpairStats)."""
+        links = [il for lk in self.links.values() for il in (lk.link.impair_rx, lk.link.impair_tx)]
+        links += [il for n in self.nodes.values() for il in n.impaired.values()]
+        return dict(sorted((il.name, il.stats.to_dict()) for il in links if il is not None))
 
     def _log_links(self) -> None:
         self._last_links_log = self.now_s
@@ -436,9 +432,8 @@ class GroundStation:
             if hb is not None and st.counts["HEARTBEAT"] != seq.heartbeats_seen:
                 seq.heartbeats_seen = st.counts["HEARTBEAT"]
                 sup.heartbeat(a, self.now_s, hb.system_status, hb.custom_mode)
-            n = sum(st.counts.values())
-            if n != seq.messages_seen:
-                seq.messages_seen = n
+            if st.received != seq.messages_seen:
+                seq.messages_seen = st.received
                 sup.heard(a, self.now_s)
         for a, out in list(self._remote.items()):
             if out.system_status >= 0 and math.isfinite(out.heartbeat_age_s):
@@ -460,7 +455,7 @@ class GroundStation:
                 raise StartError(
                     f"vehicle {', '.join(map(str, signed))} signs its MAVLink (MAVLink 2 "
                     "signing) and refuses unsigned commands: give the ground station the key "
-                    "(--signing-key or TILTSWARM_SIGNING_KEY)"
+                    f"(--signing-key or {SIGNING_KEY_ENV})"
                 )
         if self._all(lambda a, lk: "HEARTBEAT" in lk.state.latest):
             self._set_stage(Stage.CONFIGURE)
@@ -470,7 +465,7 @@ class GroundStation:
             if self.signing_key is None:
                 hint += (
                     " A vehicle that signs (MAVLink 2 signing) answers only a ground station "
-                    "with its key: --signing-key or TILTSWARM_SIGNING_KEY"
+                    f"with its key: --signing-key or {SIGNING_KEY_ENV}"
                 )
             raise StartError(
                 f"vehicle {', '.join(map(str, missing))} unreachable: no HEARTBEAT in "

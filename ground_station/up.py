@@ -23,7 +23,7 @@ from ground_station.mission import Mission
 from ground_station.run import GCS_PARTICIPANT, run_lockstep, run_realtime
 from ground_station.station import GroundStation
 from ground_station.summary import summarize, table, write_json
-from sitl.launch import free_tcp_port, free_udp_port, sitl_argv
+from sitl.launch import SIGNING_KEY_ENV, free_tcp_port, free_udp_port, sitl_argv
 from sitl.process import parse_clock
 from tiltswarm.lockstep import ClockMaster, ClockParticipant
 from tiltswarm.zenoh_util import ZenohAuth, open_session
@@ -64,9 +64,9 @@ def _start_vehicles(
 ):
     procs, agents = {}, []
     env = dict(os.environ)
-    env.pop("TILTSWARM_SIGNING_KEY", None)
+    env.pop(SIGNING_KEY_ENV, None)
     if signing_key is not None:  # in the environment, not on the command line (ps shows it)
-        env["TILTSWARM_SIGNING_KEY"] = signing_key.hex()
+        env[SIGNING_KEY_ENV] = signing_key.hex()
     for a in mission.agents:
         port = free_udp_port()
         extra = [

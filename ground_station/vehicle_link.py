@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from tiltswarm.mavlink import MavLink, mav
+from tiltswarm.mavlink import MavLink, mav, overtaken
 from tiltswarm.rotation import quat_from_euler
 
 GCS_SYSID = 255
@@ -47,6 +47,7 @@ class VehicleState:
     heartbeat_wall_s: float = -math.inf
     #: stamped messages that arrived after a newer one of their type (kept out of latest)
     out_of_order: int = 0
+    received: int = 0  # every message taken in
     #: every message of the types named in ``VehicleLink(history=...)``, in arrival order
     history: dict[str, list] = field(default_factory=dict)
 
@@ -98,10 +99,11 @@ class VehicleLink:
     def absorb(self, m, wall_s: float | None = None) -> None:
         """Take one message from the vehicle into :attr:`state`."""
         st = self.state
+        st.received += 1
         t = m.get_type()
         prev = st.latest.get(t)
         stamp = getattr(m, "time_boot_ms", None)
-        if prev is not None and stamp is not None and 0 < prev.time_boot_ms - stamp < 10_000:
+        if prev is not None and stamp is not None and overtaken(stamp, prev.time_boot_ms):
             st.out_of_order += 1  # overtaken on the way: older than the one in hand
             st.counts[t] = st.counts.get(t, 0) + 1
             return

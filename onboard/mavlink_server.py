@@ -22,7 +22,7 @@ from onboard.commander import Commander, FlightMode, Reply, Result
 from onboard.flight_controller import FlightController
 from onboard.setpoint import Setpoint6
 from tiltswarm import __version__
-from tiltswarm.mavlink import mav
+from tiltswarm.mavlink import mav, overtaken
 from tiltswarm.params import ParamError, ParamTable
 from tiltswarm.rotation import euler_from_quat
 
@@ -306,11 +306,11 @@ class MavlinkServer:
 
     def _out_of_order(self, kind: str, msg) -> bool:
         """A setpoint older than the last one of its kind from the same sender (overtaken on
-        a reordering link) is refused; a jump back of more than 10 s is a sender restart."""
+        a reordering link) is refused (:func:`tiltswarm.mavlink.overtaken`)."""
         key = (kind, msg.get_srcSystem(), msg.get_srcComponent())
         stamp = msg.time_boot_ms
         last = self._last_stamp.get(key)
-        if stamp > 0 and last is not None and 0 < last - stamp < 10_000:
+        if overtaken(stamp, last):
             self._bad_setpoint(
                 f"{msg.get_type()} stamped {stamp} ms after one stamped {last} ms",
                 "setpoint: out of order",

@@ -9,6 +9,11 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+#: Environment variable a vehicle (and a ground station) reads its MAVLink 2 signing secret from
+#: when ``--signing-key`` is not given (64 hex digits): keeps it off command lines, where ``ps``
+#: shows it.
+SIGNING_KEY_ENV = "TILTSWARM_SIGNING_KEY"
+
 
 def tiltswarm_argv() -> list[str]:
     """The ``tiltswarm`` console script, or ``python -m tiltswarm`` when it is not on PATH."""

@@ -176,13 +176,12 @@ def _load_mission(path, links=()):
     return m
 
 
-SIGNING_KEY_ENV = "TILTSWARM_SIGNING_KEY"
-
-
 def _signing_key(args: argparse.Namespace) -> bytes | None:
     """``--signing-key HEX``, else the ``TILTSWARM_SIGNING_KEY`` environment variable (which
     keeps the secret off command lines: ``tiltswarm up`` hands it to its vehicles that way)."""
     import os
+
+    from sitl.launch import SIGNING_KEY_ENV
 
     text = args.signing_key
     what = "--signing-key"
@@ -200,6 +199,8 @@ def _signing_key(args: argparse.Namespace) -> bytes | None:
 
 
 def _signing_arg(p: argparse.ArgumentParser) -> None:
+    from sitl.launch import SIGNING_KEY_ENV
+
     p.add_argument(
         "--signing-key",
         metavar="HEX",

@@ -31,7 +31,7 @@ from __future__ import annotations
 import heapq
 import math
 import random
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 
 _BURST_KEYS = ("p_enter_pct", "p_exit_pct", "loss_good_pct", "loss_bad_pct")
@@ -274,7 +274,7 @@ class Partition:
 
 # ------------------------------------------------------------------------------ the model
 @dataclass
-class LinkStats:
+class ImpairStats:
     """What an impaired link did to its traffic (cumulative)."""
 
     offered: int = 0
@@ -313,7 +313,7 @@ class ImpairedLink:
     seed: int = 0
     partitions: tuple[Partition, ...] = ()
     ends: tuple[int, int] | None = None  # (sender, receiver) agents, for partitions
-    stats: LinkStats = field(default_factory=LinkStats)
+    stats: ImpairStats = field(default_factory=ImpairStats)
 
     def __post_init__(self) -> None:
         self._rng = random.Random(f"tiltswarm-link/{self.seed}/{self.name}")
@@ -563,7 +563,3 @@ class LinkPlan:
                     raise LinkSpecError(f"--link {item!r}: agent {a} is not in the mission")
                 plan = replace(plan, agent={**plan.agent, a: spec})
         return plan
-
-
-#: A clock for an impaired link: ``() -> (now_s, window_s)``.
-LinkClock = Callable[[], tuple[float, float]]

@@ -32,6 +32,15 @@ def is_clock_marker(msg) -> bool:
 
 
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, the MAVLink signing timestamp origin
+#: A stamp this much older than the last from the same sender is a restart, not reordering.
+RESTART_JUMP_MS = 10_000
+
+
+def overtaken(stamp_ms: int, last_ms: int | None) -> bool:
+    """A message stamped ``stamp_ms`` came after one stamped ``last_ms`` from the same sender
+    and is older (overtaken on a reordering link); a jump back of more than
+    :data:`RESTART_JUMP_MS` is a restart of the sender's clock, and a stamp of 0 means none."""
+    return stamp_ms > 0 and last_ms is not None and 0 < last_ms - stamp_ms < RESTART_JUMP_MS
 
 
 class _MAVLink(mavlink2.MAVLink):
