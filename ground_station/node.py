@@ -217,6 +217,20 @@ class AgentNode:
             and all(self._arrived.get(j, -1) >= step for j in self.neighbours(topo))
         )
 
+    def wait_topology(self, version: int, timeout_s: float) -> bool:
+        """Lockstep: wait until topology ``version`` is in (the offset this node publishes
+        depends on it); False after ``timeout_s`` of wall time."""
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        with self._topology_cv:
+            while self.topology is None or self.topology.version < version:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._topology_cv.wait(min(left, 0.05))
+            return True
+
     def wait_ready(self, step: int, version: int, timeout_s: float) -> bool:
         """Lockstep: wait until :meth:`_inputs_in`; False after ``timeout_s`` of wall time."""
         import time

@@ -576,6 +576,8 @@ class GroundStation:
 
     def node_publish(self, a: int, step: int) -> None:
         """Node ``a`` puts its output (with its vehicle's health) on zenoh."""
+        if self.lockstep and self.supervisor is not None:  # the same offsets in every run
+            self.nodes[a].wait_topology(self.supervisor.topology.version, NEIGHBOUR_WAIT_S)
         age = math.inf
         if self.supervisor is not None and "HEARTBEAT" in self.links[a].state.latest:
             age = self.now_s - self.supervisor.health[a].last_heartbeat_s
