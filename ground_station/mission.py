@@ -21,7 +21,7 @@ Layout::
     [[reference]]  t = 0.0;  r = [x, y, z, phi, theta, psi]          # leader r_0(t), steps
     [[formation]]  t = 0.0;  name = "diamond";  offsets = { "1" = [six numbers], ... }
     [health]     heartbeat_rate_hz = 10;  missed_heartbeats = 3   # loss window = 3 / 10 s
-                 connect_timeout_s = 20   # a vehicle silent this long at start: unreachable
+                 connect_timeout_s = 20   # silent this long (wall s) at start: unreachable
     [[faults]]   t = 25.0;  agent = 4;  kind = "tilt";  instance = 1;  duration_s = 0
                  # kind: kill (SIGKILL of the SITL), link (its MAVLink cut for duration_s),
                  # rotor / tilt / sensor (MAV_CMD_INJECT_FAILURE)

@@ -27,8 +27,13 @@ FIRST_GRANT_WAIT_S = 120.0
 
 
 def run_realtime(
-    station: GroundStation, speed: float = 1.0, should_stop: Callable[[], bool] = lambda: False
+    station: GroundStation,
+    speed: float = 1.0,
+    should_stop: Callable[[], bool] = lambda: False,
+    on_tick: Callable[[GroundStation], None] | None = None,
 ) -> None:
+    """Tick ``station`` every control period of wall time / ``speed`` until the mission is
+    over; ``on_tick(station)`` after each tick (the pilot's display)."""
     dt = station.mission.control_period_s
     links = station.links
     socks = [lk.link.sock for lk in links.values()]
@@ -38,7 +43,10 @@ def run_realtime(
         if should_stop() and not aborted:
             station.abort("interrupted: landing")
             aborted = True
-        if not station.tick((time.monotonic() - t_start) * speed):
+        going = station.tick((time.monotonic() - t_start) * speed)
+        if on_tick is not None:
+            on_tick(station)
+        if not going:
             return
         k += 1
         next_wall = t_start + k * dt / speed
@@ -61,9 +69,16 @@ def run_realtime(
                     station.processing_s.append(time.monotonic() - t_rx)
 
 
-def run_lockstep(station: GroundStation, part: ClockParticipant, dead: Callable[[], set]) -> None:
+def run_lockstep(
+    station: GroundStation,
+    part: ClockParticipant,
+    dead: Callable[[], set],
+    on_tick: Callable[[GroundStation], None] | None = None,
+) -> None:
     """Serve grants until the master stops or the mission is over. ``dead()``: the
-    participants the master has given up on (their markers are not waited for)."""
+    participants the master has given up on (their markers are not waited for);
+    ``on_tick(station)`` after each step's work (the pilot's display: it must not act on
+    the flight)."""
     links = station.links
     by_sysid = {lk.target: lk for lk in links.values()}
     tracker = MarkerTracker()
@@ -101,6 +116,8 @@ def run_lockstep(station: GroundStation, part: ClockParticipant, dead: Callable[
         for lk in links.values():
             lk.send(marker(grant.step, ms))
         part.ack(grant)
+        if on_tick is not None:
+            on_tick(station)
         if not going:
             return
         grant = part.next_grant(60.0)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
@@ -39,6 +40,7 @@ from ground_station.node import AgentNode, controller_tf
 from ground_station.supervisor import Supervisor, offsets_for
 from ground_station.vehicle_link import VehicleLink
 from sitl.launch import SIGNING_KEY_ENV
+from tiltswarm.clock_rate import RateMeter
 from tiltswarm.flightlog import FlightLogWriter, _num, _obj, _vec
 from tiltswarm.mavlink import mav
 from tiltswarm.swarm_keys import AgentOutput, PayloadError, Topology, agent_of_key, topology_key
@@ -47,7 +49,7 @@ from tiltswarm.swarm_keys import AgentOutput, PayloadError, Topology, agent_of_k
 RETRY_S = 0.5
 #: GCS HEARTBEAT period to the vehicles [s].
 GCS_HEARTBEAT_S = 0.1
-#: How long the vehicles may take to accept their stream rates [s].
+#: How long the vehicles may take to accept their stream rates [s of wall time].
 CONFIGURE_TIMEOUT_S = 20.0
 TAKEOFF_TIMEOUT_S = 40.0
 LAND_TIMEOUT_S = 40.0
@@ -198,6 +200,13 @@ class GroundStation:
     injected: dict[int, float] = field(default_factory=dict)  # agent -> fault time
     stage: Stage = Stage.CONNECT
     t0_s: float | None = None  # ground-station time of mission t = 0
+    #: wall clock [s] of the waits that guard start-up (connection, stream set-up): they run
+    #: on wall time whatever the mission clock, so a speed-up does not shorten them. Never
+    #: logged: a lockstep flight does not depend on it.
+    wall: Callable[[], float] = time.monotonic
+    #: at start-up: a reason the mission cannot start that the station cannot see on its links
+    #: (``tiltswarm up``: a vehicle process that exited), or None
+    start_check: Callable[[], str | None] | None = None
 
     def __post_init__(self) -> None:
         import zenoh
@@ -264,6 +273,10 @@ class GroundStation:
         )
         self._last_hb_sent = -math.inf
         self._stage_since = 0.0
+        self._stage_since_wall = self.wall()
+        #: the station's achieved clock factor (control periods ticked per wall second)
+        self.clock = RateMeter()
+        self._ticks = 0
         self._last_topology_put = -math.inf
         self._faults = list(m.faults)
         self._sup_seen = 0
@@ -365,6 +378,7 @@ class GroundStation:
             self.t_land_mission_s = self.now_s - self.t0_s
         self.stage = stage
         self._stage_since = self.now_s
+        self._stage_since_wall = self.wall()
         for s in self.seq.values():  # the new stage's first command goes out at once
             s.last_sent_s = -math.inf
         self._event("stage", f"{stage.value}{': ' + why if why else ''}")
@@ -392,6 +406,8 @@ class GroundStation:
     def tick(self, now_s: float) -> bool:
         """One control period at ground-station time ``now_s``; False when the mission is over."""
         self.now_s = now_s
+        self.clock.add(self._ticks * self.mission.control_period_s, self.wall())
+        self._ticks += 1
         if not self.lockstep:  # under lockstep the driver hands over each step's messages
             for lk in self.links.values():
                 lk.poll()
@@ -443,7 +459,13 @@ class GroundStation:
     def _all(self, pred) -> bool:
         return all(pred(a, lk) for a, lk in self.links.items())
 
+    def _check_start(self) -> None:
+        why = self.start_check() if self.start_check is not None else None
+        if why:
+            raise StartError(why)
+
     def _connect(self) -> None:
+        self._check_start()
         if self.signing_key is None:
             signed = [
                 a
@@ -459,7 +481,7 @@ class GroundStation:
                 )
         if self._all(lambda a, lk: "HEARTBEAT" in lk.state.latest):
             self._set_stage(Stage.CONFIGURE)
-        elif self.now_s - self._stage_since > self.mission.connect_timeout_s:
+        elif self.wall() - self._stage_since_wall > self.mission.connect_timeout_s:
             missing = [a for a, lk in self.links.items() if "HEARTBEAT" not in lk.state.latest]
             hint = "is tiltswarm sitl running on its MAVLink URL?"
             if self.signing_key is None:
@@ -469,10 +491,11 @@ class GroundStation:
                 )
             raise StartError(
                 f"vehicle {', '.join(map(str, missing))} unreachable: no HEARTBEAT in "
-                f"{self.mission.connect_timeout_s:g} s ({hint})"
+                f"{self.mission.connect_timeout_s:g} s of wall time ({hint})"
             )
 
     def _configure(self) -> None:
+        self._check_start()
         m = self.mission
         rates = {
             mav.MAVLINK_MSG_ID_HEARTBEAT: 1e6 / m.heartbeat_rate_hz,
@@ -489,8 +512,12 @@ class GroundStation:
                     lk.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mid, iv)
         if all(s.configured for s in self.seq.values()):
             self._set_stage(Stage.ARM)
-        elif self.now_s - self._stage_since > CONFIGURE_TIMEOUT_S:
-            raise StartError("vehicles did not accept their stream rates")
+        elif self.wall() - self._stage_since_wall > CONFIGURE_TIMEOUT_S:
+            late = [a for a, s in self.seq.items() if not s.configured]
+            raise StartError(
+                f"vehicle {', '.join(map(str, late))} did not accept its stream rates in "
+                f"{CONFIGURE_TIMEOUT_S:g} s of wall time"
+            )
 
     def _arm(self) -> None:
         for a, lk in self.links.items():

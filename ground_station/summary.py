@@ -205,6 +205,15 @@ def losses(station, phase_list: list[dict]) -> list[dict]:
     return loss_table(_station_losses(station), _station_faults(station), phase_list)
 
 
+def station_clock(station, clock: str) -> dict:
+    """The summary's ``clock`` record: requested and achieved (the station's ticks and each
+    vehicle's telemetry stamps against wall time; :mod:`tiltswarm.clock_rate`)."""
+    from tiltswarm.clock_rate import clock_summary
+
+    vehicles = {a: lk.state.clock.factor for a, lk in station.links.items()}
+    return clock_summary(clock, station.clock.factor, vehicles)
+
+
 def summarize(station, extra: dict | None = None) -> dict:
     ph = phases(station)
     return {
@@ -263,6 +272,12 @@ def table(summary: dict) -> str:
         f"{d['limiting_channel']}); slowest linear mode settles in "
         f"{d['settle_estimate_s']:.2f} s"
     )
+    ck = summary.get("clock")
+    if isinstance(ck, dict) and ck.get("achieved_min") is not None:
+        lines.append(
+            f"clock {ck['requested']}: achieved {ck['achieved_min']:.2f}x at worst, "
+            f"{ck['achieved_median']:.2f}x median (simulated s per wall s)"
+        )
     lines.append("completed" if summary["completed"] else f"NOT completed: {summary['failure']}")
     return "\n".join(lines)
 

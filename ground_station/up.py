@@ -20,17 +20,22 @@ from pathlib import Path
 
 from ground_station.design import Design, design
 from ground_station.mission import Mission
+from ground_station.progress import Progress
 from ground_station.run import GCS_PARTICIPANT, run_lockstep, run_realtime
 from ground_station.station import GroundStation
-from ground_station.summary import summarize, table, write_json
+from ground_station.summary import station_clock, summarize, table, write_json
 from sitl.launch import SIGNING_KEY_ENV, free_tcp_port, free_udp_port, sitl_argv
 from sitl.process import parse_clock
+from tiltswarm.clock_rate import clock_warning
 from tiltswarm.lockstep import ClockMaster, ClockParticipant
 from tiltswarm.zenoh_util import ZenohAuth, open_session
 
 #: Lockstep: a vehicle that has not acknowledged a step in this much wall time is dead.
 ACK_TIMEOUT_S = 3.0
 STOP_TIMEOUT_S = 10.0
+#: ``up(figures=LOG_FIGURES)``: the figures go to the run's own log folder (``LOG/figures``,
+#: whatever name the run's folder gets).
+LOG_FIGURES = "LOG/figures"
 
 
 @dataclass
@@ -94,6 +99,41 @@ def _start_vehicles(
     return procs, replace(mission, agents=tuple(agents))
 
 
+def holds_run(folder: Path) -> list[str]:
+    """The log files of an earlier run in ``folder`` (empty: none, or no such folder)."""
+    if not folder.is_dir():
+        return []
+    return sorted(p.name for p in folder.glob("*.mcap"))
+
+
+def fresh_log_dir(log_dir: Path, echo=print) -> Path:
+    """``log_dir``, or - if it holds a run already - the first free ``log_dir-N``: a run never
+    overwrites a log, and its vehicle and station logs keep their names side by side."""
+    target = log_dir
+    n = 0
+    while holds_run(target):
+        n += 1
+        target = log_dir.with_name(f"{log_dir.name}-{n}")
+    if target != log_dir:
+        echo(
+            f"logs: {log_dir}/ holds an earlier run ({', '.join(holds_run(log_dir)[:3])}...): "
+            f"this run logs to {target}/"
+        )
+    target.mkdir(parents=True, exist_ok=True)
+    return target
+
+
+def _exited(procs, log_dir: Path) -> str | None:
+    """Why the mission cannot start if a vehicle process has already exited (its last line)."""
+    for sysid, (p, _) in procs.items():
+        if p.poll() is not None:
+            out = log_dir / f"vehicle{sysid}.out"
+            lines = out.read_text(errors="replace").strip().splitlines() if out.exists() else []
+            last = lines[-1] if lines else "no output"
+            return f"vehicle {sysid} exited at start (exit code {p.returncode}): {last}"
+    return None
+
+
 def _stop(procs) -> dict[int, int | None]:
     for p, _ in procs.values():
         if p.poll() is None:
@@ -120,18 +160,24 @@ def up(
     echo=print,
     zenoh_auth: ZenohAuth | None = None,
     signing_key: bytes | None = None,
+    progress: Progress | None = None,
 ) -> UpResult:
+    """Fly ``mission`` (module doc). ``progress``: the pilot's display before and during the
+    flight (None: those lines go to ``echo``); the final summary goes to ``echo``.
+    ``figures``: a folder, :data:`LOG_FIGURES` (the run's log folder's ``figures/``) or None."""
     kind, speed = parse_clock(clock)
-    log_dir = Path(log_dir)
-    log_dir.mkdir(parents=True, exist_ok=True)
+    say = progress.say if progress is not None else echo
+    log_dir = fresh_log_dir(Path(log_dir), say)
+    if figures == LOG_FIGURES:
+        figures = log_dir / "figures"
     d = the_design or design(mission)
-    preflight(mission, d, echo)
+    preflight(mission, d, say)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     if zenoh_auth is not None and zenoh_auth.source is None:
         raise ValueError("zenoh_auth: the vehicles need the file it was loaded from (source)")
     session = open_session(listen=[endpoint], auth=zenoh_auth)
     auth_file = zenoh_auth.source if zenoh_auth is not None else None
-    procs, flown = _start_vehicles(mission, kind, log_dir, endpoint, seed, auth_file, signing_key)
+    procs, flown = _start_vehicles(mission, clock, log_dir, endpoint, seed, auth_file, signing_key)
     stop_flag = threading.Event()
     old = signal.getsignal(signal.SIGINT)
 
@@ -139,11 +185,12 @@ def up(
         if stop_flag.is_set():
             raise KeyboardInterrupt
         stop_flag.set()
-        echo("interrupted: landing every vehicle (Ctrl-C again to stop at once)")
+        say("interrupted: landing every vehicle (Ctrl-C again to stop at once)")
 
     with contextlib.suppress(ValueError):  # not in the main thread: no handler
         signal.signal(signal.SIGINT, on_sigint)
     master = part = station = None
+    on_tick = progress.update if progress is not None else None
     try:
         station = GroundStation(
             flown,
@@ -152,6 +199,7 @@ def up(
             log_path=log_dir / "gs.mcap",
             lockstep=kind == "lockstep",
             kill_hook=lambda a: procs[a][0].kill(),
+            start_check=lambda: _exited(procs, log_dir),
             signing_key=signing_key,
         )
         if kind == "lockstep":
@@ -170,7 +218,7 @@ def up(
 
             def serve():
                 try:
-                    run_lockstep(station, part, lambda: set(master.dead))
+                    run_lockstep(station, part, lambda: set(master.dead), on_tick)
                 except BaseException as exc:  # reported below
                     errors.append(exc)
 
@@ -189,8 +237,10 @@ def up(
             if errors:
                 raise errors[0]
         else:
-            run_realtime(station, speed, stop_flag.is_set)
+            run_realtime(station, speed, stop_flag.is_set, on_tick)
     finally:
+        if progress is not None:
+            progress.close()
         if master is not None:
             master.stop()
         codes = _stop(procs)
@@ -204,7 +254,7 @@ def up(
         with contextlib.suppress(ValueError):
             signal.signal(signal.SIGINT, old)
     extra = {
-        "clock": clock,
+        "clock": station_clock(station, clock),
         "log_dir": str(log_dir),
         "vehicle_exit_codes": {str(k): v for k, v in codes.items()},
     }
@@ -212,6 +262,9 @@ def up(
         extra["clock_dead"] = sorted(master.dead)
     summary = summarize(station, extra)
     echo(table(summary))
+    warn = clock_warning(summary["clock"])
+    if warn:
+        echo(f"warning: {warn}")
     if summary_json is not None:
         write_json(summary, summary_json)
     if figures is not None:
@@ -219,4 +272,5 @@ def up(
 
         written = mission_figures(log_dir / "gs.mcap", Path(figures), summary)
         echo(f"figures: {', '.join(str(p) for p in written)}")
+    echo(f"logs: {log_dir}/")
     return UpResult(summary, log_dir, codes)

@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from tiltswarm.clock_rate import RateMeter
 from tiltswarm.mavlink import MavLink, mav, overtaken
 from tiltswarm.rotation import quat_from_euler
 
@@ -50,6 +51,8 @@ class VehicleState:
     received: int = 0  # every message taken in
     #: every message of the types named in ``VehicleLink(history=...)``, in arrival order
     history: dict[str, list] = field(default_factory=dict)
+    #: the vehicle's achieved clock factor: LOCAL_POSITION_NED stamps against arrival wall time
+    clock: RateMeter = field(default_factory=RateMeter)
 
 
 class VehicleLink:
@@ -111,7 +114,9 @@ class VehicleLink:
         st.counts[t] = st.counts.get(t, 0) + 1
         if t in st.history:
             st.history[t].append(m)
-        if t == "HEARTBEAT":
+        if t == "LOCAL_POSITION_NED":
+            st.clock.add(m.time_boot_ms / 1000.0, time.monotonic() if wall_s is None else wall_s)
+        elif t == "HEARTBEAT":
             st.heartbeat_wall_s = time.monotonic() if wall_s is None else wall_s
         elif t == "COMMAND_ACK":
             st.acks.append(Ack(m.command, m.result))

@@ -234,16 +234,21 @@ def _cmd_up(args: argparse.Namespace) -> int:
     auth = _zenoh_auth(args)
     mission = _load_mission(args.mission, args.link)
     key = _signing_key(args)
-    res = up(
-        mission,
-        args.clock,
-        Path(args.log),
-        args.summary_json,
-        None if args.no_figures else Path(args.figures or Path(args.log) / "figures"),
-        args.seed,
-        zenoh_auth=auth,
-        signing_key=key,
-    )
+    from ground_station.progress import Progress
+    from ground_station.up import LOG_FIGURES
+
+    with Progress("quiet" if args.quiet else "auto", clock=args.clock) as progress:
+        res = up(
+            mission,
+            args.clock,
+            Path(args.log),
+            args.summary_json,
+            None if args.no_figures else (Path(args.figures) if args.figures else LOG_FIGURES),
+            args.seed,
+            zenoh_auth=auth,
+            signing_key=key,
+            progress=progress,
+        )
     if not res.summary["completed"]:
         print(f"tiltswarm: mission not completed: {res.summary['failure']}", file=sys.stderr)
         return 130 if res.summary["failure"].startswith("interrupted") else 1
@@ -265,10 +270,14 @@ def _cmd_gs(args: argparse.Namespace) -> int:
             agents = [int(a) for a in args.agents.split(",")]
         except ValueError:
             raise CliError(f"--agents {args.agents!r}: expected sysids like 1,2,3") from None
+    from ground_station.progress import Progress
+    from ground_station.summary import station_clock
     from ground_station.up import preflight
+    from tiltswarm.clock_rate import clock_warning
 
+    progress = Progress("quiet" if args.quiet else "auto")
     d = design(mission)
-    preflight(mission, d)
+    preflight(mission, d, progress.say)
     session = open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_mode, auth)
     station = GroundStation(
         mission,
@@ -285,12 +294,16 @@ def _cmd_gs(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
     try:
-        run_realtime(station, 1.0, stop.is_set)
+        run_realtime(station, 1.0, stop.is_set, progress.update)
     finally:
+        progress.close()
         station.close()
         session.close()
-    summary = summarize(station)
+    summary = summarize(station, {"clock": station_clock(station, "realtime")})
     print(table(summary))
+    warn = clock_warning(summary["clock"])
+    if warn:
+        print(f"warning: {warn}")
     if args.summary_json:
         write_json(summary, args.summary_json)
     if not summary["completed"]:
@@ -426,6 +439,25 @@ def _zenoh_auth_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+CLOCK_HELP = (
+    "realtime (default): simulation follows the wall clock - for people watching and for "
+    "real ground-station software (QGroundControl, MAVProxy); speedup:F: free-running F times "
+    "faster, best effort (the achieved factor is measured, printed and warned about when "
+    "short) - for quick looks; lockstep: a clock master grants every step, as fast as the "
+    "processes go and independent of machine load (same seed, same logs) - for tests, "
+    "benchmarks and anything you compare"
+)
+
+
+def _quiet_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--quiet",
+        action="store_true",
+        help="print only the final summary (no live progress: in a terminal a status panel "
+        "redrawn in place, in a pipe one time-stamped line per event)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tiltswarm",
@@ -537,12 +569,13 @@ def build_parser() -> argparse.ArgumentParser:
         "figures.",
     )
     upp.add_argument("mission", nargs="?", metavar="MISSION.toml", help="mission file")
-    upp.add_argument("--clock", default="realtime", help="realtime | speedup:F | lockstep")
+    upp.add_argument("--clock", default="realtime", help=CLOCK_HELP)
     upp.add_argument("--log", default="logs", metavar="DIR", help="log folder (MCAP files)")
     upp.add_argument("--summary-json", metavar="FILE", help="write the summary as JSON")
     upp.add_argument("--figures", metavar="DIR", help="figure folder (default LOG/figures)")
     upp.add_argument("--no-figures", action="store_true", help="write no figures")
     upp.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the vehicles")
+    _quiet_arg(upp)
     _zenoh_auth_arg(upp)
     _link_arg(upp)
     _signing_arg(upp)
@@ -562,6 +595,7 @@ def build_parser() -> argparse.ArgumentParser:
     gsp.add_argument("--zenoh-mode", default="peer", help="peer or client (through a router)")
     gsp.add_argument("--log", metavar="DIR", help="write LOG/gs.mcap")
     gsp.add_argument("--summary-json", metavar="FILE", help="write the summary as JSON")
+    _quiet_arg(gsp)
     _link_arg(gsp)
     _signing_arg(gsp)
     gsp.set_defaults(func=_cmd_gs)
