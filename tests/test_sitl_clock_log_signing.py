@@ -1,7 +1,5 @@
 """Lockstep determinism, crash-safe flight logs and MAVLink 2 signing, on real processes."""
 
-import hashlib
-import math
 import os
 import subprocess
 import sys
@@ -9,67 +7,20 @@ import time
 
 import pytest
 
-from onboard.commander import FlightMode
-from tests.lockstep_gcs import run_lockstep_flight
-from tests.sitl_helpers import Sitl, free_tcp_port, free_udp_port, tiltswarm_cmd
-from tiltswarm.flightlog import read_flight_log
+from tests.lockstep_gcs import FLIGHT_STEPS, fly_scripted_vehicle
+from tests.sitl_helpers import Sitl, free_tcp_port, free_udp_port
+from tiltswarm.flightlog import log_difference, read_flight_log
 from tiltswarm.mavlink import mav
 
 pytestmark = pytest.mark.slow
 
-STEPS = 900  # 18 s of simulation at 20 ms a step
-
-
-def _script(step: int, link) -> None:
-    """Arm, take off, fly an offboard ramp, land: all at fixed steps of the clock."""
-    if step % 25 == 0:
-        link.heartbeat()
-    if step == 10:
-        link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-    if step == 12:
-        link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0)
-    if 300 <= step < 550:
-        link.setpoint(0.6 * (step - 300) / 250, 0.2, -2.0, yaw_rad=0.1)
-    if step == 305:
-        link.command(
-            mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, FlightMode.OFFBOARD
-        )
-    if step == 550:
-        link.command(mav.MAV_CMD_NAV_LAND)
+STEPS = FLIGHT_STEPS  # 18 s of simulation at 20 ms a step
 
 
 def _lockstep_run(tmp_path, tag: str):
-    tcp, udp = free_tcp_port(), free_udp_port()
-    ep = f"tcp/127.0.0.1:{tcp}"
-    log_dir = tmp_path / tag
-    proc = subprocess.Popen(
-        [
-            *tiltswarm_cmd(),
-            "sitl",
-            "--sysid",
-            "1",
-            "--clock",
-            "lockstep",
-            "--seed",
-            "7",
-            "--mavlink",
-            f"udpin:127.0.0.1:{udp}",
-            "--zenoh-connect",
-            ep,
-            "--log",
-            str(log_dir),
-            "--swarm",
-            f"ls-{tag}",
-        ],
-    )
-    try:
-        result = run_lockstep_flight(f"ls-{tag}", ep, udp, 1, STEPS, _script)
-        assert proc.wait(30) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    log, result = fly_scripted_vehicle(tmp_path / tag, f"ls-{tag}")
     assert result["dead"] == [], result["events"]
-    return log_dir / "vehicle1.mcap", result
+    return log, result
 
 
 def test_lockstep_same_seed_same_log_under_cpu_load(tmp_path):
@@ -90,12 +41,17 @@ def test_lockstep_same_seed_same_log_under_cpu_load(tmp_path):
     texts = [m.data["text"] for m in a.topic("/vehicle/events")]
     assert any("mode OFFBOARD" in t for t in texts) and "disarmed: landed" in texts
     assert max(-m.data["position_ned_m"][2] for m in a.topic("/vehicle/state")) > 1.9
-    assert [(m.topic, m.time_ns, m.data) for m in a.messages] == [
-        (m.topic, m.time_ns, m.data) for m in b.messages
-    ]
-    assert (
-        hashlib.sha256(quiet.read_bytes()).digest() == hashlib.sha256(loaded.read_bytes()).digest()
-    )
+    # the greetings the ground station repeats until its first grant (as many as the wall
+    # clock lets through) are the clock's: the first record (t = 0, the first control tick,
+    # in step 1) counts the script's one message of step 0, its heartbeat, and nothing else
+    # (it counted 3 in one run and 4 in the other); the log ends at the last granted step
+    for log in (a, b):
+        links = log.topic("/vehicle/link")
+        assert links[0].time_ns == 0 and links[0].data["rx_messages"] == 1, links[0]
+        assert links[-1].data["rx_messages"] > 0
+        assert log.last_time_s <= STEPS * 0.02
+    # the whole log: every message, the metadata and the bytes (nothing is left out)
+    assert log_difference(quiet, loaded) is None, log_difference(quiet, loaded)
 
 
 def test_kill_9_loses_at_most_about_a_second_of_log(tmp_path):

@@ -293,6 +293,34 @@ def _iter_stream(fh) -> Iterator:
     yield from StreamReader(fh, skip_magic=False, emit_chunks=False).records
 
 
+def log_difference(a: Path | str, b: Path | str) -> str | None:
+    """Where two flight logs differ: None when they hold the same bytes, else the first
+    difference in their metadata, schemas or messages (topic, time, content), or - when every
+    message is the same - the first byte offset at which the files differ.
+
+    Under the lockstep clock two runs with the same seed must give None for every log."""
+    a, b = Path(a), Path(b)
+    ba, bb = a.read_bytes(), b.read_bytes()
+    if ba == bb:
+        return None
+    la, lb = read_flight_log(a), read_flight_log(b)
+    if la.metadata != lb.metadata:
+        return f"metadata differs: {la.metadata} != {lb.metadata}"
+    if la.schemas != lb.schemas:
+        return "schemas differ"
+    for i, (ma, mb) in enumerate(zip(la.messages, lb.messages, strict=False)):
+        if (ma.topic, ma.time_ns, ma.data) != (mb.topic, mb.time_ns, mb.data):
+            return (
+                f"message {i} differs: {ma.topic} at {ma.time_s:.3f} s {ma.data} != "
+                f"{mb.topic} at {mb.time_s:.3f} s {mb.data}"
+            )
+    if len(la.messages) != len(lb.messages):
+        return f"{len(la.messages)} != {len(lb.messages)} messages (the same up to the shorter)"
+    n = min(len(ba), len(bb))
+    first = next((i for i in range(n) if ba[i] != bb[i]), n)
+    return f"the same messages, but the bytes differ from offset {first} ({len(ba)} / {len(bb)})"
+
+
 def read_flight_log(path: Path | str, topics: set[str] | None = None) -> FlightLog:
     """Read every message of an MCAP flight log (of ``topics`` only, if given), in file order.
 

@@ -18,6 +18,17 @@ Markers are MAVLink ``NAMED_VALUE_INT`` messages named ``lockstep`` with ``value
 loopback keeps one sender's datagrams in order. Messages are applied in (sender, arrival)
 order, so a run does not depend on how the machine schedules processes.
 
+Before the first grant a ground station greets its vehicles (:func:`greet`): a udpin vehicle
+learns its peers only from their datagrams. The greeting is a marker of step -1, repeated at
+wall-time pace until the station's own first grant comes; like every marker it is the clock's
+plumbing - no link counter counts it and no vehicle acts on it - so the number of greetings
+the wall clock let through never reaches a log.
+
+The run ends at a step the participants choose, not at one the wall clock chooses: a
+participant that acknowledges a step as its last (``ack(grant, last=True)``: the ground
+station once its mission is over) makes the master grant nothing more (:attr:`ClockMaster.
+finished`), so every vehicle's last step is the station's last step in every run.
+
 A participant that has not acknowledged within ``ack_timeout_s`` of wall time is dead: the
 master drops it from every later grant and its ``expect`` entries, and goes on without it.
 """
@@ -68,6 +79,17 @@ def marker(step: int, time_ms: int):
 
 
 is_marker = is_clock_marker
+
+#: The step of a start-up greeting (a marker of no step).
+GREETING_STEP = -1
+
+
+def greet(links: Iterable) -> None:
+    """Send the start-up greeting on every link (:class:`tiltswarm.mavlink.MavLink`): a marker
+    of step -1, which tells a udpin vehicle where we are and counts as having heard from us
+    (:meth:`MarkerTracker.complete` of step -1) without being a message of the link."""
+    for link in links:
+        link.send(marker(GREETING_STEP, 0))
 
 
 @dataclass(frozen=True)
@@ -160,8 +182,13 @@ class ClockParticipant:
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"{self.name}: no clock grant in {timeout_s} s") from None
 
-    def ack(self, grant: Grant) -> None:
-        self._pub.put(json.dumps({"step": grant.step, "phase": grant.phase}))
+    def ack(self, grant: Grant, last: bool = False) -> None:
+        """Acknowledge ``grant``; ``last``: it was this participant's last step, the master
+        grants no further step (the run ends here, whatever the wall clock does)."""
+        d = {"step": grant.step, "phase": grant.phase}
+        if last:
+            d["last"] = True
+        self._pub.put(json.dumps(d))
 
     def close(self) -> None:
         self._sub.undeclare()
@@ -249,14 +276,25 @@ class ClockMaster:
         self._sub = self.session.declare_subscriber(f"{self.swarm}/clock/ack/**", self._on_ack)
         self._pub = _reliable_publisher(self.session, grant_key(self.swarm))
         self.events: list[tuple[int, str]] = []
+        #: the participant that acknowledged a step as its last, and that step
+        self.finished_by: tuple[str, int] | None = None
+
+    @property
+    def finished(self) -> bool:
+        """A participant acknowledged its last step: :meth:`grant` grants nothing more."""
+        return self.finished_by is not None
 
     def _on_ack(self, sample) -> None:
         name = str(sample.key_expr)[len(f"{self.swarm}/clock/ack/") :]
         try:
-            step = int(json.loads(sample.payload.to_bytes())["step"])
-        except (ValueError, KeyError, TypeError):
+            d = json.loads(sample.payload.to_bytes())
+            step = int(d["step"])
+            last = d.get("last") is True
+        except (ValueError, KeyError, TypeError, AttributeError):
             return
         with self._cv:
+            if last and self.finished_by is None:  # before the ack wakes grant()
+                self.finished_by = (name, step)
             if step > self._acks.get(name, -2):
                 self._acks[name] = step
             self._cv.notify_all()
@@ -286,8 +324,11 @@ class ClockMaster:
     def alive(self) -> list[str]:
         return [n for n in self.participants if n not in self.dead]
 
-    def grant(self) -> None:
-        """Run one whole step: every phase, in order."""
+    def grant(self) -> bool:
+        """Run one whole step: every phase, in order. Grants nothing and returns False once
+        :attr:`finished` (a participant acknowledged its last step)."""
+        if self.finished:
+            return False
         k = self.step
         t_ns = round(k * self.step_s * 1e9)
         for phase in sorted(set(self.participants.values())):
@@ -312,10 +353,13 @@ class ClockMaster:
             for n in self._wait(names, k, self.ack_timeout_s):
                 self._declare_dead(n, f"no ack of step {k} in {self.ack_timeout_s} s")
         self.step += 1
+        return True
 
     def run(self, steps: int) -> None:
+        """Grant ``steps`` steps, or fewer if a participant acknowledges its last before."""
         for _ in range(steps):
-            self.grant()
+            if not self.grant():
+                return
 
     def stop(self) -> None:
         self._pub.put(json.dumps({"step": self.step, "phase": 0, "time_ns": 0, "stop": True}))

@@ -6,7 +6,11 @@ for replies. The MAVLink 2 dialect is chosen here, in code: pymavlink's ``mavuti
 MAVLink 1 unless an environment variable says otherwise.
 
 Each datagram is parsed on its own: bytes of a malformed or truncated frame never leak into the
-next datagram. Everything refused is counted in :class:`LinkStats`.
+next datagram. Everything refused is counted in :class:`LinkStats`. The lockstep clock's
+messages (its end-of-step markers and start-up greetings, :func:`is_clock_marker`) are the
+clock's plumbing, not the link's traffic: they are never counted, so that the counters of a
+lockstep run do not depend on how many greetings the wall clock let through before the first
+step.
 """
 
 from __future__ import annotations
@@ -26,8 +30,10 @@ CLOCK_MARKER_NAME = "lockstep"
 
 
 def is_clock_marker(msg) -> bool:
-    """A lockstep end-of-step marker: clock plumbing, which a simulated link cut lets through
-    (the cut is a fault of the simulated radio; the clock is not part of what it models)."""
+    """A lockstep end-of-step marker (or a start-up greeting, a marker of step -1): clock
+    plumbing, which a simulated link cut lets through and no counter counts (the cut is a fault
+    of the simulated radio, the counters are its traffic; the clock is not part of what they
+    model)."""
     return msg.get_type() == "NAMED_VALUE_INT" and msg.name == CLOCK_MARKER_NAME
 
 
@@ -207,9 +213,12 @@ class MavLink:
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
         self.mav.total_bytes_sent += len(buf)
-        if self.cut and not is_clock_marker(msg):
+        if is_clock_marker(msg):  # the clock's: never cut, impaired or counted
+            self._sendto(buf, count=False)
             return
-        if impair and self.impair_tx is not None and not is_clock_marker(msg):
+        if self.cut:
+            return
+        if impair and self.impair_tx is not None:
             now, window = self.impair_clock()
             for b in self.impair_tx.offer(buf, now, window):
                 self._sendto(b)
@@ -222,14 +231,15 @@ class MavLink:
             for b in self.impair_tx.due(self.impair_clock()[0]):
                 self._sendto(b)
 
-    def _sendto(self, buf: bytes) -> None:
+    def _sendto(self, buf: bytes, count: bool = True) -> None:
         for peer in self.peers:
             try:
                 self.sock.sendto(buf, peer)
             except OSError:  # peer gone (ICMP unreachable) or buffer full: like a lost frame
                 continue
-            self.stats.tx_messages += 1
-            self.stats.tx_bytes += len(buf)
+            if count:
+                self.stats.tx_messages += 1
+                self.stats.tx_bytes += len(buf)
 
     def send_raw(self, data: bytes) -> None:
         """Send bytes as they are (for tests that must send malformed frames)."""
@@ -249,9 +259,10 @@ class MavLink:
             if self.cut:  # only the lockstep clock's markers pass a cut link
                 out.extend(m for m in self._parse(data) if is_clock_marker(m))
                 continue
-            self.stats.rx_datagrams += 1
-            self.stats.rx_bytes += len(data)
             msgs = self._parse(data)
+            if not msgs or not all(is_clock_marker(m) for m in msgs):
+                self.stats.rx_datagrams += 1
+                self.stats.rx_bytes += len(data)
             # a peer is whoever sent a frame we accept (with signing: a good signature), so
             # strangers cannot crowd the ground station out of the peer list
             if msgs and self.mode == "udpin" and addr not in self.peers:
@@ -283,7 +294,8 @@ class MavLink:
                     self.stats.count_bad(f"unknown message id {m.get_msgId()}")
                 else:
                     msgs.append(m)
-                    self.stats.rx_messages += 1
+                    if not is_clock_marker(m):  # the clock's plumbing is not counted
+                        self.stats.rx_messages += 1
                 m = mav.parse_char(b"")
         except Exception as exc:  # pymavlink raises on some corrupt input even when robust
             self.stats.count_bad(f"{type(exc).__name__}: {exc}")

@@ -1,0 +1,104 @@
+"""The lockstep clock's own rules, in one process: what its start-up greeting and markers do to
+a link's counters, and how a run ends (no child processes; the end-to-end determinism tests
+are in test_sitl_clock_log_signing.py and test_hostile_network.py)."""
+
+import select
+import threading
+import time
+
+from tests.sitl_helpers import free_tcp_port, free_udp_port
+from tiltswarm.lockstep import ClockMaster, ClockParticipant, MarkerTracker, greet, marker
+from tiltswarm.mavlink import MavLink, mav
+from tiltswarm.zenoh_util import open_session
+
+
+def _recv_until(link: MavLink, n: int, timeout_s: float = 5.0) -> list:
+    """Every message ``link`` receives until ``n`` have arrived (deadline ``timeout_s``)."""
+    out: list = []
+    deadline = time.monotonic() + timeout_s
+    while len(out) < n:
+        left = deadline - time.monotonic()
+        assert left > 0, f"{len(out)} of {n} messages in {timeout_s} s"
+        select.select([link.sock], [], [], left)
+        out += link.recv()
+    return out
+
+
+def test_greetings_and_markers_teach_the_peer_but_are_not_counted():
+    """However many greetings the wall clock lets through before the first grant, the
+    vehicle's counters start from the same zero; a peer learnt from a greeting is answered."""
+    port = free_udp_port()
+    vehicle = MavLink(f"udpin:127.0.0.1:{port}", 1, mav.MAV_COMP_ID_AUTOPILOT1)
+    gcs = MavLink(f"udpout:127.0.0.1:{port}", 255, mav.MAV_COMP_ID_MISSIONPLANNER)
+    try:
+        for _ in range(5):
+            greet([gcs])
+        gcs.send(marker(0, 20))
+        gcs.send(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, 8, 0, 0, 4, 3))
+        got = _recv_until(vehicle, 7)
+        assert [m.get_type() for m in got] == ["NAMED_VALUE_INT"] * 6 + ["HEARTBEAT"]
+        tracker = MarkerTracker()
+        for m in got[:5]:
+            tracker.add(m)
+        assert tracker.complete([255], -1) and not tracker.complete([255], 0)
+        assert tracker.take() == []  # a greeting is nothing to act on
+        assert len(vehicle.peers) == 1  # learnt from the greeting
+        s = vehicle.stats
+        assert (s.rx_messages, s.rx_datagrams, s.bad_frames) == (1, 1, 0)
+        assert gcs.stats.tx_messages == 1
+        vehicle.send(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_TRICOPTER, 0, 0, 0, 3, 3))
+        vehicle.send(marker(0, 20))
+        assert [m.get_type() for m in _recv_until(gcs, 2)] == ["HEARTBEAT", "NAMED_VALUE_INT"]
+        assert vehicle.stats.tx_messages == 1 and gcs.stats.rx_messages == 1
+    finally:
+        vehicle.close()
+        gcs.close()
+
+
+def test_a_last_acknowledgement_ends_the_run_at_that_step():
+    """The master grants nothing after a participant acknowledged a step as its last, so the
+    run ends at the same step whatever the wall clock did meanwhile."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    session = open_session(listen=[ep])
+    swarm = f"ls-last-{free_tcp_port()}"
+    master = ClockMaster(
+        session, swarm, {"vehicle/1": 0, "gcs/255": 1}, {}, ack_timeout_s=10.0, start_timeout_s=10
+    )
+    parts = {n: ClockParticipant(session, swarm, n, ph) for n, ph in master.participants.items()}
+    steps: dict[str, list[int]] = {n: [] for n in parts}
+    errors: list[BaseException] = []
+
+    def serve(name: str, last_step: int | None) -> None:
+        try:
+            p = parts[name]
+            p.hello()
+            g = p.next_grant(10.0)
+            while g is not None:
+                steps[name].append(g.step)
+                p.ack(g, last=g.step == last_step)
+                g = p.next_grant(10.0)
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [
+        threading.Thread(target=serve, args=("vehicle/1", None), daemon=True),
+        threading.Thread(target=serve, args=("gcs/255", 7), daemon=True),
+    ]
+    try:
+        for th in threads:
+            th.start()
+        master.wait_ready()
+        master.run(50)
+        assert master.finished_by == ("gcs/255", 7)
+        assert not master.grant()
+        assert master.step == 8 and master.dead == set()
+    finally:
+        master.stop()
+        for th in threads:
+            th.join(10)
+        for p in parts.values():
+            p.close()
+        master.close()
+        session.close()
+    assert not errors, errors
+    assert steps == {"vehicle/1": list(range(8)), "gcs/255": list(range(8))}
