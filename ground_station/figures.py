@@ -38,6 +38,12 @@ def series(gs_log: Path | str, hz: float = 10.0) -> dict:
     return out
 
 
+def _legend(ax, **kw) -> None:
+    """A legend if anything is labelled (a run that ended before the formation has nothing)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
+
+
 def mission_figures(gs_log: Path | str, out_dir: Path, summary: dict | None = None) -> list[Path]:
     import matplotlib
 
@@ -64,7 +70,7 @@ def mission_figures(gs_log: Path | str, out_dir: Path, summary: dict | None = No
     ax.set_ylabel("north [m]")
     ax.set_aspect("equal")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    _legend(ax, fontsize=8)
     ax.set_title("trajectories (circles: formation slots at the end of each phase)")
     written.append(out_dir / "trajectories.png")
     fig.savefig(written[-1], dpi=120, bbox_inches="tight")
@@ -80,7 +86,7 @@ def mission_figures(gs_log: Path | str, out_dir: Path, summary: dict | None = No
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("mission time [s]")
     axes[-1, 1].set_xlabel("mission time [s]")
-    axes[0, 0].legend(fontsize=7, ncol=3)
+    _legend(axes[0, 0], fontsize=7, ncol=3)
     fig.suptitle("outputs y_i (solid) and slots r + h_i (dashed), local NED")
     written.append(out_dir / "responses.png")
     fig.savefig(written[-1], dpi=120, bbox_inches="tight")
@@ -91,6 +97,8 @@ def mission_figures(gs_log: Path | str, out_dir: Path, summary: dict | None = No
         err = np.where(d["flying"], d["err_m"], np.nan)
         ax.semilogy(d["t_s"], np.maximum(err, 1e-4), lw=1, label=f"agent {a}")
     ax.axhline(0.05, color="k", lw=0.8, ls=":", label="5 cm")
+    for w in (summary or {}).get("fault_windows", []):
+        ax.axvspan(w["t_start_s"], w["t_end_s"], color="r", alpha=0.12, lw=0)
     for loss in losses:
         ax.axvline(loss["t_lost_s"], color="r", lw=0.8)
         ax.axvline(loss["t_detected_s"], color="r", lw=0.8, ls="--")
@@ -100,13 +108,22 @@ def mission_figures(gs_log: Path | str, out_dir: Path, summary: dict | None = No
     ax.set_xlabel("mission time [s]")
     ax.set_ylabel("distance from slot [m]")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, ncol=4)
-    ax.set_title("formation error (red: lost / detected, green: re-formed)")
+    _legend(ax, fontsize=7, ncol=4)
+    ax.set_title(
+        "formation error (red: lost / detected, shaded: not yet detected, out of the phase "
+        "figures; green: re-formed)",
+        fontsize=9,
+    )
     written.append(out_dir / "timeline.png")
     fig.savefig(written[-1], dpi=120, bbox_inches="tight")
     plt.close(fig)
 
-    doc = {"agents": {str(a): d for a, d in s.items()}, "phases": phases, "losses": losses}
+    doc = {
+        "agents": {str(a): d for a, d in s.items()},
+        "phases": phases,
+        "losses": losses,
+        "fault_windows": (summary or {}).get("fault_windows", []),
+    }
     written.append(out_dir / "mission.json")
     written[-1].write_text(json.dumps(clean(doc)))
     return written

@@ -113,7 +113,7 @@ class Progress:
             from rich.console import Console
 
             console = Console(file=self.stream)
-            if mode == "live" or console.is_terminal:
+            if mode == "live" or (console.is_terminal and not console.is_dumb_terminal):
                 self._console = console
                 mode = "live"
             else:

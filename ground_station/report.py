@@ -341,11 +341,16 @@ def formation_report(gs: FlightLog, events: list[dict], mission=None) -> dict:
     """Phases and losses (the summary's definitions and code) from the ground-station log."""
     agents = agent_records(gs)
     samples = [
-        (d["t_mission_s"], math.nan if d.get("err_m") is None else d["err_m"], bool(d["flying"]))
-        for recs in agents.values()
+        (
+            d["t_mission_s"],
+            math.nan if d.get("err_m") is None else d["err_m"],
+            bool(d["flying"]),
+            agent,
+        )
+        for agent, recs in agents.items()
         for d in recs
     ]
-    times = np.array(sorted({t for t, _, _ in samples}))
+    times = np.array(sorted({s[0] for s in samples}))
     losses = loss_records(events, times)
     known, known_source = _known_mission(gs.metadata.get("mission"), mission)
     land = next((e for e in events if e["kind"] == "stage" and e["text"].startswith("land")), None)

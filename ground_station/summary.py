@@ -49,14 +49,50 @@ def phase_starts(
     return sorted(starts)
 
 
+def lost_times(loss_records: Iterable[dict], faults: Iterable[tuple[float, int]]) -> list[float]:
+    """When each loss (in detection order) began: the first fault injected on the agent since
+    its previous loss was detected and at or before this detection, else its last-heard time."""
+    faults = sorted(faults)
+    prev_detected: dict[int, float] = {}
+    out = []
+    for loss in loss_records:
+        a, t_det = loss["agent"], loss["t_detected_s"]
+        since = prev_detected.get(a, -math.inf)
+        injected = [t for t, fa in faults if fa == a and since < t <= t_det + 1e-9]
+        prev_detected[a] = t_det
+        out.append(injected[0] if injected else loss["t_last_heard_s"])
+    return out
+
+
+def fault_windows(
+    loss_records: Iterable[dict], faults: Iterable[tuple[float, int]]
+) -> list[tuple[int, float, float]]:
+    """``(agent, t_lost_s, t_detected_s)`` of every loss: while the supervisor has not yet seen
+    it, the faulty agent still flies its slot with a fault; its error then belongs to the loss,
+    not to the phase (the phase figures leave it out, the loss row reports it)."""
+    loss_records = list(loss_records)
+    return [
+        (loss["agent"], t0, loss["t_detected_s"])
+        for loss, t0 in zip(loss_records, lost_times(loss_records, faults), strict=True)
+    ]
+
+
+def _in_window(agent: int, t_s: float, windows: list[tuple[int, float, float]]) -> bool:
+    return any(a == agent and t0 - 1e-9 <= t_s < t1 - 1e-9 for a, t0, t1 in windows)
+
+
 def phase_table(
-    samples: Iterable[tuple[float, float, bool]], starts: list[tuple[float, str]], end_s: float
+    samples: Iterable[tuple[float, float, bool, int]],
+    starts: list[tuple[float, str]],
+    end_s: float,
+    windows: list[tuple[int, float, float]] = (),
 ) -> list[dict]:
-    """The phases (module doc) from every agent's ``(t_s, err_m, flying)`` per control period,
-    the phase starts (:func:`phase_starts`) and the end of the formation flight."""
+    """The phases (module doc) from every agent's ``(t_s, err_m, flying, agent)`` per control
+    period, the phase starts (:func:`phase_starts`) and the end of the formation flight,
+    leaving out each agent's samples inside its fault windows (:func:`fault_windows`)."""
     by_t: dict[float, list] = defaultdict(list)
-    for t_s, err_m, flying in samples:
-        if flying:
+    for t_s, err_m, flying, agent in samples:
+        if flying and not (windows and _in_window(agent, t_s, windows)):
             by_t[round(t_s, 6)].append(err_m)
     times = np.array(sorted(by_t))
     worst = np.array([max(by_t[t]) for t in times]) if times.size else np.zeros(0)
@@ -88,25 +124,29 @@ def phase_table(
 
 
 def loss_table(
-    loss_records: Iterable[dict], faults: Iterable[tuple[float, int]], phase_list: list[dict]
+    loss_records: Iterable[dict],
+    faults: Iterable[tuple[float, int]],
+    phase_list: list[dict],
+    samples: Iterable[tuple[float, float, bool, int]] = (),
 ) -> list[dict]:
     """One row per loss. ``loss_records`` (in detection order): dicts with ``agent``,
     ``t_last_heard_s``, ``t_detected_s``, ``reason``, ``t_rejoined_s`` (or None); ``faults``:
-    ``(t_s, agent)`` of every fault injected.
+    ``(t_s, agent)`` of every fault injected; ``samples`` as for :func:`phase_table`.
 
-    ``t_lost_s`` is the first fault injected on the agent since its previous loss was detected
-    and at or before this detection, if there is one; else the last time the agent was heard.
-    ``t_reformed_s``: when the phase the loss opened settled (None: it did not).
+    ``t_lost_s``: :func:`lost_times`. ``t_reformed_s``: when the phase the loss opened settled
+    (None: it did not). ``fault_window_err_max_m``: the agent's largest error from ``t_lost_s``
+    to the detection (left out of the phases; None: no sample in the window).
     """
-    faults = sorted(faults)
-    prev_detected: dict[int, float] = {}
+    loss_records = list(loss_records)
+    samples = list(samples)
     out = []
-    for loss in loss_records:
+    for loss, t_lost in zip(loss_records, lost_times(loss_records, faults), strict=True):
         a, t_det, t_heard = loss["agent"], loss["t_detected_s"], loss["t_last_heard_s"]
-        since = prev_detected.get(a, -math.inf)
-        injected = [t for t, fa in faults if fa == a and since < t <= t_det + 1e-9]
-        prev_detected[a] = t_det
-        t_lost = injected[0] if injected else t_heard
+        in_window = [
+            e
+            for t, e, fl, ag in samples
+            if ag == a and fl and t_lost - 1e-9 <= t < t_det - 1e-9 and math.isfinite(e)
+        ]
         ph = next(
             (
                 p
@@ -129,6 +169,7 @@ def loss_table(
                 "t_reformed_s": reformed,
                 "reason": loss["reason"],
                 "t_rejoined_s": None if t_rej is None else round(t_rej, 4),
+                "fault_window_err_max_m": max(in_window) if in_window else None,
             }
         )
     return out
@@ -142,9 +183,20 @@ def formation_summary(
     loss_records: list[dict],
     faults: Iterable[tuple[float, int]],
 ) -> dict:
-    """``{"phases", "losses"}`` of the summary from plain records (see the functions above)."""
-    ph = phase_table(samples, phase_starts(formation_steps, duration_s, loss_records), end_s)
-    return {"phases": ph, "losses": loss_table(loss_records, faults, ph)}
+    """``{"phases", "losses", "fault_windows"}`` of the summary from plain records (see the
+    functions above; ``samples``: ``(t_s, err_m, flying, agent)``)."""
+    samples, faults = list(samples), list(faults)
+    windows = fault_windows(loss_records, faults)
+    starts = phase_starts(formation_steps, duration_s, loss_records)
+    ph = phase_table(samples, starts, end_s, windows)
+    return {
+        "phases": ph,
+        "losses": loss_table(loss_records, faults, ph, samples),
+        "fault_windows": [
+            {"agent": a, "t_start_s": round(t0, 4), "t_end_s": round(t1, 4)}
+            for a, t0, t1 in windows
+        ],
+    }
 
 
 # ---------------------------------------------------------------- from a live ground station
@@ -193,16 +245,16 @@ def _station_steps(station) -> list[tuple[float, str]]:
     return [(t, name) for (t, _), name in zip(m.formation, m.formation_names, strict=True)]
 
 
-def phases(station) -> list[dict]:
-    starts = phase_starts(
-        _station_steps(station), station.mission.duration_s, _station_losses(station)
+def station_formation(station) -> dict:
+    """:func:`formation_summary` of a live ground station."""
+    return formation_summary(
+        ((s.t_s, s.err_m, s.flying, s.agent) for s in station.samples),
+        _station_steps(station),
+        station.mission.duration_s,
+        _station_end_s(station),
+        _station_losses(station),
+        _station_faults(station),
     )
-    samples = ((s.t_s, s.err_m, s.flying) for s in station.samples)
-    return phase_table(samples, starts, _station_end_s(station))
-
-
-def losses(station, phase_list: list[dict]) -> list[dict]:
-    return loss_table(_station_losses(station), _station_faults(station), phase_list)
 
 
 def station_clock(station, clock: str) -> dict:
@@ -215,13 +267,12 @@ def station_clock(station, clock: str) -> dict:
 
 
 def summarize(station, extra: dict | None = None) -> dict:
-    ph = phases(station)
+    fs = station_formation(station)
     return {
         "mission": station.mission.name,
         "agents": list(station.mission.sysids),
         "mission_start_s": station.t0_s,  # ground-station (simulation) time of mission t = 0
-        "phases": ph,
-        "losses": losses(station, ph),
+        **fs,
         "completed": bool(station.completed and station.failure is None and not station.aborted),
         "failure": station.failure or station.aborted,
         "design": station.design.to_dict(),
@@ -250,14 +301,18 @@ def formation_lines(phase_list: list[dict], loss_list: list[dict]) -> list[str]:
     if loss_list:
         lines.append(
             f"{'lost agent':<12}{'lost s':>8}{'detected s':>12}{'latency s':>11}"
-            f"{'re-formed s':>13}  reason"
+            f"{'re-formed s':>13}{'err until detected cm':>23}  reason"
         )
         for loss in loss_list:
+            w = loss.get("fault_window_err_max_m")
             lines.append(
                 f"{loss['agent']:<12}{loss['t_lost_s']:>8.2f}{loss['t_detected_s']:>12.2f}"
                 f"{loss['detect_latency_s']:>11.3f}{_f(loss['t_reformed_s'], '.2f'):>13}"
-                f"  {loss['reason']}"
+                f"{_f(None if w is None else 100 * w, '.2f'):>23}  {loss['reason']}"
             )
+        lines.append(
+            "(a lost agent's error from the loss to its detection is left out of the phases)"
+        )
     return lines
 
 

@@ -39,6 +39,7 @@ def up_out(tmp_path: Path, *args: str) -> tuple[dict, Path, str]:
         timeout=600,
     )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    (tmp_path / "stdout.txt").write_text(r.stdout)  # what a pipe gets (tests read it)
     return json.loads(summary.read_text()), log, r.stdout
 
 
