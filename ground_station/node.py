@@ -14,6 +14,7 @@ several. Zenoh callbacks only store samples (under a lock); the law runs in :met
 from __future__ import annotations
 
 import threading
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 from ground_station.design import Design
@@ -104,6 +105,7 @@ class AgentNode:
             if j != agent and (il := plan.zenoh_link(j, agent)) is not None
         }
         self.stale_neighbours: set[int] = set()
+        self.published_step = -1  # the step of the last output this node put on zenoh
         self.topology: Topology | None = None
         self._topology_cv = threading.Condition(self._lock)
         self._pub = _reliable_publisher(session, output_key(mission.swarm, agent))
@@ -201,20 +203,22 @@ class AgentNode:
             mode,
         )
         self._pub.put(out.encode())
+        self.published_step = step
         return out
 
     def neighbours(self, topology: Topology) -> dict[int, float]:
         flying = {a for a in topology.agents if topology.sigma.get(a, 0.0) > 0}
         return {j: w for j, w in topology.neighbours(self.agent).items() if j in flying}
 
-    def _inputs_in(self, step: int, version: int) -> bool:
-        """Topology ``version`` and every flying neighbour's output of ``step`` are in
-        (call with the lock held)."""
+    def _inputs_in(self, step: int, version: int, senders: Iterable[int] = ()) -> bool:
+        """Topology ``version`` and the outputs of ``step`` of every flying neighbour and of
+        every agent in ``senders`` are in (call with the lock held)."""
         topo = self.topology
         return (
             topo is not None
             and topo.version >= version
             and all(self._arrived.get(j, -1) >= step for j in self.neighbours(topo))
+            and all(self._arrived.get(j, -1) >= step for j in senders)
         )
 
     def wait_topology(self, version: int, timeout_s: float) -> bool:
@@ -231,13 +235,20 @@ class AgentNode:
                 self._topology_cv.wait(min(left, 0.05))
             return True
 
-    def wait_ready(self, step: int, version: int, timeout_s: float) -> bool:
-        """Lockstep: wait until :meth:`_inputs_in`; False after ``timeout_s`` of wall time."""
+    def wait_ready(
+        self, step: int, version: int, timeout_s: float, senders: Iterable[int] = ()
+    ) -> bool:
+        """Lockstep: wait until :meth:`_inputs_in`; False after ``timeout_s`` of wall time.
+        ``senders``: every agent that put an output of ``step`` on zenoh; waiting for all of
+        them (not only for the flying neighbours the law needs) means each output meets the
+        simulated impairment, and is counted, in the step it was sent, not in whichever step
+        zenoh's delivery thread happens to reach it."""
         import time
 
+        senders = tuple(senders)
         deadline = time.monotonic() + timeout_s
         with self._topology_cv:
-            while not self._inputs_in(step, version):
+            while not self._inputs_in(step, version, senders):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
