@@ -1,8 +1,15 @@
 """The vehicle's side of the lockstep clock (``tiltswarm sitl --clock lockstep``).
 
 Consumes: grants on ``S/clock`` (phase 0); MAVLink messages and the senders' end-of-step
-markers. Publishes: acknowledgements on ``S/clock/ack/vehicle/<sysid>``; telemetry and its own
-marker on every link after each step. See :mod:`tiltswarm.lockstep` for the protocol.
+markers (and, before step 0, their greetings: markers of step -1 that only teach a udpin link
+its peers). Publishes: acknowledgements on ``S/clock/ack/vehicle/<sysid>``; telemetry and its
+own marker on every link after each step. See :mod:`tiltswarm.lockstep` for the protocol.
+
+Nothing the wall clock decides reaches the flight log: the links are read only at step
+boundaries, the greetings are counted nowhere, messages are applied in (sender, arrival)
+order at the step's start, every record is stamped with simulation time, the log is flushed by
+simulation time, and the loop ends after the master's last grant (its stop, or a SIGTERM
+while waiting for a grant) without reading what arrived after that grant.
 """
 
 from __future__ import annotations

@@ -22,7 +22,8 @@ Before the first grant a ground station greets its vehicles (:func:`greet`): a u
 learns its peers only from their datagrams. The greeting is a marker of step -1, repeated at
 wall-time pace until the station's own first grant comes; like every marker it is the clock's
 plumbing - no link counter counts it and no vehicle acts on it - so the number of greetings
-the wall clock let through never reaches a log.
+the wall clock let through never reaches a log. A participant sends nothing else before its
+first grant (what a vehicle takes at step 0 is what its senders sent "in step -1").
 
 The run ends at a step the participants choose, not at one the wall clock chooses: a
 participant that acknowledges a step as its last (``ack(grant, last=True)``: the ground
