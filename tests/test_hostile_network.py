@@ -14,7 +14,7 @@ import pytest
 from ground_station.mission import default_mission, load_mission
 from ground_station.report import build_report, read_logs
 from tests.conftest import phase, settled, up_out
-from tiltswarm.flightlog import read_flight_log
+from tiltswarm.flightlog import log_difference, read_flight_log
 
 pytestmark = pytest.mark.slow
 MISSIONS = Path(__file__).parent / "missions"
@@ -221,7 +221,9 @@ def test_default_mission_has_no_impairment():
 
 def test_impaired_lockstep_runs_are_identical(tmp_path):
     """Seeded impairment under the lockstep clock: two runs of the same mission and seed give
-    the same flight, message for message, and the same fate to every message of every link."""
+    the same flight, message for message, and the same fate to every message of every link:
+    the same logs, byte for byte (bench/lockstep_stress.py repeats it under CPU load). Only
+    the summary's wall-clock figures may differ: it is compared on the flight's content."""
     runs = [up(tmp_path / f"run{k}", str(MISSIONS / "short_impaired.toml")) for k in (0, 1)]
     (s0, log0, _), (s1, log1, _) = runs
     assert s0["phases"] == s1["phases"] and s0["losses"] == s1["losses"] == []
@@ -229,11 +231,25 @@ def test_impaired_lockstep_runs_are_identical(tmp_path):
     assert l0 == l1
     assert all(st["lost_burst"] > 0 for n, st in l0["links"].items() if n.startswith("mavlink"))
     assert sum(st["reordered"] for st in l0["links"].values()) > 0
-    for a in (1, 4):
-        v0, v1 = (read_flight_log(lg / f"vehicle{a}.mcap") for lg in (log0, log1))
-        out0 = [(m.time_s, m.data) for m in v0.topic("/vehicle/output")]
-        out1 = [(m.time_s, m.data) for m in v1.topic("/vehicle/output")]
-        # the clock may grant one more step after the mission is over (landed and disarmed)
-        # before it sees the ground station finish: the flight itself is the same
-        n = min(len(out0), len(out1))
-        assert n > 1000 and abs(len(out0) - len(out1)) <= 2 and out0[:n] == out1[:n]
+    assert s0["clock_dead"] == s1["clock_dead"] == []
+    # every log whole, to the byte: the ground station's (events, /gs/links counters, nodes)
+    # and every vehicle's, from the start-up greeting (counted nowhere) to the last step
+    # (the station's last: the clock grants nothing after it)
+    names = sorted(p.name for p in log0.glob("*.mcap"))
+    assert names == ["gs.mcap", *(f"vehicle{a}.mcap" for a in s0["agents"])]
+    assert names == sorted(p.name for p in log1.glob("*.mcap"))
+    for name in names:
+        assert log_difference(log0 / name, log1 / name) is None, (
+            name,
+            log_difference(log0 / name, log1 / name),
+        )
+    out = read_flight_log(log0 / "vehicle1.mcap").topic("/vehicle/output")
+    assert len(out) > 1000
+    # the run ends at the station's last step (done), not at a step the master granted while
+    # the station's thread was finishing: the vehicles' last records are of the step before
+    # it (a step integrates from t_k-1 to t_k; the log ticks at t_k-1), none at or after it
+    done = read_flight_log(log0 / "gs.mcap").topic("/gs/events")[-1]
+    assert done.data["text"] == "done: every vehicle on the ground", done
+    for a in s0["agents"]:
+        last_s = read_flight_log(log0 / f"vehicle{a}.mcap").last_time_s
+        assert done.time_s - 0.02 - 1e-6 <= last_s < done.time_s, (a, last_s, done.time_s)
