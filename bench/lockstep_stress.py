@@ -41,6 +41,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import write_result
+from ground_station.mission import load_mission
 from sitl.launch import tiltswarm_argv
 from tiltswarm.flightlog import log_difference, read_flight_log
 
@@ -128,8 +129,11 @@ def run_swarm(mission: Path, out: Path) -> dict[str, Path]:
     if r.returncode != 0:
         raise RuntimeError(f"tiltswarm up exited {r.returncode}: {r.stderr[-500:]}")
     s = json.loads(summary.read_text())
-    if s.get("clock_dead"):
-        raise RuntimeError(f"clock declared dead: {s['clock_dead']}")
+    killed = sorted(f"vehicle/{f.agent}" for f in load_mission(mission).faults if f.kind == "kill")
+    if s.get("clock_dead") != killed:  # the clock gives up on the killed vehicles, only them
+        raise RuntimeError(f"clock declared dead: {s.get('clock_dead')} (killed: {killed})")
+    if not s.get("completed"):
+        raise RuntimeError(f"mission not completed: {s.get('failure')}")
     return {p.name: p for p in sorted(log.glob("*.mcap"))}
 
 
