@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable
 
 from ground_station.station import GroundStation
-from tiltswarm.lockstep import ClockParticipant, MarkerTracker, marker
+from tiltswarm.lockstep import ClockParticipant, MarkerTracker, greet, marker
 
 GCS_PARTICIPANT = "gcs/255"
 #: Lockstep: how long (wall) the station waits for a vehicle's end-of-step marker.
@@ -26,36 +26,87 @@ MARKER_WAIT_S = 10.0
 FIRST_GRANT_WAIT_S = 120.0
 
 
+#: Pace: a vehicle's factor counts once it has been measured over this much wall time [s] and
+#: while it was heard within :data:`PACE_HEARD_S` (a killed or frozen one does not hold the
+#: station back); the pace is re-read every :data:`PACE_UPDATE_S` of wall time.
+PACE_MEASURED_S = 1.0
+PACE_HEARD_S = 0.5
+PACE_UPDATE_S = 0.1
+
+
+class StationClock:
+    """Ground-station time for the realtime driver: wall time x ``speed``, but never faster
+    than the slowest vehicle being heard. A speed-up the machine cannot hold then slows the
+    whole mission alike (the pilot is told, :mod:`ground_station.progress`) instead of the
+    station's loss windows and timeouts running ahead of the vehicles' time."""
+
+    def __init__(self, speed: float, links, wall_s: float) -> None:
+        self.speed = speed
+        self.links = links
+        self.sim_s, self.wall_s = 0.0, wall_s
+        self.rate = speed
+        self._next_pace = wall_s
+
+    def pace(self, wall_s: float) -> float:
+        """``speed``, or the slowest recent factor of the vehicles heard, if lower."""
+        rates = []
+        for lk in self.links.values():
+            c = lk.state.clock
+            if (
+                c.last is not None
+                and wall_s - c.last[1] < PACE_HEARD_S
+                and c.recent_span_s >= PACE_MEASURED_S
+                and (r := c.recent) is not None
+            ):
+                rates.append(r)
+        return max(1e-3, min([self.speed, *rates]))
+
+    def advance(self, wall_s: float) -> float:
+        """Ground-station time at wall time ``wall_s`` (not before the last call)."""
+        if wall_s > self.wall_s:
+            self.sim_s += self.rate * (wall_s - self.wall_s)
+            self.wall_s = wall_s
+        if wall_s >= self._next_pace:
+            self.rate = self.pace(wall_s)
+            self._next_pace = wall_s + PACE_UPDATE_S
+        return self.sim_s
+
+    def wall_at(self, sim_s: float) -> float:
+        """The wall time at which ground-station time reaches ``sim_s`` at the present pace."""
+        return self.wall_s + max(0.0, sim_s - self.sim_s) / self.rate
+
+
 def run_realtime(
     station: GroundStation,
     speed: float = 1.0,
     should_stop: Callable[[], bool] = lambda: False,
     on_tick: Callable[[GroundStation], None] | None = None,
 ) -> None:
-    """Tick ``station`` every control period of wall time / ``speed`` until the mission is
-    over; ``on_tick(station)`` after each tick (the pilot's display)."""
+    """Tick ``station`` every control period of its time (:class:`StationClock`: wall time
+    x ``speed``, held back to the slowest vehicle) until the mission is over;
+    ``on_tick(station)`` after each tick (the pilot's display)."""
     dt = station.mission.control_period_s
     links = station.links
     socks = [lk.link.sock for lk in links.values()]
-    t_start = time.monotonic()
+    clock = StationClock(speed, links, time.monotonic())
     k, aborted = 0, False
     while True:
         if should_stop() and not aborted:
             station.abort("interrupted: landing")
             aborted = True
-        going = station.tick((time.monotonic() - t_start) * speed)
+        going = station.tick(clock.advance(time.monotonic()))
         if on_tick is not None:
             on_tick(station)
         if not going:
             return
         k += 1
-        next_wall = t_start + k * dt / speed
-        while (left := next_wall - time.monotonic()) > 0:
+        while (left := clock.wall_at(k * dt) - time.monotonic()) > 0:
             ready, _, _ = select.select(socks, [], [], left)
             if not ready:
+                clock.advance(time.monotonic())
                 continue
             t_rx = time.monotonic()
-            station.now_s = (time.monotonic() - t_start) * speed
+            station.now_s = clock.advance(t_rx)
             for lk in links.values():
                 lk.poll()
             if station.supervisor is not None:
@@ -83,10 +134,9 @@ def run_lockstep(
     by_sysid = {lk.target: lk for lk in links.values()}
     tracker = MarkerTracker()
     part.hello()
-    # the vehicles learn where we are from these (clock start-up: not impaired)
-    grant = part.first_grant(
-        FIRST_GRANT_WAIT_S, lambda: [lk.heartbeat(impair=False) for lk in links.values()]
-    )
+    # the vehicles learn where we are from the clock's greeting (counted nowhere, so the
+    # number the wall clock lets through before the first grant never reaches a log)
+    grant = part.first_grant(FIRST_GRANT_WAIT_S, lambda: greet(lk.link for lk in links.values()))
     mav_links = [lk.link for lk in links.values()]
     while grant is not None:
         expect = grant.expect.get(GCS_PARTICIPANT, list(by_sysid))
@@ -115,7 +165,7 @@ def run_lockstep(
         ms = round(grant.time_s * 1000)
         for lk in links.values():
             lk.send(marker(grant.step, ms))
-        part.ack(grant)
+        part.ack(grant, last=not going)  # the master grants nothing after our last step
         if on_tick is not None:
             on_tick(station)
         if not going:

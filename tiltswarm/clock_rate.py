@@ -60,6 +60,11 @@ class RateMeter:
             return None
         return self._rate(self._recent[0], self._recent[-1])
 
+    @property
+    def recent_span_s(self) -> float:
+        """Wall time covered by :attr:`recent` [s]."""
+        return self._recent[-1][1] - self._recent[0][1] if self._recent else 0.0
+
 
 def requested_factor(clock: str) -> float | None:
     """The factor a ``--clock`` asks for: 1 for realtime, F for speedup:F, None for lockstep
