@@ -208,7 +208,8 @@ class MavLink:
     # ------------------------------------------------------------------------------------
     def send(self, msg, impair: bool = True) -> None:
         """Encode and send one message to every peer (no peer yet: dropped). ``impair=False``:
-        past the simulated impairment (the lockstep clock's start-up greeting)."""
+        past the simulated impairment. The lockstep clock's markers and greetings always pass
+        the impairment and a cut, and are not counted."""
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
