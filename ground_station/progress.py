@@ -294,7 +294,14 @@ class Progress:
         from rich.table import Table
         from rich.text import Text
 
-        head = Text(status_line(st))
+        lost = f", lost {','.join(map(str, st.lost))}" if st.lost else ""
+        head = Text(
+            f"[{_fmt_time(st)}] {st.stage}"
+            + (f" | phase {st.phase}" if st.phase else "")
+            + f" | clock {_clock_text(st)}\n"
+            + f"formation error worst {_cm(st.worst_m)}, rms {_cm(st.rms_m)} | agents "
+            + f"{len(st.healthy)} healthy{lost}"
+        )
         rows = sorted(st.agent_err_m.items(), key=lambda kv: -kv[1])
         if len(rows) <= LIVE_ROWS:
             rows = sorted(rows)

@@ -225,7 +225,7 @@ def test_a_terminal_gets_a_live_panel_redrawn_in_place(tmp_path):
     plain = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", out).replace("\r", "")
     for stage in STAGES:
         assert f"stage: {stage}" in plain, stage
-    assert "| err worst " in plain and "agent" in plain  # the panel's status line and table
+    assert "formation error worst " in plain and "err cm" in plain  # the panel: status, table
     assert "completed" in plain and "phase             start s" in plain
     assert (log / "gs.mcap").read_bytes() == b"an earlier run's log"
     assert (tmp_path / "logs-1" / "gs.mcap").stat().st_size > 1000
