@@ -611,10 +611,13 @@ class GroundStation:
         self.nodes[a].publish(self.t_mission_s, step, age)
 
     def node_wait(self, step: int) -> None:
-        """Lockstep: wait until every local node holds its neighbours' outputs of ``step``."""
+        """Lockstep: wait until every local node holds its neighbours' outputs of ``step``,
+        and every output put at ``step`` has reached every node (then no zenoh delivery is
+        left to land in a later step)."""
         version = self.topology_version
+        sent = [a for a, node in self.nodes.items() if node.published_step == step]
         for a, node in self.nodes.items():
-            if not node.wait_ready(step, version, NEIGHBOUR_WAIT_S):
+            if not node.wait_ready(step, version, NEIGHBOUR_WAIT_S, sent):
                 self._event("warning", f"node {a}: neighbour outputs of step {step} late", a)
 
     def node_control(self, a: int) -> None:

@@ -232,7 +232,8 @@ def up(
                 if stop_flag.is_set() and not aborted:
                     station.abort("interrupted: landing")
                     aborted = True
-                master.grant()
+                if not master.grant():  # the station acknowledged its last step
+                    break
             th.join(5.0)
             if errors:
                 raise errors[0]
