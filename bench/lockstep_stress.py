@@ -134,6 +134,14 @@ def run_swarm(mission: Path, out: Path) -> dict[str, Path]:
         raise RuntimeError(f"clock declared dead: {s.get('clock_dead')} (killed: {killed})")
     if not s.get("completed"):
         raise RuntimeError(f"mission not completed: {s.get('failure')}")
+    for out_file in sorted(log.glob("vehicle*.out")):  # a wall-clock timeout taken on the way
+        text = out_file.read_text(errors="replace")
+        if "Traceback" in text or "no marker" in text or "no clock grant" in text:
+            raise RuntimeError(f"{out_file.name}: {text.strip().splitlines()[-1]}")
+    gs_events = read_flight_log(log / "gs.mcap").topic("/gs/events")
+    late = [m.data["text"] for m in gs_events if m.data["kind"] == "warning"]
+    if late:
+        raise RuntimeError(f"gs.mcap: {late[0]}")
     return {p.name: p for p in sorted(log.glob("*.mcap"))}
 
 
