@@ -68,6 +68,21 @@ def choose_order(sv: np.ndarray, max_order: int) -> int:
     return int(np.argmax(ratios) + 1)
 
 
+def _bank_free_responses(n_samples: int, dt_s: float, pole: float, order: int) -> np.ndarray:
+    """(order + 1, N): the bank's state response to an impulse, sampled exactly; its rows span
+    ``e^(-p t) t^m``, m = 0..order (the bank's A is -p I plus a nilpotent part)."""
+    from identification.laguerre import discretize, laguerre_ss
+
+    A, B, _ = laguerre_ss(pole, order)
+    Ad, _ = discretize(A, B, dt_s)
+    out = np.empty((A.shape[0], n_samples))
+    x = B[:, 0].copy()
+    for i in range(n_samples):
+        out[:, i] = x
+        x = Ad @ x
+    return out
+
+
 def laguerre_subspace(
     u: np.ndarray,
     y: np.ndarray,
@@ -78,6 +93,8 @@ def laguerre_subspace(
     instruments: int = 12,
     max_order: int = 6,
     form: str = "po-moesp",
+    initial_state: bool = False,
+    columns=None,
 ) -> SubspaceResult:
     """A and C of a SISO channel from sampled ``u`` and ``y`` (operating point removed).
 
@@ -85,6 +102,15 @@ def laguerre_subspace(
     ``"eiv"``, the errors-in-variables form of the paper's Step 2, adds the higher-index
     filtered outputs - valid instruments for white output noise because the Laguerre filters
     are orthonormal, so white noise filtered by L_j and by L_k (j != k) is uncorrelated.
+
+    ``initial_state``: the record need not start at rest. The free response ``C e^(At) x0``
+    is the response to ``q = sum_j c_j delta^(j)`` (for a minimal SISO system every x0 is
+    ``sum_j c_j A^j B``), whose filtered rows ``L_k q`` lie in the span of
+    ``e^(-pt) t^m``, m <= k: the Laguerre functions, i.e. the free responses of the bank
+    itself. Those K + 1 rows join the projected-out inputs, so the initial state leaves the
+    observability estimate alone (its part beyond the window is in the column space of the
+    observability matrix anyway). ``columns``: a boolean mask of the samples whose filtered
+    values form the data matrices (the filters run over all of them), to hold some out.
     """
     if form not in ("po-moesp", "eiv"):
         raise IdentificationError(f"subspace form {form!r}: po-moesp or eiv")
@@ -112,11 +138,28 @@ def laguerre_subspace(
     # its filtered rows join the inputs that are projected out
     S = filter_bank(np.ones_like(u), dt_s, pole, K)[:, ::-1].T
     U = np.vstack([U, S])
-    # project out the inputs of the window
-    G = U @ U.T
-    Yp = Y - np.linalg.solve(G, U @ Y.T).T @ U
-    Zp = Z - np.linalg.solve(G, U @ Z.T).T @ U
-    cross = Yp @ Zp.T / u.size
+    if initial_state:
+        U = np.vstack([U, _bank_free_responses(u.size, dt_s, pole, K)])
+    if columns is not None:
+        cols = np.asarray(columns, dtype=bool).reshape(-1)
+        if cols.size != u.size:
+            raise IdentificationError(f"columns mask has {cols.size} entries for {u.size}")
+        if np.count_nonzero(cols) < 10 * (rows + instruments):
+            raise IdentificationError(
+                f"record too short: {np.count_nonzero(cols)} samples to fit, need at least "
+                f"{10 * (rows + instruments)}"
+            )
+        U, Y, Z = U[:, cols], Y[:, cols], Z[:, cols]
+    # project out the inputs of the window (by an orthonormal basis of U's row space: the
+    # transient rows make U U^T ill-conditioned)
+    from scipy.linalg import qr
+
+    Qu, Ru, _ = qr(U.T, mode="economic", pivoting=True)
+    d = np.abs(np.diag(Ru))
+    Qu = Qu[:, d > d[0] * 1e-10]
+    Yp = Y - (Y @ Qu) @ Qu.T
+    Zp = Z - (Z @ Qu) @ Qu.T
+    cross = Yp @ Zp.T / Y.shape[1]
     Ul, sv, _ = np.linalg.svd(cross)
     n = order if order is not None else choose_order(sv, max_order)
     if not 1 <= n < rows:
