@@ -138,7 +138,8 @@ HOLDOUT_MIN_SPREAD = 0.8  # the held-out block's output spread against the recor
 MIN_EXCITATION_RATIO = 3.0  # input-driven output over residual (about 10 dB)
 MIN_INPUT_RICHNESS = 1e-3
 MAX_HOLDOUT_DROP_PERCENT = 10.0  # hold-out fit this far below the estimation fit
-MIN_SINGULAR_VALUE_GAP = 2.0
+SV_GAP_FACTOR = 2.0  # another order's singular-value gap this much larger: a warning
+SV_GAP_ORDERS = 6
 
 
 def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
@@ -349,8 +350,10 @@ def _diagnose(prob: _Problem, f: _Fit, sv, order, holdout, rows) -> dict:
     cols = Phi_r / np.maximum(np.linalg.norm(Phi_r, axis=0), 1e-300)
     s_in = np.linalg.svd(cols, compute_uv=False)
     richness = float(s_in[-1] / s_in[0]) if s_in[0] > 0 else 0.0
-    sv = np.asarray(sv, float)
-    gap = float(sv[order - 1] / max(sv[order], 1e-300)) if sv.size > order else float("inf")
+    sv = np.maximum(np.asarray(sv, float), 1e-300)
+    gaps = sv[:-1] / sv[1:]  # gaps[k - 1]: the gap after order k
+    gap = float(gaps[order - 1]) if gaps.size >= order else float("inf")
+    k_best = int(np.argmax(gaps[:SV_GAP_ORDERS])) + 1 if gaps.size else order
     out = []
     if ratio < MIN_EXCITATION_RATIO or richness < MIN_INPUT_RICHNESS:
         out.append(
@@ -363,10 +366,11 @@ def _diagnose(prob: _Problem, f: _Fit, sv, order, holdout, rows) -> dict:
             f"the hold-out fit {holdout[0]:.1f} % is far below the estimation fit "
             f"{holdout[1]:.1f} %: the model does not carry over to the rest of the record"
         )
-    if gap < MIN_SINGULAR_VALUE_GAP:
+    if k_best != order and gap < gaps[k_best - 1] / SV_GAP_FACTOR:
         out.append(
-            f"the singular values do not single out order {order}: sv[{order - 1}] / "
-            f"sv[{order}] = {gap:.2f} (want >= {MIN_SINGULAR_VALUE_GAP:g})"
+            f"the singular values do not single out order {order}: their gap after it, "
+            f"sv[{order - 1}] / sv[{order}] = {gap:.2f}, is less than 1/{SV_GAP_FACTOR:g} of "
+            f"the gap after order {k_best} ({gaps[k_best - 1]:.2f})"
         )
     return {
         "excitation_ratio": ratio,

@@ -169,11 +169,20 @@ def fit_b_ni(
     resid = qy / sy + k * (R / sr) @ An @ P @ C.T[:, 0]
     cons = [An @ P + P @ An.T << 0, P >> eps * np.eye(n)]
     prob = cp.Problem(cp.Minimize(cp.sum_squares(resid)), cons)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        prob.solve(solver=cp.CLARABEL)
+    failures = []
+    for solver in (cp.CLARABEL, cp.SCS):  # SCS (first order) when Clarabel's steps fail
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                prob.solve(solver=solver)
+            except cp.error.SolverError as exc:
+                failures.append(f"{solver}: {exc}")
+                continue
+        if P.value is not None:
+            break
+        failures.append(f"{solver}: {prob.status}")
     if P.value is None:
-        raise InfeasibleNiError(f"NI-constrained fit failed: {prob.status}")
+        raise InfeasibleNiError(f"NI-constrained fit failed: {'; '.join(failures)}")
     Pv = (P.value + P.value.T) / 2
     B = -(An @ Pv @ C.T) * sa
     lyap = np.linalg.eigvalsh(A @ Pv + Pv @ A.T)
