@@ -200,9 +200,10 @@ class GroundStation:
     injected: dict[int, float] = field(default_factory=dict)  # agent -> fault time
     stage: Stage = Stage.CONNECT
     t0_s: float | None = None  # ground-station time of mission t = 0
-    #: wall clock [s] of the waits that guard start-up (connection, stream set-up): they run
-    #: on wall time whatever the mission clock, so a speed-up does not shorten them. Never
-    #: logged: a lockstep flight does not depend on it.
+    #: wall clock [s]: the achieved clock factor, and (realtime, speed-up) the waits that guard
+    #: start-up (connection, stream set-up), so a speed-up does not shorten them. Under
+    #: lockstep those waits count granted time instead (the master's wall-clock deadlines guard
+    #: the processes' start), so even a failed start is the same in every run. Never logged.
     wall: Callable[[], float] = time.monotonic
     #: at start-up: a reason the mission cannot start that the station cannot see on its links
     #: (``tiltswarm up``: a vehicle process that exited), or None
@@ -273,7 +274,7 @@ class GroundStation:
         )
         self._last_hb_sent = -math.inf
         self._stage_since = 0.0
-        self._stage_since_wall = self.wall()
+        self._stage_since_wall = self._start_clock()
         #: the station's achieved clock factor (control periods ticked per wall second)
         self.clock = RateMeter()
         self._ticks = 0
@@ -378,7 +379,7 @@ class GroundStation:
             self.t_land_mission_s = self.now_s - self.t0_s
         self.stage = stage
         self._stage_since = self.now_s
-        self._stage_since_wall = self.wall()
+        self._stage_since_wall = self._start_clock()
         for s in self.seq.values():  # the new stage's first command goes out at once
             s.last_sent_s = -math.inf
         self._event("stage", f"{stage.value}{': ' + why if why else ''}")
@@ -459,6 +460,10 @@ class GroundStation:
     def _all(self, pred) -> bool:
         return all(pred(a, lk) for a, lk in self.links.items())
 
+    def _start_clock(self) -> float:
+        """The clock of the start-up waits (see :attr:`wall`)."""
+        return self.now_s if self.lockstep else self.wall()
+
     def _check_start(self) -> None:
         why = self.start_check() if self.start_check is not None else None
         if why:
@@ -481,7 +486,7 @@ class GroundStation:
                 )
         if self._all(lambda a, lk: "HEARTBEAT" in lk.state.latest):
             self._set_stage(Stage.CONFIGURE)
-        elif self.wall() - self._stage_since_wall > self.mission.connect_timeout_s:
+        elif self._start_clock() - self._stage_since_wall > self.mission.connect_timeout_s:
             missing = [a for a, lk in self.links.items() if "HEARTBEAT" not in lk.state.latest]
             hint = "is tiltswarm sitl running on its MAVLink URL?"
             if self.signing_key is None:
@@ -491,7 +496,7 @@ class GroundStation:
                 )
             raise StartError(
                 f"vehicle {', '.join(map(str, missing))} unreachable: no HEARTBEAT in "
-                f"{self.mission.connect_timeout_s:g} s of wall time ({hint})"
+                f"{self.mission.connect_timeout_s:g} s ({hint})"
             )
 
     def _configure(self) -> None:
@@ -512,11 +517,11 @@ class GroundStation:
                     lk.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mid, iv)
         if all(s.configured for s in self.seq.values()):
             self._set_stage(Stage.ARM)
-        elif self.wall() - self._stage_since_wall > CONFIGURE_TIMEOUT_S:
+        elif self._start_clock() - self._stage_since_wall > CONFIGURE_TIMEOUT_S:
             late = [a for a, s in self.seq.items() if not s.configured]
             raise StartError(
                 f"vehicle {', '.join(map(str, late))} did not accept its stream rates in "
-                f"{CONFIGURE_TIMEOUT_S:g} s of wall time"
+                f"{CONFIGURE_TIMEOUT_S:g} s"
             )
 
     def _arm(self) -> None:
