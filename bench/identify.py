@@ -7,7 +7,13 @@
   (``identify_six_channels_first_call_s``: cvxpy sets its solver interface up on first use);
 * ``fit_percent_20db`` / ``fit_percent_10db``: fit against the noise-free truth of NI plants
   identified from simulated square-wave data with output noise at 20 and 10 dB SNR (targets
-  >= 97 % and >= 90 %), worst over the plants and seeds.
+  >= 97 % and >= 90 %), worst over the plants and seeds;
+* ``initial_state_matrix``: the generated plants of ``tests/test_identification_initial_state.py``
+  (square wave, PRBS, multisine; lead-in, at rest, mid-motion; 20 dB) over seeds 0-5: the
+  worst fit against the truth and the worst pole error, per plant (targets >= 97 %, <= 10 %);
+* ``formation``: ``tiltswarm identify`` on the built-in mission's six vehicle logs
+  (``tiltswarm up --clock lockstep``): the validation fit per vehicle and channel (target
+  >= 85 %), and the DC gain and bandwidth of x, y, z beside the excitation flight's.
 
     python bench/identify.py
 """
@@ -51,10 +57,80 @@ def simulated_fits(snr_db: float, seeds=range(3)) -> float:
             noise = rng.normal(size=t.size)
             noise *= np.std(clean) / np.std(noise) / 10 ** (snr_db / 20)
             m = identify(t, u, clean + noise, laguerre_pole=1.0, order=None if snr_db >= 20 else 2)
-            yhat = m.simulate(u - m.u0, dt)
+            yhat = m.predict(u, dt)
             fit = 100 * (1 - np.linalg.norm(clean - yhat) / np.linalg.norm(clean - clean.mean()))
             worst = min(worst, fit)
     return worst
+
+
+def initial_state_matrix(seeds=range(6)) -> dict:
+    """Worst truth fit [%] and pole error [%] per generated plant over signals, starts, seeds."""
+    import control
+
+    import tests.test_identification_initial_state as gen
+    from identification import identify
+
+    out = {}
+    for name, (g, scale) in gen.PLANTS.items():
+        fits, errs = [], []
+        for kind in gen.SIGNALS:
+            for start in gen.STARTS:
+                for seed in seeds:
+                    t, u, clean, y = gen.record(g, scale, kind, start, seed)
+                    m = identify(t, u, y, laguerre_pole=1.0 / scale)
+                    fits.append(gen.truth_fit(clean, m.predict(u, t[1] - t[0])))
+                    got = np.linalg.eigvals(m.A)
+                    e = gen.pole_errors(got, control.poles(g)) if got.size == 2 else [np.inf]
+                    errs.append(100 * float(np.max(e)))
+        out[name] = {
+            "worst_fit_percent": round(min(fits), 2),
+            "worst_pole_error_percent": round(max(errs), 2),
+            "median_pole_error_percent": round(float(np.median(errs)), 2),
+            "cases": len(fits),
+        }
+    return out
+
+
+def formation(excitation_log: Path, tmp: Path) -> dict | None:
+    """The built-in mission flown once; every vehicle log identified; x, y, z compared with
+    the excitation flight's models (DC gain, bandwidth)."""
+    from identification.from_log import identify_log
+
+    log = tmp / "up"
+    cmd = [sys.executable, "-m", "tiltswarm", "up", "--clock", "lockstep", "--log", str(log)]
+    r = subprocess.run(
+        [*cmd, "--no-figures"],
+        capture_output=True,
+        text=True,
+    )
+    if r.returncode != 0:
+        print(r.stdout[-2000:] + r.stderr[-2000:], file=sys.stderr)
+        return None
+    _, ref = identify_log(excitation_log)
+    per_vehicle, figures = {}, {ch: {"dc_gain": [], "bandwidth_rad_s": []} for ch in "xyz"}
+    for p in sorted(log.glob("vehicle*.mcap")):
+        data, res = identify_log(p)
+        per_vehicle[p.stem] = {
+            "fit_percent": {ch: round(x["summary"]["fit_percent"], 2) for ch, x in res.items()},
+            "not_excited": sorted(data.not_excited),
+        }
+        for ch in "xyz":
+            for k in ("dc_gain", "bandwidth_rad_s"):
+                figures[ch][k].append(res[ch]["summary"][k])
+    compare = {}
+    for ch in "xyz":
+        bw = np.array(figures[ch]["bandwidth_rad_s"])
+        dc = np.array(figures[ch]["dc_gain"])
+        s_ref = ref[ch]["summary"]
+        compare[ch] = {
+            "dc_gain_formation": [round(float(dc.min()), 3), round(float(dc.max()), 3)],
+            "dc_gain_excitation": round(s_ref["dc_gain"], 3),
+            "bandwidth_formation_rad_s": [round(float(bw.min()), 3), round(float(bw.max()), 3)],
+            "bandwidth_formation_median_rad_s": round(float(np.median(bw)), 3),
+            "bandwidth_excitation_rad_s": round(s_ref["bandwidth_rad_s"], 3),
+            "bandwidth_ratio_median": round(float(np.median(bw)) / s_ref["bandwidth_rad_s"], 3),
+        }
+    return {"vehicles": per_vehicle, "comparison": compare}
 
 
 def main() -> int:
@@ -95,6 +171,7 @@ def main() -> int:
         _, results = identify_log(log)
         elapsed = time.perf_counter() - t0
         samples = sum(r["summary"]["samples"] for r in results.values())
+        form = formation(log, Path(d))
     f20 = simulated_fits(20.0)
     f10 = simulated_fits(10.0)
     metrics = {
@@ -108,6 +185,8 @@ def main() -> int:
         ),
         "fit_percent_20db": round(f20, 2),
         "fit_percent_10db": round(f10, 2),
+        "initial_state_matrix": initial_state_matrix(),
+        "formation": form,
     }
     path = write_result("identify", metrics)
     print(
@@ -119,6 +198,23 @@ def main() -> int:
         f"worst fit vs truth: {f20:.2f} % at 20 dB (target >= 97), {f10:.2f} % at 10 dB "
         "(target >= 90, order given)"
     )
+    for name, m in metrics["initial_state_matrix"].items():
+        print(
+            f"{name}: worst fit vs truth {m['worst_fit_percent']} %, worst pole error "
+            f"{m['worst_pole_error_percent']} % (median {m['median_pole_error_percent']} %) "
+            f"over {m['cases']} records"
+        )
+    if form is not None:
+        for v, f in form["vehicles"].items():
+            print(f"{v}: validation fits {f['fit_percent']}, not excited {f['not_excited']}")
+        for ch, c in form["comparison"].items():
+            print(
+                f"{ch}: DC gain {c['dc_gain_formation']} (formation) vs "
+                f"{c['dc_gain_excitation']} (excitation); bandwidth "
+                f"{c['bandwidth_formation_rad_s']} rad/s, median "
+                f"{c['bandwidth_formation_median_rad_s']} vs {c['bandwidth_excitation_rad_s']} "
+                f"(x {c['bandwidth_ratio_median']})"
+            )
     print(f"wrote {path}")
     return 0
 
