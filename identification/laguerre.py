@@ -62,10 +62,18 @@ def filter_bank(u: np.ndarray, dt_s: float, pole: float, order: int) -> np.ndarr
         raise ValueError("signal has NaN or infinite samples")
     A, B, C = laguerre_ss(pole, order)
     Ad, Bd = discretize(A, B, dt_s)
-    x = np.zeros(A.shape[0])
-    out = np.empty((u.size, A.shape[0]))
-    bd = Bd[:, 0]
-    for i, ui in enumerate(u):
-        out[i] = C @ x
-        x = Ad @ x + bd * ui
-    return out
+    return bank_states(Ad, Bd[:, 0], u) @ C.T
+
+
+def bank_states(Ad: np.ndarray, bd: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """States (N, n) of ``x_{i+1} = Ad x_i + bd u_i`` from rest for a lower-triangular Ad
+    (the bank's: section k is driven by the sections before it): state k is a first-order
+    recursive filter of ``bd_k u + sum_{j<k} Ad[k, j] x_j``, one ``lfilter`` each."""
+    from scipy.signal import lfilter
+
+    n = Ad.shape[0]
+    x = np.empty((u.size, n))
+    for k in range(n):
+        drive = bd[k] * u + x[:, :k] @ Ad[k, :k]
+        x[:, k] = lfilter([0.0, 1.0], [1.0, -Ad[k, k]], drive)
+    return x

@@ -38,31 +38,37 @@ from identification.laguerre import discretize
 
 
 def regressor(A: np.ndarray, C: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
-    """``Phi`` of shape (N, n) for a SISO channel: row i is ``C X(t_i)``, ``X' = A X + I u``."""
+    """``Phi`` of shape (N, n) for a SISO channel: row i is ``C X(t_i)``, ``X' = A X + I u``
+    (column j: the exact ZOH response of ``(A, e_j, C)``, by a recursive filter)."""
     A = np.atleast_2d(np.asarray(A, dtype=float))
     C = np.asarray(C, dtype=float).reshape(1, -1)
     u = np.asarray(u, dtype=float).reshape(-1)
     n = A.shape[0]
     Ad, Bd = discretize(A, np.eye(n), dt_s)  # X_{i+1} = Ad X_i + Bd u_i (Bd is n x n)
-    X = np.zeros((n, n))
-    Phi = np.empty((u.size, n))
-    for i, ui in enumerate(u):
-        Phi[i] = (C @ X)[0]
-        X = Ad @ X + Bd * ui
-    return Phi
+    return _filter_columns(Ad, Bd, C, np.zeros(n), u)
+
+
+def _filter_columns(Ad, Bd, C, D, u) -> np.ndarray:
+    """(N, m): column j the output of the discrete system ``(Ad, Bd[:, j], C, D[j])`` for the
+    input ``u`` from rest, by ``lfilter`` on its transfer function."""
+    from scipy.signal import lfilter, ss2tf
+
+    out = np.empty((u.size, Bd.shape[1]))
+    for j in range(Bd.shape[1]):
+        num, den = ss2tf(Ad, Bd[:, j : j + 1], C, np.array([[D[j]]]))
+        out[:, j] = lfilter(np.ravel(num), den, u)
+    return out
 
 
 def free_response(A: np.ndarray, C: np.ndarray, n_samples: int, dt_s: float) -> np.ndarray:
-    """Free response basis of shape (N, n): row i is ``C e^(A t_i)``, so ``y_free = Psi x0``."""
+    """Free response basis of shape (N, n): row i is ``C e^(A t_i)``, so ``y_free = Psi x0``
+    (column j: the impulse response of ``(Ad, Ad e_j, C, C e_j)``)."""
     A = np.atleast_2d(np.asarray(A, dtype=float))
     C = np.asarray(C, dtype=float).reshape(1, -1)
     Ad, _ = discretize(A, np.zeros((A.shape[0], 1)), dt_s)
-    out = np.empty((n_samples, A.shape[0]))
-    row = C[0].copy()
-    for i in range(n_samples):
-        out[i] = row
-        row = row @ Ad
-    return out
+    imp = np.zeros(n_samples)
+    imp[0] = 1.0
+    return _filter_columns(Ad, Ad, C, C[0], imp)
 
 
 def nuisance_columns(

@@ -71,16 +71,14 @@ def choose_order(sv: np.ndarray, max_order: int) -> int:
 def _bank_free_responses(n_samples: int, dt_s: float, pole: float, order: int) -> np.ndarray:
     """(order + 1, N): the bank's state response to an impulse, sampled exactly; its rows span
     ``e^(-p t) t^m``, m = 0..order (the bank's A is -p I plus a nilpotent part)."""
-    from identification.laguerre import discretize, laguerre_ss
+    from identification.laguerre import bank_states, discretize, laguerre_ss
 
     A, B, _ = laguerre_ss(pole, order)
     Ad, _ = discretize(A, B, dt_s)
-    out = np.empty((A.shape[0], n_samples))
-    x = B[:, 0].copy()
-    for i in range(n_samples):
-        out[:, i] = x
-        x = Ad @ x
-    return out
+    drive = np.zeros(n_samples + 1)
+    drive[0] = 1.0  # x_1 = bd: shift so that x_0 = B
+    x = bank_states(Ad, Ad @ B[:, 0], drive)  # x_i = Ad^i B for i >= 1 ...
+    return np.vstack([B[:, 0], x[1:n_samples]]).T if n_samples else np.zeros((A.shape[0], 0))
 
 
 def laguerre_subspace(
