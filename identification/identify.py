@@ -139,7 +139,8 @@ MIN_EXCITATION_RATIO = 3.0  # input-driven output over residual (about 10 dB)
 MIN_INPUT_RICHNESS = 1e-3
 MAX_HOLDOUT_DROP_PERCENT = 10.0  # hold-out fit this far below the estimation fit
 SV_GAP_FACTOR = 2.0  # another order's singular-value gap this much larger: a warning
-SV_GAP_ORDERS = 6
+SV_GAP_ORDERS = MAX_AUTO_ORDER  # the orders the search would consider
+SV_ORDER_MARGIN_PERCENT = 1.0
 
 
 def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
@@ -338,8 +339,14 @@ def _order_by_fit(prob: _Problem, est_rows, val_rows) -> tuple[int, dict]:
     return min(n for n, f in fits.items() if f[0] >= best - ORDER_TOLERANCE_PERCENT), fits
 
 
-def _diagnose(prob: _Problem, f: _Fit, sv, order, holdout, rows) -> dict:
-    """The data's support for the model (module docstring): figures and warnings."""
+def _diagnose(prob: _Problem, f: _Fit, sv, order, holdout, rows, holdout_at) -> dict:
+    """The data's support for the model (module docstring): figures and warnings.
+
+    ``holdout_at(k)``: the hold-out fit of a model of order k (or NaN). The singular values
+    do not single out the order when the gap after another order k is more than
+    ``SV_GAP_FACTOR`` times the gap after it, unless the hold-out fit decides for the order
+    (``SV_ORDER_MARGIN_PERCENT`` better than at k): a weak fast pole hides in the singular
+    values but shows in the fit."""
     r = np.ones(prob.du.size, bool) if rows is None else rows
     Phi = regressor(f.A, f.C, prob.du, prob.dt)
     Psi = prob.nuisance(f.A, f.C)
@@ -366,7 +373,11 @@ def _diagnose(prob: _Problem, f: _Fit, sv, order, holdout, rows) -> dict:
             f"the hold-out fit {holdout[0]:.1f} % is far below the estimation fit "
             f"{holdout[1]:.1f} %: the model does not carry over to the rest of the record"
         )
-    if k_best != order and gap < gaps[k_best - 1] / SV_GAP_FACTOR:
+    if (
+        k_best != order
+        and gap < gaps[k_best - 1] / SV_GAP_FACTOR
+        and not holdout[0] >= holdout_at(k_best) + SV_ORDER_MARGIN_PERCENT
+    ):
         out.append(
             f"the singular values do not single out order {order}: their gap after it, "
             f"sv[{order - 1}] / sv[{order}] = {gap:.2f}, is less than 1/{SV_GAP_FACTOR:g} of "
@@ -448,9 +459,10 @@ def identify(
     val_rows, _ = holdout_block(u, y, dt, laguerre_pole, fit_rows)
     est_rows = fit_rows & ~val_rows
     holdout = (float("nan"), float("nan"), None)
+    order_fits = None
     if order is None and refine:
-        order, fits = _order_by_fit(prob, est_rows, val_rows)
-        holdout = fits[order]
+        order, order_fits = _order_by_fit(prob, est_rows, val_rows)
+        holdout = order_fits[order]
     elif refine:
         with contextlib.suppress(IdentificationError):  # too short to hold a part out
             holdout = _holdout_fits(prob, order, est_rows, val_rows, refine)
@@ -459,7 +471,18 @@ def identify(
     n = sub.order
     x0 = f.theta[:n] if estimate else np.zeros(n)
     offset = float(f.theta[-1]) if estimate else 0.0
-    diag = _diagnose(prob, f, sub.singular_values, n, holdout, rows)
+
+    def holdout_at(k: int) -> float:
+        if order_fits is not None and k in order_fits:
+            return order_fits[k][0]
+        if not refine:
+            return float("nan")
+        try:
+            return _holdout_fits(prob, k, est_rows, val_rows, refine)[0]
+        except IdentificationError:
+            return float("nan")
+
+    diag = _diagnose(prob, f, sub.singular_values, n, holdout, rows, holdout_at)
     D = np.zeros((1, 1))
     model = IdentifiedModel(
         f.A,
