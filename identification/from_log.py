@@ -108,6 +108,11 @@ def _identify_channel(rec, pole, order, form, initial_condition) -> dict:
     fit_val = fit_percent(y[val], yhat[val])
     fit_est = fit_percent(y[est], yhat[est])
     fit_val_free = fit_percent(y[val], free.predict(u, rec.dt_s)[val])
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], val.astype(np.int8), [0]])))
+    pieces = [
+        round(fit_percent(y[a:b], yhat[a:b]), 2) if np.ptp(y[a:b]) > 0 else None
+        for a, b in zip(edges[::2], edges[1::2], strict=True)
+    ]
     notes = list(ni.warnings)
     if fit_val < POOR_FIT_PERCENT:
         notes.append(
@@ -158,6 +163,7 @@ def _identify_channel(rec, pole, order, form, initial_condition) -> dict:
             "initial_state": ni.x0.tolist(),
             "t_start_s": float(t[0]),
             "validation_part": kind,
+            "validation_pieces_fit_percent": pieces,
             "validation_share_of_samples": round(float(np.mean(val)), 3),
             "t_end_s": float(t[-1]),
             "samples": int(t.size),
