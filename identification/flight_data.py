@@ -99,7 +99,12 @@ class FlightData:
 def _series(log: FlightLog, topic: str) -> tuple[np.ndarray, dict[str, np.ndarray], list]:
     msgs = log.topic(topic)
     if not msgs:
-        raise IdentificationError(f"{log.path.name}: no {topic} messages (is this a vehicle log?)")
+        why = (
+            "is this a vehicle log?"
+            if log.complete
+            else f"the log is truncated or corrupt: {log.problem}"
+        )
+        raise IdentificationError(f"{log.path.name}: no {topic} messages ({why})")
     missing = [f for f in FIELDS if f not in msgs[0].data]
     if missing:
         raise IdentificationError(

@@ -149,7 +149,7 @@ def test_bad_logs_and_priors_are_named(logs, tmp_path):
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(logs["good"].read_bytes()[:3000])
     r = identify_cli(cut)
-    assert r.returncode == 2 and "cut.mcap" in r.stderr
+    assert r.returncode == 2 and "cut.mcap" in r.stderr and "truncated" in r.stderr, r.stderr
     hold = write_log(tmp_path / "hold.mcap", duration_s=10.0, hold_s=20.0)
     with pytest.raises(IdentificationError, match="no OFFBOARD stretch"):
         load_flight_data(hold)
