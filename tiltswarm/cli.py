@@ -136,7 +136,7 @@ def _cmd_excite(args: argparse.Namespace) -> int:
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
-    from identification.from_log import identify_log, write_outputs
+    from identification.from_log import POOR_FIT_PERCENT, identify_log, load_prior, write_outputs
 
     if not Path(args.log).is_file():
         raise CliError(f"{args.log}: no such file")
@@ -145,18 +145,54 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     pole = args.laguerre_pole if args.laguerre_pole is not None else 1.0
     if args.form not in ("po-moesp", "eiv"):
         raise CliError(f"--form {args.form!r}: po-moesp or eiv")
-    data, results = identify_log(args.log, pole, args.order, args.form)
+    if args.initial_condition not in ("estimate", "lead-in"):
+        raise CliError(f"--initial-condition {args.initial_condition!r}: estimate or lead-in")
+    prior = load_prior(args.prior) if args.prior else None
+    data, results = identify_log(args.log, pole, args.order, args.form, args.initial_condition)
     out = Path(args.out)
     figs = Path(args.figures) if args.figures else out.parent
-    doc = write_outputs(args.log, data, results, out, figs, args.json)
+    poor = [ch for ch, r in results.items() if r["summary"]["poor"]]
+    withheld = bool(poor) and not args.allow_poor
+    doc = write_outputs(
+        args.log, data, results, None if withheld else out, figs, args.json, prior, args.prior
+    )
     if not data.complete:
         print(f"note: the log is incomplete ({data.problem}); used {data.duration_s:.1f} s")
     for ch, s in doc["channels"].items():
+        if not s["excited"]:
+            e = s["input_excitation"]
+            src = f"taken from {args.prior}" if s["from_prior"] else "left out"
+            print(
+                f"{ch:>5}: not excited (setpoint movement {e['ratio']:.2g} x the output noise, "
+                f"want >= 3): {src}"
+            )
+            continue
         print(
             f"{ch:>5}: order {s['order']}, validation fit {s['fit_percent']:6.2f} % "
-            f"(unconstrained {s['fit_percent_unconstrained']:6.2f} %), NI {s['is_ni']}"
+            f"(unconstrained {s['fit_percent_unconstrained']:6.2f} %, estimation "
+            f"{s['fit_percent_estimation']:6.2f} %), NI {s['is_ni']}, DC gain "
+            f"{s['dc_gain']:.3f}, bandwidth {s['bandwidth_rad_s']:.2f} rad/s"
         )
-    print(f"wrote {out}, figures in {figs}" + (f", {args.json}" if args.json else ""))
+        for w in s["warnings"]:
+            print(f"       warning: {w}")
+    for ch, c in doc.get("comparison", {}).items():
+        print(
+            f"{ch:>5}: against {args.prior}: DC gain {c['dc_gain']:.3f} / "
+            f"{c['dc_gain_prior']:.3f}, bandwidth {c['bandwidth_rad_s']:.2f} / "
+            f"{c['bandwidth_prior_rad_s']:.2f} rad/s (x {c['bandwidth_ratio']:.2f})"
+        )
+    extra = f", {args.json}" if args.json else ""
+    if withheld:
+        print(
+            f"error: validation fit below {POOR_FIT_PERCENT:g} % on {', '.join(poor)}: {out} "
+            "not written "
+            f"(--allow-poor writes it); figures in {figs}{extra}",
+            file=sys.stderr,
+        )
+        return 3
+    if poor:
+        print(f"warning: {out} holds poor models ({', '.join(poor)}), written as --allow-poor asks")
+    print(f"wrote {out}, figures in {figs}{extra}")
     return 0
 
 
@@ -504,6 +540,20 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--out", default="MODEL.toml", help="model file")
     idf.add_argument("--json", help="summary JSON")
     idf.add_argument("--figures", help="figure folder (default: beside the model)")
+    idf.add_argument(
+        "--prior", metavar="MODEL.toml", help="model for the channels the log does not excite"
+    )
+    idf.add_argument(
+        "--allow-poor",
+        action="store_true",
+        help="write MODEL.toml even when a validation fit is below 80 %% (else exit 3)",
+    )
+    idf.add_argument(
+        "--initial-condition",
+        default="estimate",
+        help="estimate (initial state and offset with the model) or lead-in (trim of a quiet "
+        "lead-in, from rest)",
+    )
     idf.set_defaults(func=_cmd_identify)
 
     pp = sub.add_parser("paper", help="reproduce the paper's Section 7 linear case study")
