@@ -10,7 +10,10 @@
   >= 97 % and >= 90 %), worst over the plants and seeds;
 * ``initial_state_matrix``: the generated plants of ``tests/test_identification_initial_state.py``
   (square wave, PRBS, multisine; lead-in, at rest, mid-motion; 20 dB) over seeds 0-5: the
-  worst fit against the truth and the worst pole error, per plant (targets >= 97 %, <= 10 %);
+  worst fit against the truth and the worst pole error, per plant (targets >= 97 %, <= 10 %),
+  beside the Cramer-Rao bound of each record (``pole_std`` of the test): the largest one-sigma
+  bound, the worst error in those sigmas, and how many records miss 10 % and how many miss
+  the test's limit (10 %, or three sigmas where these exceed it);
 * ``formation``: ``tiltswarm identify`` on the built-in mission's six vehicle logs
   (``tiltswarm up --clock lockstep``): the validation fit per vehicle and channel (target
   >= 85 %), and the DC gain and bandwidth of x, y, z beside the excitation flight's.
@@ -72,7 +75,7 @@ def initial_state_matrix(seeds=range(6)) -> dict:
 
     out = {}
     for name, (g, scale) in gen.PLANTS.items():
-        fits, errs = [], []
+        fits, errs, sigmas, ratios, missed = [], [], [], [], []
         for kind in gen.SIGNALS:
             for start in gen.STARTS:
                 for seed in seeds:
@@ -81,11 +84,19 @@ def initial_state_matrix(seeds=range(6)) -> dict:
                     fits.append(gen.truth_fit(clean, m.predict(u, t[1] - t[0])))
                     got = np.linalg.eigvals(m.A)
                     e = gen.pole_errors(got, control.poles(g)) if got.size == 2 else [np.inf]
+                    sd = gen.pole_std(g, t, u, clean)
                     errs.append(100 * float(np.max(e)))
+                    sigmas.append(100 * float(np.max(sd)))
+                    ratios.append(float(np.max(np.asarray(e) / sd)))
+                    missed.append(bool(np.any(np.asarray(e) > gen.pole_limits(g, t, u, clean))))
         out[name] = {
             "worst_fit_percent": round(min(fits), 2),
             "worst_pole_error_percent": round(max(errs), 2),
             "median_pole_error_percent": round(float(np.median(errs)), 2),
+            "largest_crlb_sigma_percent": round(max(sigmas), 2),
+            "worst_error_in_sigmas": round(max(ratios), 2),
+            "records_beyond_10_percent": int(sum(e > 10.0 for e in errs)),
+            "records_beyond_test_limit": int(sum(missed)),
             "cases": len(fits),
         }
     return out
@@ -202,7 +213,10 @@ def main() -> int:
         print(
             f"{name}: worst fit vs truth {m['worst_fit_percent']} %, worst pole error "
             f"{m['worst_pole_error_percent']} % (median {m['median_pole_error_percent']} %) "
-            f"over {m['cases']} records"
+            f"over {m['cases']} records; Cramer-Rao sigma up to "
+            f"{m['largest_crlb_sigma_percent']} %, worst error {m['worst_error_in_sigmas']} "
+            f"sigma; {m['records_beyond_10_percent']} records beyond 10 %, "
+            f"{m['records_beyond_test_limit']} beyond the test's limit"
         )
     if form is not None:
         for v, f in form["vehicles"].items():

@@ -5,6 +5,15 @@ zero - and excites them by a square wave, a PRBS and a multisine, with a quiet 2
 or from t = 0 (at rest at a trim, or cut from a running experiment: mid-motion), output
 noise at 20 dB. ``identification.identify`` estimates the output offset and the initial
 state with the model; the fit is against the noise-free truth of the whole record.
+
+Noise seeds 0, 1, 2 (seed 0 in the fast suite, 1 and 2 ``slow``). The issue's pole target,
+10 %, is asserted wherever the record determines the poles that well: three standard
+deviations of the Cramer-Rao bound of the model structure (:func:`pole_std`) within 10 %.
+Where they are not - square waves and some multisines on the two real-pole plants, whose
+poles the output-error optimum (the maximum-likelihood estimate, which ``identify`` finds:
+docs/identification.md) misses by more than 10 % on some noise realisations - the test
+asserts three standard deviations instead, and
+:func:`test_the_mid_motion_square_wave_cannot_give_real_poles_to_10_percent` pins the bound.
 """
 
 import warnings
@@ -35,6 +44,8 @@ BASE_DT_S = 0.05
 SNR_DB = 20.0
 U_TRIM = 2.0
 Y_OFFSET = 5.0
+POLE_TOLERANCE = 0.10  # the issue's target, relative
+SEEDS = (0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow))
 
 
 def excitation(kind: str, tau: np.ndarray, seed: int) -> np.ndarray:
@@ -87,26 +98,89 @@ def pole_errors(got, want) -> np.ndarray:
     return np.array([abs(a - b) / abs(b) for a, b in zip(got, want, strict=True)])
 
 
+def pole_std(g, t: np.ndarray, u: np.ndarray, clean: np.ndarray) -> np.ndarray:
+    """Cramer-Rao bound of the record: the standard deviation, relative to the pole's
+    magnitude, of each true pole (sorted as :func:`pole_errors` sorts) that an unbiased
+    estimator of the model structure ``identify`` fits - the denominator, the numerator,
+    the initial state and the output offset, the last three linear - reaches at this record's
+    noise (white, ``std(clean) / 10**(SNR_DB / 20)``). From the Jacobian of the
+    variable-projection residual on the noise-free data at the true denominator (the linear
+    parameters projected out), by central differences in the denominator coefficients,
+    mapped to the poles to first order."""
+    from identification.ni_fit import _project_out, fast_regressor, free_basis
+
+    t, u, clean = (np.asarray(v, dtype=float).reshape(-1) for v in (t, u, clean))
+    dt = t[1] - t[0]
+    du, yc = u - u[0], clean - clean.mean()
+    sigma = np.std(clean) / 10 ** (SNR_DB / 20)
+    a = np.real(np.poly(control.poles(g)))[1:]
+    ones = np.ones((u.size, 1))
+
+    def resid(coef):
+        den = np.concatenate([[1.0], coef])
+        Pp, yp = _project_out(
+            np.hstack([ones, free_basis(den, u.size, dt)]), fast_regressor(den, du, dt), yc
+        )
+        return yp - Pp @ np.linalg.lstsq(Pp, yp, rcond=None)[0]
+
+    def poles(coef):
+        z = np.roots(np.concatenate([[1.0], coef]))
+        return np.array(sorted(z, key=lambda v: (round(abs(v), 9), v.imag)))
+
+    h = 1e-6 * np.maximum(np.abs(a), 1.0)
+    steps = [h[j] * np.eye(a.size)[j] for j in range(a.size)]
+    J = np.stack([(resid(a + e) - resid(a - e)) / (2 * e.sum()) for e in steps], axis=1)
+    cov = np.linalg.inv(J.T @ J) * sigma**2
+    # d pole / d coefficient (complex); the variance of |d pole| is v^H cov v
+    V = np.stack([(poles(a + e) - poles(a - e)) / (2 * e.sum()) for e in steps], axis=1)
+    var = np.einsum("ij,jk,ik->i", V.real, cov, V.real) + np.einsum(
+        "ij,jk,ik->i", V.imag, cov, V.imag
+    )
+    return np.sqrt(var) / np.abs(poles(a))
+
+
+def pole_limits(g, t, u, clean) -> np.ndarray:
+    """Per true pole: the issue's 10 % where three Cramer-Rao standard deviations are within
+    it, else those three standard deviations (the data do not give 10 %)."""
+    return np.maximum(POLE_TOLERANCE, 3.0 * pole_std(g, t, u, clean))
+
+
 def test_the_generated_plants_are_ni():
     for name, (g, _) in PLANTS.items():
         assert siso_properties(g).is_ni, name
 
 
+@pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("start", STARTS)
 @pytest.mark.parametrize("kind", SIGNALS)
 @pytest.mark.parametrize("name", list(PLANTS))
-def test_any_start_gives_the_plant(name, kind, start):
+def test_any_start_gives_the_plant(name, kind, start, seed):
     g, scale = PLANTS[name]
-    t, u, clean, y = record(g, scale, kind, start)
+    t, u, clean, y = record(g, scale, kind, start, seed)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # scipy's conditioning notes; diagnostics tested below
         m = identify(t, u, y, laguerre_pole=1.0 / scale)
     assert m.order == 2 and m.is_ni
     assert truth_fit(clean, m.predict(u, t[1] - t[0])) >= 97.0
     errs = pole_errors(np.linalg.eigvals(m.A), control.poles(g))
-    assert errs.max() <= 0.10, (np.linalg.eigvals(m.A), control.poles(g))
+    limits = pole_limits(g, t, u, clean)
+    assert np.all(errs <= limits), (np.linalg.eigvals(m.A), control.poles(g), limits)
     # the estimated equilibrium: the model's output for the constant input u0 is y0
     assert m.y0 == pytest.approx(Y_OFFSET + float(control.dcgain(g)) * m.u0, abs=0.05)
+
+
+@pytest.mark.parametrize("name", ["slow real poles, zero", "fast real poles"])
+def test_the_mid_motion_square_wave_cannot_give_real_poles_to_10_percent(name):
+    """A square wave cut mid-motion is periodic steady state: only its odd harmonics (1.6,
+    4.7, 7.9 ... rad per time unit) carry the plant, and the two real poles trade against each
+    other. At 20 dB over 1800 samples no unbiased estimator gets them to better than about
+    6 % (one standard deviation), so some noise realisations miss 10 % whatever the unbiased
+    estimator (seed 1 of the fast real poles: 16 % and 13 %, within the bound's 2 sigma)."""
+    g, scale = PLANTS[name]
+    t, u, clean, _ = record(g, scale, "square", "mid-motion")
+    assert pole_std(g, t, u, clean).min() > 0.06
+    t, u, clean, _ = record(g, scale, "prbs", "mid-motion")  # a PRBS gives them
+    assert 3.0 * pole_std(g, t, u, clean).max() < POLE_TOLERANCE
 
 
 def test_the_lead_in_trim_is_still_a_choice_and_fails_without_a_lead_in():
