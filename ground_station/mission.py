@@ -125,6 +125,11 @@ class Mission:
         return self.missed_heartbeats / self.heartbeat_rate_hz
 
     @property
+    def formation_steps(self) -> list[tuple[float, str]]:
+        """``(t_s, name)`` of every formation step, in mission time."""
+        return [(t, n) for (t, _), n in zip(self.formation, self.formation_names, strict=True)]
+
+    @property
     def control_period_s(self) -> float:
         return 1.0 / self.control_rate_hz
 

@@ -80,16 +80,21 @@ def _clock_text(st: Status) -> str:
     return ", ".join(parts) if parts else "-"
 
 
-def status_line(st: Status) -> str:
-    """The one-line status (plain form, and the live panel's first line)."""
+def _status_parts(st: Status) -> tuple[str, str, str, str]:
+    """Where the flight is, its formation error, its agents, its clock (status texts)."""
     lost = f", lost {','.join(map(str, st.lost))}" if st.lost else ""
     return (
-        f"[{_fmt_time(st)}] {st.stage}"
-        + (f" | phase {st.phase}" if st.phase else "")
-        + f" | err worst {_cm(st.worst_m)} rms {_cm(st.rms_m)}"
-        + f" | agents {len(st.healthy)} healthy{lost}"
-        + f" | clock {_clock_text(st)}"
+        f"[{_fmt_time(st)}] {st.stage}" + (f" | phase {st.phase}" if st.phase else ""),
+        f"worst {_cm(st.worst_m)} rms {_cm(st.rms_m)}",
+        f"agents {len(st.healthy)} healthy{lost}",
+        f"clock {_clock_text(st)}",
     )
+
+
+def status_line(st: Status) -> str:
+    """The one-line status (plain form)."""
+    where, err, agents, clock = _status_parts(st)
+    return f"{where} | err {err} | {agents} | {clock}"
 
 
 class Progress:
@@ -164,7 +169,7 @@ class Progress:
             return
         if self._steps is None:
             m = station.mission
-            self._steps = [(t, n) for (t, _), n in zip(m.formation, m.formation_names, strict=True)]
+            self._steps = m.formation_steps
             if not station.events:
                 self.say(
                     f"[gs {station.now_s:7.2f} s] stage: {station.stage.value}: "
@@ -294,14 +299,8 @@ class Progress:
         from rich.table import Table
         from rich.text import Text
 
-        lost = f", lost {','.join(map(str, st.lost))}" if st.lost else ""
-        head = Text(
-            f"[{_fmt_time(st)}] {st.stage}"
-            + (f" | phase {st.phase}" if st.phase else "")
-            + f" | clock {_clock_text(st)}\n"
-            + f"formation error worst {_cm(st.worst_m)}, rms {_cm(st.rms_m)} | agents "
-            + f"{len(st.healthy)} healthy{lost}"
-        )
+        where, err, agents, clock = _status_parts(st)
+        head = Text(f"{where} | {clock}\nformation error {err} | {agents}")
         rows = sorted(st.agent_err_m.items(), key=lambda kv: -kv[1])
         if len(rows) <= LIVE_ROWS:
             rows = sorted(rows)

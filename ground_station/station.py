@@ -260,9 +260,7 @@ class GroundStation:
                 metadata={
                     "mission": m.name,
                     # what a report needs to rebuild the phases from this log alone
-                    "formations": json.dumps(
-                        [[t, n] for (t, _), n in zip(m.formation, m.formation_names, strict=True)]
-                    ),
+                    "formations": json.dumps(m.formation_steps),
                     "duration_s": str(m.duration_s),
                     "heartbeat_window_s": str(m.heartbeat_window_s),
                     "links": json.dumps(m.links.to_dict()),

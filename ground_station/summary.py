@@ -240,16 +240,11 @@ def _station_end_s(station) -> float:
     return end
 
 
-def _station_steps(station) -> list[tuple[float, str]]:
-    m = station.mission
-    return [(t, name) for (t, _), name in zip(m.formation, m.formation_names, strict=True)]
-
-
 def station_formation(station) -> dict:
     """:func:`formation_summary` of a live ground station."""
     return formation_summary(
         ((s.t_s, s.err_m, s.flying, s.agent) for s in station.samples),
-        _station_steps(station),
+        station.mission.formation_steps,
         station.mission.duration_s,
         _station_end_s(station),
         _station_losses(station),

@@ -156,12 +156,11 @@ class VehicleLink:
     def send(self, msg) -> None:
         self.link.send(msg)
 
-    def heartbeat(self, impair: bool = True) -> None:
+    def heartbeat(self) -> None:
         self.link.send(
             mav.MAVLink_heartbeat_message(
                 mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3
-            ),
-            impair,
+            )
         )
 
     def command(self, command: int, *params: float, confirmation: int = 0) -> None:

@@ -206,10 +206,10 @@ class MavLink:
         self.sock.close()
 
     # ------------------------------------------------------------------------------------
-    def send(self, msg, impair: bool = True) -> None:
-        """Encode and send one message to every peer (no peer yet: dropped). ``impair=False``:
-        past the simulated impairment. The lockstep clock's markers and greetings always pass
-        the impairment and a cut, and are not counted."""
+    def send(self, msg) -> None:
+        """Encode and send one message to every peer (no peer yet: dropped), through the
+        simulated impairment. The lockstep clock's markers and greetings always pass the
+        impairment and a cut, and are not counted."""
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
@@ -219,7 +219,7 @@ class MavLink:
             return
         if self.cut:
             return
-        if impair and self.impair_tx is not None:
+        if self.impair_tx is not None:
             now, window = self.impair_clock()
             for b in self.impair_tx.offer(buf, now, window):
                 self._sendto(b)
