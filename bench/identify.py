@@ -41,6 +41,7 @@ def simulated_fits(snr_db: float, seeds=range(3)) -> float:
     import control
 
     from identification import identify
+    from identification.identify import fit_percent
 
     s = control.tf("s")
     dt = 0.02
@@ -61,7 +62,7 @@ def simulated_fits(snr_db: float, seeds=range(3)) -> float:
             noise *= np.std(clean) / np.std(noise) / 10 ** (snr_db / 20)
             m = identify(t, u, clean + noise, laguerre_pole=1.0, order=None if snr_db >= 20 else 2)
             yhat = m.predict(u, dt)
-            fit = 100 * (1 - np.linalg.norm(clean - yhat) / np.linalg.norm(clean - clean.mean()))
+            fit = fit_percent(clean, yhat)
             worst = min(worst, fit)
     return worst
 

@@ -106,6 +106,7 @@ def test_unstable_estimate_is_refused_and_the_repair_is_stable():
 
 # ------------------------------------------------------------------ identify()
 from identification import identify  # noqa: E402
+from identification.identify import fit_percent  # noqa: E402
 from identification.subspace import IdentificationError, laguerre_subspace  # noqa: E402
 
 T_ID = np.arange(0.0, 120.0, DT)
@@ -128,7 +129,7 @@ def zoh_response_long(g, u):
 
 def _truth_fit(model, clean):
     yhat = model.simulate(U_ID - model.u0, DT)
-    return 100 * (1 - np.linalg.norm(clean - yhat) / np.linalg.norm(clean - clean.mean()))
+    return fit_percent(clean, yhat)
 
 
 PLANTS = {
@@ -231,7 +232,7 @@ def test_prbs_records_give_every_pole_within_5_percent(name, snr_db, target, see
     m = identify(t, u, clean + noise, laguerre_pole=1.0)
     assert m.order == 2 and m.is_ni
     yhat = m.simulate(u - m.u0, DT)
-    assert 100 * (1 - np.linalg.norm(clean - yhat) / np.linalg.norm(clean - clean.mean())) >= target
+    assert fit_percent(clean, yhat) >= target
     got = sorted(np.linalg.eigvals(m.A), key=abs)
     want = sorted(np.asarray(poles, dtype=complex), key=abs)
     for a, b in zip(got, want, strict=True):

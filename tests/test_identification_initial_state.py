@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from identification import identify
-from identification.identify import IdentificationWarning
+from identification.identify import IdentificationWarning, fit_percent
 from identification.ni_properties import siso_properties
 from identification.subspace import IdentificationError
 
@@ -84,7 +84,7 @@ def record(g, scale: float, kind: str, start: str, seed: int = 0):
 
 
 def truth_fit(clean: np.ndarray, yhat: np.ndarray) -> float:
-    return float(100 * (1 - np.linalg.norm(clean - yhat) / np.linalg.norm(clean - clean.mean())))
+    return fit_percent(clean, yhat)
 
 
 def pole_errors(got, want) -> np.ndarray:
