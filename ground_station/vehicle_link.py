@@ -215,13 +215,15 @@ class VehicleLink:
         vel_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0),
         time_boot_ms: int = 0,
     ) -> None:
-        """One 6-DOF setpoint: position + yaw (+ velocity) and roll / pitch."""
+        """One 6-DOF setpoint: position + yaw (+ velocity) and roll / pitch; the two messages
+        leave in one datagram."""
         mask = (
             mav.POSITION_TARGET_TYPEMASK_AX_IGNORE
             | mav.POSITION_TARGET_TYPEMASK_AY_IGNORE
             | mav.POSITION_TARGET_TYPEMASK_AZ_IGNORE
             | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
         )
+        self.link.begin_batch()
         self.link.send(
             mav.MAVLink_set_position_target_local_ned_message(
                 time_boot_ms,
@@ -252,6 +254,7 @@ class VehicleLink:
                 time_boot_ms, self.target, 1, amask, q, 0.0, 0.0, 0.0, 0.0
             )
         )
+        self.link.end_batch()
 
     # ------------------------------------------------------------------ telemetry helpers
     @property

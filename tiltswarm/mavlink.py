@@ -15,8 +15,10 @@ step.
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink2
@@ -25,6 +27,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 mav = mavlink2
 
 _MAX_PEERS = 16
+#: Largest datagram a batch (:func:`batched`) fills before it starts the next: MAVLink frames
+#: may share a UDP datagram; below an Ethernet MTU, so no IP fragmentation between hosts.
+BATCH_BYTES = 1400
 #: ``NAMED_VALUE_INT.name`` of the lockstep clock's end-of-step markers (tiltswarm.lockstep).
 CLOCK_MARKER_NAME = "lockstep"
 
@@ -190,6 +195,9 @@ class MavLink:
         self.impair_rx = None
         self.impair_tx = None
         self.impair_clock = None
+        #: frames held by :func:`batched` until it ends: (frame, counted)
+        self._batch: list[tuple[bytes, bool]] | None = None
+        self._batch_depth = 0
 
     @property
     def signing(self) -> bool:
@@ -233,14 +241,46 @@ class MavLink:
                 self._sendto(b)
 
     def _sendto(self, buf: bytes, count: bool = True) -> None:
+        if self._batch is not None:
+            self._batch.append((buf, count))
+            return
+        self._send_datagram(buf, int(count), len(buf) if count else 0)
+
+    def _send_datagram(self, buf: bytes, messages: int, counted_bytes: int) -> None:
         for peer in self.peers:
             try:
                 self.sock.sendto(buf, peer)
             except OSError:  # peer gone (ICMP unreachable) or buffer full: like a lost frame
                 continue
+            self.stats.tx_messages += messages
+            self.stats.tx_bytes += counted_bytes
+
+    def begin_batch(self) -> None:
+        """Hold every frame sent from now on until the matching :meth:`end_batch` (batches
+        nest: the outermost one sends; see :func:`batched`)."""
+        self._batch_depth += 1
+        if self._batch is None:
+            self._batch = []
+
+    def end_batch(self) -> None:
+        """End a batch; the outermost sends the held frames, in order, in as few datagrams as
+        :data:`BATCH_BYTES` allows."""
+        self._batch_depth = max(0, self._batch_depth - 1)
+        if self._batch_depth:
+            return
+        held, self._batch = self._batch, None
+        if not held:
+            return
+        buf, n, nbytes = bytearray(), 0, 0
+        for frame, count in held:
+            if buf and len(buf) + len(frame) > BATCH_BYTES:
+                self._send_datagram(bytes(buf), n, nbytes)
+                buf, n, nbytes = bytearray(), 0, 0
+            buf += frame
             if count:
-                self.stats.tx_messages += 1
-                self.stats.tx_bytes += len(buf)
+                n += 1
+                nbytes += len(frame)
+        self._send_datagram(bytes(buf), n, nbytes)
 
     def send_raw(self, data: bytes) -> None:
         """Send bytes as they are (for tests that must send malformed frames)."""
@@ -307,3 +347,19 @@ class MavLink:
         mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
         mav.have_prefix_error = False
         return msgs
+
+
+@contextlib.contextmanager
+def batched(links: Iterable[MavLink]) -> Iterator[None]:
+    """Every frame sent on ``links`` inside the block leaves at its end, the frames of one
+    link packed into one UDP datagram (several if they pass :data:`BATCH_BYTES`), in the order
+    they were sent: one system call per link instead of one per message. Counters count
+    messages as before; the simulated impairment still decides per message."""
+    links = list(links)
+    for lk in links:
+        lk.begin_batch()
+    try:
+        yield
+    finally:
+        for lk in links:
+            lk.end_batch()
