@@ -448,6 +448,11 @@ def _sitl_config(args: argparse.Namespace):
 
 
 def _cmd_sitl(args: argparse.Namespace) -> int:
+    import os
+
+    # before numpy loads: a vehicle's matrices are 6x6, and OpenBLAS's thread pool only costs
+    # start-up (about 0.1 s of CPU a process, which 30 vehicles started at once feel)
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from sitl.process import main as sitl_main
 
     return sitl_main(_sitl_config(args))
