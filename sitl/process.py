@@ -13,9 +13,11 @@ All timestamps are simulation time.
 
 from __future__ import annotations
 
+import contextlib
 import math
-import select
 import signal
+import socket
+import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +31,7 @@ from sitl.params import SENS_SPECS, SIM_SPECS, sensor_params, sim_params
 from sitl.physics import RigidBodyState, TricopterPhysics
 from sitl.sensors import SensorModel
 from tiltswarm.flightlog import VEHICLE_TOPICS, FlightLogWriter
-from tiltswarm.mavlink import MavLink, mav
+from tiltswarm.mavlink import MavLink, batched, mav
 from tiltswarm.params import ParamError, ParamTable
 from tiltswarm.rotation import euler_from_quat
 from tiltswarm.zenoh_util import ZenohAuth
@@ -39,11 +41,18 @@ DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 FAULT_KINDS = ("rotor", "tilt", "sensor", "link")
 #: Rate of the commander and the battery model; the inner loop runs at SMC_RATE_HZ.
 COMMANDER_RATE_HZ = 100
-#: How often a control tick reads the MAVLink links (the free-running loop also reads them
-#: when a message wakes it).
+#: How often a control tick reads the MAVLink links when the loop runs behind the clock (the
+#: free-running loop reads them before each batch of steps, see SitlVehicle._run_free).
 LINK_POLL_HZ = 200
 #: Longest wall-clock sleep of the free-running loop between batches of steps.
 WAKE_PERIOD_S = 0.02
+#: A batch of steps longer than this (simulation time) reads the links on the way, every
+#: ``1 / LINK_POLL_HZ``: the loop is behind the clock (flat out, or the machine is busy).
+LONG_BATCH_S = 0.04
+#: Most datagrams the free-running loop reads from one link before it steps on.
+MAX_DATAGRAMS = 256
+#: ``SO_TIMESTAMPNS`` (Linux; the socket module does not name it).
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
 
 @dataclass(frozen=True)
@@ -153,6 +162,7 @@ class SitlVehicle:
                 f"SMC_RATE_HZ = {self.fc.rate_hz} must divide SIM_RATE_HZ = {self.physics.rate_hz}"
             )
         self.divisor = self.physics.rate_hz // self.fc.rate_hz
+        self._rate_hz = self.fc.rate_hz  # SMC_RATE_HZ is fixed at start
         self.commander = Commander(veh_p)
         self.server = MavlinkServer(
             cfg.sysid,
@@ -199,6 +209,9 @@ class SitlVehicle:
         self.running = True
         self.poll_in_ticks = True  # the lockstep clock reads the links at step boundaries
         self._reply_link: dict[int, MavLink] = {}
+        #: what the free-running loop read and the control tick of its arrival will handle:
+        #: (arrival in simulation time, link, messages, from a new peer), in arrival order
+        self._inbox: list[tuple[float, MavLink, list, bool]] = []
 
     # ------------------------------------------------------------------ faults
     def inject_failure(self, unit: int, ftype: int, instance: int, duration_s: float) -> Reply:
@@ -279,6 +292,64 @@ class SitlVehicle:
         for link in self.links:
             link.send(msg)
 
+    def _read_links(self, wall0: float, sim0: float, factor: float, hold_s: float) -> None:
+        """Read every datagram waiting on the links into the inbox, each with the simulation
+        time of its arrival (the kernel's receive stamp on the loop's clock), at most
+        ``hold_s`` of simulation time ahead of the present step: the control tick of that
+        time handles it (:meth:`_handle_inbox`). Links are read whole here, whatever a link
+        cut says: the cut is decided at the tick of arrival."""
+        ph = self.physics
+        now_sim = ph.time_s
+        latest = now_sim + hold_s
+        offset = None
+        inbox = self._inbox
+        n0 = len(inbox)
+        for link in self.links:
+            sock = link.sock
+            link.cut = False
+            for _ in range(MAX_DATAGRAMS):
+                peers = len(link.peers)
+                msgs = link.recv(1)
+                got = sock.got
+                if got is _EMPTY and not msgs:
+                    break
+                if got is _DATA and sock.stamp is not None:
+                    if offset is None:
+                        offset = time.time() - time.monotonic()
+                    arrived = sim0 + (sock.stamp - offset - wall0) * factor
+                else:
+                    arrived = sim0 + (time.monotonic() - wall0) * factor
+                arrived = now_sim if arrived < now_sim else min(arrived, latest)
+                new_peer = len(link.peers) > peers
+                if msgs or new_peer:
+                    inbox.append((arrived, link, msgs, new_peer))
+                if got is _EMPTY:
+                    break
+            link.cut = self.link_cut
+        if len(self.links) > 1 and len(inbox) > n0 + 1:
+            inbox.sort(key=_arrival)
+
+    def _handle_inbox(self, t: float) -> None:
+        """Handle what arrived before the control tick at ``t`` (half a step past it: the tick
+        at t runs once the clock is half a step past t); a link cut at t drops it."""
+        inbox = self._inbox
+        limit = t + 0.5 * self.physics.dt
+        cut = self.link_cut
+        n = 0
+        with batched(self.links):
+            for arrived, link, msgs, new_peer in inbox:
+                if arrived >= limit:
+                    break
+                n += 1
+                if cut:
+                    continue
+                for msg in msgs:
+                    self._reply_link[msg.get_srcSystem()] = link
+                    self.server.handle(msg, link.send, t)
+                if new_peer:  # a new ground station: say who we are at once
+                    link.send(self.server.heartbeat())
+        del inbox[:n]
+
     # ------------------------------------------------------------------ the loop
     def step(self) -> None:
         """One physics step, preceded by a control tick when one is due."""
@@ -302,6 +373,8 @@ class SitlVehicle:
             cut = self.link_cut
             for link in self.links:
                 link.cut = cut
+            if self._inbox and self._inbox[0][0] < t + 0.5 * ph.dt:
+                self._handle_inbox(t)
         est = self.sensors.estimate(t, ph._s)
         if self._ticks % self._commander_every == 0:
             act = ph.actuators
@@ -329,23 +402,27 @@ class SitlVehicle:
         else:
             self._cmd_w = self.command.rotor_speed_rad_s
             self._cmd_a = self.command.tilt_rad
-        for ev in c.drain_events():
-            self._log_event(ev.kind, ev.text, ev.severity, ev.mode.name)
-        received = self.server.drain_setpoints_received()  # drained with or without a log
+        if c.events:
+            for ev in c.drain_events():
+                self._log_event(ev.kind, ev.text, ev.severity, ev.mode.name)
+        if self.server.setpoints_received:  # drained with or without a log
+            received = self.server.drain_setpoints_received()
+            if self.log is not None:
+                for rx_s, stamp_ms in received:
+                    self.log.write(
+                        "/vehicle/setpoint_rx",
+                        round(rx_s * 1e9),
+                        {"stamp_ms": stamp_ms, "age_ms": rx_s * 1e3 - stamp_ms},
+                    )
         if self.log is not None:
-            for rx_s, stamp_ms in received:
-                self.log.write(
-                    "/vehicle/setpoint_rx",
-                    round(rx_s * 1e9),
-                    {"stamp_ms": stamp_ms, "age_ms": rx_s * 1e3 - stamp_ms},
-                )
             if self._ticks % self._log_every == 0:
                 self._log_tick(est, sp)
-            if self._ticks % self.fc.rate_hz == 0:
+            if self._ticks % self._rate_hz == 0:
                 self._log_slow()
         self._ticks += 1
         if t >= self.server.next_due_s() - 1e-9 or self.server.has_pending_text:
-            self.server.send_due(self._telemetry(est), self._broadcast)
+            with batched(self.links):  # what falls due together leaves in one datagram a link
+                self.server.send_due(self._telemetry(est), self._broadcast)
 
     def _telemetry(self, est) -> Telemetry:
         s = self.physics._s
@@ -508,24 +585,40 @@ class SitlVehicle:
         0.1 ms of CPU on the project's machine, with cold caches on top, so waking at every
         2.5 ms control tick would cost more than the simulation itself. A batch ends early
         when a telemetry message falls due, so telemetry leaves at its timestamp (the streams'
-        periods are multiples of the batch: no more wake-ups than before, and the ground
-        station's setpoint comes back within a few ms instead of up to a batch later). A
-        message wakes the loop at once; the simulation catches up to the present and the
-        message is handled at the first control tick on the way.
+        periods are multiples of the batch: no more wake-ups than the batches, and the ground
+        station's setpoint comes back within a few ms instead of up to a batch later).
+
+        A message does not wake the loop: the kernel stamps each datagram as it arrives
+        (``SO_TIMESTAMPNS``), the loop reads the links when it wakes, before it catches the
+        simulation up to the present, and the control tick of each message's arrival handles
+        it on the way - the same tick as if the message had woken the loop, for the price of
+        no wake-up (a setpoint and a heartbeat of the ground station each cost one before).
+        Replies (COMMAND_ACK, PARAM_VALUE, ...) leave at that wake-up, at most a batch after
+        their arrival. Behind the clock (flat out, or a busy machine) a batch of steps reads
+        the links on the way, every ``1 / LINK_POLL_HZ`` of simulation time.
         """
         ph = self.physics
         dt = ph.dt
+        self.poll_in_ticks = False
+        for link in self.links:
+            if not isinstance(link.sock, _StampedSocket):
+                link.sock = _StampedSocket(link.sock)
+        read_every = self._poll_every * self.divisor
+        long_batch = max(read_every, round(LONG_BATCH_S / dt))
+        hold_s = LONG_BATCH_S
         wall0 = time.monotonic()
         sim0 = ph.time_s
-        socks = [lk.sock for lk in self.links]
         while self.running and ph.time_s < self.cfg.duration_s:
             now = time.monotonic()
             target = min(sim0 + (now - wall0) * factor, self.cfg.duration_s)
             if target - ph.time_s > 0.5 * max(1.0, factor):  # fell far behind: do not spiral
                 wall0, sim0 = now, ph.time_s
                 target = ph.time_s + dt * self.divisor
+            self._read_links(wall0, sim0, factor, hold_s)
             n = 0
             while ph.time_s + 0.5 * dt < target and n < 4000:
+                if n >= long_batch and n % read_every == 0:
+                    self._read_links(wall0, sim0, factor, hold_s)
                 self.step()
                 n += 1
             if ph.time_s + 0.5 * dt < target:
@@ -541,13 +634,7 @@ class SitlVehicle:
             )
             timeout = wake - time.monotonic()
             if timeout > 0:
-                readable, _, _ = select.select(socks, [], [], timeout)
-                # a message: catch the simulation up to now first (the next pass), and read
-                # it here only if no step is due by then (else the loop would spin on it)
-                if readable and self.poll_in_ticks:
-                    now = time.monotonic()
-                    if sim0 + (now - wall0) * factor < ph.time_s + dt:
-                        self.poll_links()
+                time.sleep(timeout)
 
     def close(self) -> None:
         self.running = False
@@ -555,6 +642,54 @@ class SitlVehicle:
             self.log.close()
         for link in self.links:
             link.close()
+
+
+_EMPTY, _DATA, _ERROR = "empty", "data", "error"
+
+
+def _arrival(entry: tuple) -> float:
+    return entry[0]
+
+
+class _StampedSocket:
+    """A link's UDP socket that keeps the kernel's receive stamp of the datagram it read last
+    (``SO_TIMESTAMPNS``: wall-clock time) and what its last ``recvfrom`` found (:data:`_DATA`,
+    :data:`_EMPTY` or :data:`_ERROR`), so that the free-running loop can read a link a datagram
+    at a time through :meth:`MavLink.recv` and know when each arrived. Everything else is the
+    socket's own."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self._sock = sock
+        self.sendto = sock.sendto
+        self.fileno = sock.fileno
+        self.stamp: float | None = None
+        self.got = _EMPTY
+        # without kernel stamps a message counts as arrived when it is read
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+
+    def recvfrom(self, bufsize: int):
+        try:
+            data, anc, _flags, addr = self._sock.recvmsg(bufsize, 64)
+        except (BlockingIOError, InterruptedError):
+            self.got = _EMPTY
+            raise
+        except OSError:
+            self.got = _ERROR
+            raise
+        self.got = _DATA
+        self.stamp = None
+        for level, kind, raw in anc:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(raw) >= 16:
+                sec, nsec = _TIMESPEC.unpack_from(raw)
+                self.stamp = sec + nsec * 1e-9
+        return data, addr
+
+    def __getattr__(self, name: str):
+        return getattr(self._sock, name)
+
+
+_TIMESPEC = struct.Struct("qq")
 
 
 def _unique(path: Path) -> Path:
