@@ -115,7 +115,7 @@ class Run:
 def run_single(out: Path, rep: int) -> dict[str, Path]:
     from tests.lockstep_gcs import fly_scripted_vehicle
 
-    log, result = fly_scripted_vehicle(out, f"stress-{os.getpid()}-{rep}")
+    log, result = fly_scripted_vehicle(out)
     if result["dead"]:
         raise RuntimeError(f"clock declared dead: {result['dead']} ({result['events']})")
     return {log.name: log}

@@ -52,22 +52,43 @@ class DiscreteController:
                 raise ValueError(f"k_{j + 1} is unstable")
             Ad, Bd = discretize(A, B, dt_s) if A.size else (A, B)
             self._parts.append((Ad, Bd[:, 0], C[0], D))
-        self.states = [np.zeros(p[0].shape[0]) for p in self._parts]
+        # every channel in one state-space system (block diagonal): one step is two small
+        # matrix products instead of two per channel
+        n = sum(p[0].shape[0] for p in self._parts)
+        m = len(self._parts)
+        self._A, self._B = np.zeros((n, n)), np.zeros((n, m))
+        self._C, self._D = np.zeros((m, n)), np.zeros(m)
+        i = 0
+        for j, (Ad, bd, c, d) in enumerate(self._parts):
+            k = Ad.shape[0]
+            self._A[i : i + k, i : i + k] = Ad
+            self._B[i : i + k, j] = bd
+            self._C[j, i : i + k] = c
+            self._D[j] = d
+            i += k
+        self._x = np.zeros(n)
 
     @property
     def channels(self) -> int:
         return len(self._parts)
 
+    @property
+    def states(self) -> list[np.ndarray]:
+        """The state of each channel's controller."""
+        out, i = [], 0
+        for Ad, *_ in self._parts:
+            out.append(self._x[i : i + Ad.shape[0]])
+            i += Ad.shape[0]
+        return out
+
     def reset(self) -> None:
-        for x in self.states:
-            x[:] = 0.0
+        self._x[:] = 0.0
 
     def step(self, e: Sequence[float]) -> np.ndarray:
         """Output for the input held over the coming period (``u_k = C x_k + D e_k``)."""
-        out = np.empty(len(self._parts))
-        for j, ((Ad, bd, c, d), x) in enumerate(zip(self._parts, self.states, strict=True)):
-            out[j] = c @ x + d * e[j]
-            self.states[j] = Ad @ x + bd * e[j]
+        e = np.asarray(e, float)[: self._D.size]
+        out = self._C @ self._x + self._D * e
+        self._x = self._A @ self._x + self._B @ e
         return out
 
 
@@ -105,7 +126,12 @@ class FormationNode:
         design rests on) only for small tracking errors, and a large error drives the sliding
         law into its speed limit, whose phase lag can sustain an oscillation. A clip is a
         static gain in (0, 1] and adds no lag; sigma* holds for every gain below sigma."""
-        e = self.error(y_i, h_i, neighbours, pinning, reference)
+        return self.setpoint_from_error(
+            y_i, self.error(y_i, h_i, neighbours, pinning, reference), sigma
+        )
+
+    def setpoint_from_error(self, y_i, e, sigma: float) -> np.ndarray:
+        """:meth:`setpoint` from an ``e_i`` already computed (:meth:`error`)."""
         v = sigma * self.controller.step(e)
         if self.law != "incremental":
             return v

@@ -8,7 +8,9 @@ token ``S/agent/<i>/alive``, and the 6-DOF setpoint ``u_i`` to its vehicle over 
 
 A node uses only its own vehicle and the messages of the neighbours the topology gives it:
 nodes can run in one process or each in its own (``tiltswarm gs --agents``), on one machine or
-several. Zenoh callbacks only store samples (under a lock); the law runs in :meth:`control`.
+several. The station hands a node its inputs (:meth:`receive_output`, :meth:`receive_topology`:
+from its one zenoh subscriber per key, or directly from the nodes of the same process); they
+are only stored (under a lock); the law runs in :meth:`control`.
 """
 
 from __future__ import annotations
@@ -22,15 +24,7 @@ from ground_station.formation_law import FormationNode
 from ground_station.mission import CHANNELS, Mission
 from ground_station.supervisor import offsets_for
 from ground_station.vehicle_link import VehicleLink
-from tiltswarm.swarm_keys import (
-    AgentOutput,
-    PayloadError,
-    Topology,
-    agent_of_key,
-    alive_key,
-    output_key,
-    topology_key,
-)
+from tiltswarm.swarm_keys import AgentOutput, Topology, alive_key, output_key
 
 #: A neighbour output older than this (ground-station time since it was delivered) is
 #: left out of the law: fifteen control periods at 50 Hz, three missed samples at 10 Hz.
@@ -62,6 +56,53 @@ class NodeStep:
     e: tuple[float, ...]
 
 
+class Inbox:
+    """The neighbour outputs of the nodes of one process, each kept once: an output that
+    arrives (over zenoh from another process, or from a node of this one) is stored here, not
+    once per node, so a process of N nodes does O(N) work per control period, not O(N^2).
+    A node whose zenoh link from agent ``j`` is impaired (simulated loss, latency, ...) keeps
+    its own copy of what that link delivered instead (:meth:`AgentNode._offer`).
+
+    ``clock() -> (ground-station time, mission time)``. The one condition ``cond`` guards the
+    inbox and every node using it (the lockstep waits sleep on it)."""
+
+    def __init__(self, clock=None) -> None:
+        self.clock = clock if clock is not None else (lambda: (0.0, 0.0))
+        self.cond = threading.Condition()
+        self.outputs: dict[int, AgentOutput] = {}
+        self.delivered_at: dict[int, float] = {}  # agent -> ground-station time
+        #: step of the latest output that arrived from each agent (delivered or not: the
+        #: lockstep wait counts arrivals, the simulated impairment decides delivery)
+        self.arrived: dict[int, int] = {}
+        self.nodes: dict[int, AgentNode] = {}
+        #: sender j -> the local nodes whose link from j is impaired
+        self._impaired_from: dict[int, list[AgentNode]] = {}
+
+    def attach(self, node: AgentNode) -> None:
+        with self.cond:
+            self.nodes[node.agent] = node
+            for j in node.impaired:
+                self._impaired_from.setdefault(j, []).append(node)
+
+    def receive(self, out: AgentOutput) -> None:
+        """An output of agent ``out.agent`` for every local node."""
+        with self.cond:
+            j = out.agent
+            self.arrived[j] = max(self.arrived.get(j, -1), out.step)
+            now = self.clock()[0]
+            prev = self.outputs.get(j)
+            if prev is None or (out.step, out.time_s) >= (prev.step, prev.time_s):
+                self.outputs[j] = out
+                self.delivered_at[j] = now
+            else:  # overtaken: an older output after a newer one, refused by every node
+                for node in self.nodes.values():
+                    if node.agent != j and j not in node.impaired:
+                        node.rejected_stale += 1
+            for node in self._impaired_from.get(j, ()):
+                node._offer(out)
+            self.cond.notify_all()
+
+
 class AgentNode:
     def __init__(
         self,
@@ -72,6 +113,7 @@ class AgentNode:
         link: VehicleLink,
         K=None,
         clock=None,
+        inbox: Inbox | None = None,
     ) -> None:
         import zenoh
 
@@ -89,11 +131,9 @@ class AgentNode:
         self._offset: tuple[float, ...] = ()
         self.rejected = 0  # neighbour / topology samples that did not decode
         self.rejected_stale = 0  # neighbour outputs older than one already in hand
-        self._lock = threading.Lock()
+        #: the outputs of the agents whose zenoh link to this node is impaired, as that link
+        #: delivered them (the others are in the shared :class:`Inbox`)
         self._outputs: dict[int, AgentOutput] = {}
-        #: step of the latest output that arrived from each agent (delivered or not: the
-        #: lockstep wait counts arrivals, the simulated impairment decides delivery)
-        self._arrived: dict[int, int] = {}
         self._delivered_at: dict[int, float] = {}  # agent -> ground-station time
         #: simulated impairment of the zenoh link from each other agent to this node, and
         #: its clock ``() -> (ground-station time, mission time)``
@@ -104,38 +144,31 @@ class AgentNode:
             for j in mission.sysids
             if j != agent and (il := plan.zenoh_link(j, agent)) is not None
         }
+        self.inbox = inbox if inbox is not None else Inbox(self.clock)
+        self._lock = self._topology_cv = self.inbox.cond
         self.stale_neighbours: set[int] = set()
         self.published_step = -1  # the step of the last output this node put on zenoh
         self.topology: Topology | None = None
-        self._topology_cv = threading.Condition(self._lock)
-        self._pub = _reliable_publisher(session, output_key(mission.swarm, agent))
+        self.inbox.attach(self)
+        # other processes hear the output over zenoh; the nodes of this process get it from
+        # the station directly (:meth:`receive_output`), without a trip through zenoh
+        self._pub = _reliable_publisher(
+            session, output_key(mission.swarm, agent), zenoh.Locality.REMOTE
+        )
         self._token = session.liveliness().declare_token(alive_key(mission.swarm, agent))
-        self._subs = [
-            session.declare_subscriber(f"{mission.swarm}/agent/*/output", self._on_output),
-            session.declare_subscriber(topology_key(mission.swarm), self._on_topology),
-        ]
         self._zenoh = zenoh
 
-    # ---------------------------------------------------------------- zenoh callbacks
-    def _on_output(self, sample) -> None:
-        try:
-            out = AgentOutput.decode(sample.payload.to_bytes())
-            if agent_of_key(str(sample.key_expr)) != out.agent:
-                raise PayloadError("agent id in the payload differs from the key")
-        except PayloadError:
-            with self._lock:
-                self.rejected += 1
-            return
-        with self._topology_cv:
-            self._arrived[out.agent] = max(self._arrived.get(out.agent, -1), out.step)
-            il = self.impaired.get(out.agent)
-            if il is None:
-                self._deliver(out, self.clock()[0])
-            else:
-                now, window = self.clock()
-                for o in il.offer(out, now, window):
-                    self._deliver(o, now)
-            self._topology_cv.notify_all()
+    # ---------------------------------------------------------------- inputs
+    def reject(self) -> None:
+        """A neighbour or topology sample that did not decode."""
+        with self._lock:
+            self.rejected += 1
+
+    def _offer(self, out: AgentOutput) -> None:
+        """An output on this node's impaired link from ``out.agent`` (inbox lock held)."""
+        now, window = self.clock()
+        for o in self.impaired[out.agent].offer(out, now, window):
+            self._deliver(o, now)
 
     def _deliver(self, out: AgentOutput, now_s: float) -> None:
         prev = self._outputs.get(out.agent)
@@ -153,13 +186,8 @@ class AgentNode:
                     for o in il.due(now_s):
                         self._deliver(o, now_s)
 
-    def _on_topology(self, sample) -> None:
-        try:
-            topo = Topology.decode(sample.payload.to_bytes())
-        except PayloadError:
-            with self._lock:
-                self.rejected += 1
-            return
+    def receive_topology(self, topo: Topology) -> None:
+        """A supervisor decision (from zenoh, or from the station of the same process)."""
         with self._topology_cv:
             if self.topology is None or topo.version > self.topology.version:
                 self.topology = topo
@@ -214,11 +242,12 @@ class AgentNode:
         """Topology ``version`` and the outputs of ``step`` of every flying neighbour and of
         every agent in ``senders`` are in (call with the lock held)."""
         topo = self.topology
+        arrived = self.inbox.arrived
         return (
             topo is not None
             and topo.version >= version
-            and all(self._arrived.get(j, -1) >= step for j in self.neighbours(topo))
-            and all(self._arrived.get(j, -1) >= step for j in senders)
+            and all(arrived.get(j, -1) >= step for j in self.neighbours(topo))
+            and all(arrived.get(j, -1) >= step for j in senders if j != self.agent)
         )
 
     def wait_topology(self, version: int, timeout_s: float) -> bool:
@@ -260,37 +289,41 @@ class AgentNode:
         meas = self.measured_output()
         now = self.clock()[0]
         self.release(now)
+        inbox = self.inbox
+        nb: dict[int, tuple[float, tuple, tuple]] = {}
         with self._lock:
             topo = self.topology
-            # a neighbour not heard from for NEIGHBOUR_STALE_S counts as absent (its last
-            # output would pull this agent towards where that neighbour used to be)
-            outs = {
-                j: o
-                for j, o in self._outputs.items()
-                if now - self._delivered_at[j] <= NEIGHBOUR_STALE_S
-            }
             if topo is not None:
-                self.stale_neighbours = set(self.neighbours(topo)) & (
-                    set(self._outputs) - set(outs)
-                )
+                # a neighbour not heard from for NEIGHBOUR_STALE_S counts as absent (its last
+                # output would pull this agent towards where that neighbour used to be)
+                stale = set()
+                for j, w in self.neighbours(topo).items():
+                    if j in self.impaired:
+                        o, t = self._outputs.get(j), self._delivered_at.get(j)
+                    else:
+                        o, t = inbox.outputs.get(j), inbox.delivered_at.get(j)
+                    if o is None:
+                        continue
+                    if now - t <= NEIGHBOUR_STALE_S:
+                        nb[j] = (w, o.y, o.h)
+                    else:
+                        stale.add(j)
+                self.stale_neighbours = stale
         if meas is None or topo is None:
             return None
         y = meas[1]
         h = self.offset(t_mission_s, topo)
         sigma = topo.sigma.get(self.agent, 0.0)
-        nb = {j: (w, outs[j].y, outs[j].h) for j, w in self.neighbours(topo).items() if j in outs}
         g = topo.pinning.get(self.agent, 0.0)
         e = self.law.error(y, h, nb, g, reference)
         if sigma <= 0.0:
-            return NodeStep(y, h, None, 0.0, tuple(map(float, e)))
-        u = self.law.setpoint(y, h, nb, g, reference, sigma)
-        return NodeStep(y, h, tuple(map(float, u)), sigma, tuple(map(float, e)))
+            return NodeStep(y, h, None, 0.0, tuple(e.tolist()))
+        u = self.law.setpoint_from_error(y, e, sigma)
+        return NodeStep(y, h, tuple(u.tolist()), sigma, tuple(e.tolist()))
 
     def reset(self) -> None:
         self.law.controller.reset()
 
     def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
         self._pub.undeclare()
         self._token.undeclare()

@@ -4,10 +4,10 @@ lockstep participant. They own time; the station owns what happens in it.
 Realtime (and speed-up): the station-wide tick runs every control period of wall time (scaled
 by the speed-up); each node runs as soon as a new telemetry sample of its vehicle arrives, so
 the setpoint follows the measurement by the processing time only.
-Lockstep: the station is participant ``gcs/255`` of phase 1 (:mod:`tiltswarm.lockstep`): at
-each grant it takes every expected vehicle's messages of the step, ticks, runs every node
-(outputs first, then each law once its neighbours' outputs of the same step are in), sends
-its end-of-step marker on every link and acknowledges.
+Lockstep (:mod:`tiltswarm.lockstep`): at each step the station takes every live vehicle's
+messages of the step (their end-of-step markers say when all are in), ticks, runs every node
+(outputs first, then each law once its neighbours' outputs of the same step are in), and sends
+each vehicle its setpoints and the marker that grants the next step, in one datagram.
 """
 
 from __future__ import annotations
@@ -17,11 +17,10 @@ import time
 from collections.abc import Callable
 
 from ground_station.station import GroundStation
-from tiltswarm.lockstep import ClockParticipant, MarkerTracker, greet, marker
+from tiltswarm.lockstep import StepClock, VehicleClock
+from tiltswarm.mavlink import batched
 
 GCS_PARTICIPANT = "gcs/255"
-#: Lockstep: how long (wall) the station waits for a vehicle's end-of-step marker.
-MARKER_WAIT_S = 10.0
 #: Lockstep: how long (wall) the station waits for the master's first grant.
 FIRST_GRANT_WAIT_S = 120.0
 
@@ -122,52 +121,56 @@ def run_realtime(
 
 def run_lockstep(
     station: GroundStation,
-    part: ClockParticipant,
-    dead: Callable[[], set],
+    part=None,
+    dead: set[int] | None = None,
     on_tick: Callable[[GroundStation], None] | None = None,
-) -> None:
-    """Serve grants until the master stops or the mission is over. ``dead()``: the
-    participants the master has given up on (their markers are not waited for);
-    ``on_tick(station)`` after each step's work (the pilot's display: it must not act on
-    the flight)."""
-    links = station.links
-    by_sysid = {lk.target: lk for lk in links.values()}
-    tracker = MarkerTracker()
+    should_stop: Callable[[], bool] = lambda: False,
+) -> VehicleClock:
+    """Fly the mission under lockstep until it is over (or ``part``'s master stops).
+
+    ``part``: where the steps come from - a :class:`~tiltswarm.lockstep.ClockParticipant` of
+    a clock master (several ground-station processes), or None: this process grants itself
+    every step (:class:`~tiltswarm.lockstep.StepClock`). The station paces its own vehicles
+    over their MAVLink links (:class:`~tiltswarm.lockstep.VehicleClock`). ``dead``: the
+    vehicles given up on (a caller that kills one adds it, so no step waits for it);
+    ``on_tick(station)`` after each step's work (the pilot's display: it must not act on the
+    flight); ``should_stop()``: the pilot asked to stop (the station lands first, as in
+    realtime). Returns the vehicle clock (its ``dead`` and ``events``)."""
+    m = station.mission
+    if part is None:
+        part = StepClock(m.control_period_s)
+    links = {lk.target: lk.link for lk in station.links.values()}
+    vclock = VehicleClock(links, m.control_period_s, dead)
+    by_sysid = {lk.target: lk for lk in station.links.values()}
     part.hello()
-    # the vehicles learn where we are from the clock's greeting (counted nowhere, so the
-    # number the wall clock lets through before the first grant never reaches a log)
-    grant = part.first_grant(FIRST_GRANT_WAIT_S, lambda: greet(lk.link for lk in links.values()))
-    mav_links = [lk.link for lk in links.values()]
+    grant = part.first_grant(FIRST_GRANT_WAIT_S, lambda: None)
+    seen_deaths, aborted = 0, False
     while grant is not None:
-        expect = grant.expect.get(GCS_PARTICIPANT, list(by_sysid))
+        if should_stop() and not aborted:
+            station.abort("interrupted: landing")
+            aborted = True
         station.now_s = grant.time_s  # the impaired links receive at the granted time
-        # a vehicle whose marker does not come is declared dead by the master: go on as it does
-        tracker.collect(
-            mav_links,
-            lambda expect=expect: [s for s in expect if f"vehicle/{s}" not in dead()],
-            grant.step,
-            MARKER_WAIT_S,
-        )
-        for m in tracker.take():
-            lk = by_sysid.get(m.get_srcSystem())
-            if lk is not None:
-                lk.absorb(m)
-        going = station.tick(grant.time_s)
-        if station.flying_formation:
-            for a in station.nodes:
-                station.node_publish(a, grant.step)
-            station.node_wait(grant.step)
-            for a in station.nodes:
-                # as in realtime: the law runs on a new measurement (a lost telemetry sample
-                # leaves the vehicle on its last setpoint instead of a step from a stale y)
-                if station.new_telemetry(a):
-                    station.node_control(a)
-        ms = round(grant.time_s * 1000)
-        for lk in links.values():
-            lk.send(marker(grant.step, ms))
-        part.ack(grant, last=not going)  # the master grants nothing after our last step
+        for msg in vclock.collect(grant.step):
+            by_sysid[msg.get_srcSystem()].absorb(msg)
+        for _step, sysid, why in vclock.events[seen_deaths:]:
+            station.clock_event(sysid, f"{why}: the clock goes on without it")
+        seen_deaths = len(vclock.events)
+        with batched(links.values()):  # each vehicle's messages of the step: one datagram
+            going = station.tick(grant.time_s)
+            if station.flying_formation:
+                for a in station.nodes:
+                    station.node_publish(a, grant.step)
+                station.node_wait(grant.step)
+                for a in station.nodes:
+                    # as in realtime: the law runs on a new measurement (a lost telemetry
+                    # sample leaves the vehicle on its last setpoint, not a step from a stale y)
+                    if station.new_telemetry(a):
+                        station.node_control(a)
+            vclock.end_step(grant.step, last=not going)
+        part.ack(grant, last=not going)
         if on_tick is not None:
             on_tick(station)
         if not going:
-            return
+            return vclock
         grant = part.next_grant(60.0)
+    return vclock

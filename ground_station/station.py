@@ -36,7 +36,7 @@ import numpy as np
 
 from ground_station.design import Design
 from ground_station.mission import Fault, Mission
-from ground_station.node import AgentNode, controller_tf
+from ground_station.node import AgentNode, Inbox, controller_tf
 from ground_station.supervisor import Supervisor, offsets_for
 from ground_station.vehicle_link import VehicleLink
 from sitl.launch import SIGNING_KEY_ENV
@@ -236,8 +236,11 @@ class GroundStation:
             lk.link.impair_rx = m.links.mavlink_link(a, "down")
             lk.link.impair_tx = m.links.mavlink_link(a, "up")
         K = controller_tf(m)
+        self.inbox = Inbox(self.link_clock)  # the neighbour outputs, kept once for all nodes
         self.nodes = {
-            a: AgentNode(m, self.design, a, self.session, self.links[a], K, self.link_clock)
+            a: AgentNode(
+                m, self.design, a, self.session, self.links[a], K, self.link_clock, self.inbox
+            )
             for a in self.local
         }
         self._last_links_log = -math.inf
@@ -245,13 +248,21 @@ class GroundStation:
         self.supervisor = (
             Supervisor(m, self.design.sigma, self.design.check) if self.supervise else None
         )
-        self._topo_pub = _reliable_publisher(self.session, topology_key(m.swarm))
+        # what this process publishes its own nodes get directly (no trip through zenoh);
+        # one subscriber per key hands every local node what other processes publish
+        remote = self._zenoh.Locality.REMOTE
+        self._topo_pub = _reliable_publisher(self.session, topology_key(m.swarm), remote)
         self._remote: dict[int, AgentOutput] = {}
         self._subs = [
             self.session.liveliness().declare_subscriber(
                 f"{m.swarm}/agent/*/alive", self._on_alive, history=True
             ),
-            self.session.declare_subscriber(f"{m.swarm}/agent/*/output", self._on_output),
+            self.session.declare_subscriber(
+                f"{m.swarm}/agent/*/output", self._on_output, allowed_origin=remote
+            ),
+            self.session.declare_subscriber(
+                topology_key(m.swarm), self._on_topology, allowed_origin=remote
+            ),
         ]
         self._log = (
             FlightLogWriter(
@@ -304,12 +315,32 @@ class GroundStation:
             self.supervisor.liveliness(agent, alive)
 
     def _on_output(self, sample) -> None:
+        """An output another process published: for the supervisor and every local node."""
         try:
             out = AgentOutput.decode(sample.payload.to_bytes())
+            if agent_of_key(str(sample.key_expr)) != out.agent:
+                raise PayloadError("agent id in the payload differs from the key")
         except PayloadError:
+            for node in self.nodes.values():
+                node.reject()
             return
         if out.agent not in self.local:
             self._remote[out.agent] = out
+        self._deliver_output(out)
+
+    def _deliver_output(self, out: AgentOutput) -> None:
+        self.inbox.receive(out)
+
+    def _on_topology(self, sample) -> None:
+        """A supervisor decision another process published."""
+        try:
+            topo = Topology.decode(sample.payload.to_bytes())
+        except PayloadError:
+            for node in self.nodes.values():
+                node.reject()
+            return
+        for node in self.nodes.values():
+            node.receive_topology(topo)
 
     # ---------------------------------------------------------------- helpers
     def link_clock(self) -> tuple[float, float]:
@@ -369,6 +400,10 @@ class GroundStation:
                 },
             )
 
+    def clock_event(self, agent: int, text: str) -> None:
+        """The lockstep clock gave up on vehicle ``agent`` (its driver says why)."""
+        self._event("clock", text, agent)
+
     def _ns(self) -> int:
         return max(0, round(self.now_s * 1e9))
 
@@ -391,6 +426,8 @@ class GroundStation:
 
     def _publish_topology(self, topo: Topology) -> None:
         self._topo_pub.put(topo.encode())
+        for node in self.nodes.values():
+            node.receive_topology(topo)
         self._last_topology_put = self.now_s
         if self._log is not None:
             self._log.write("/gs/topology", self._ns(), topo.to_dict())
@@ -611,7 +648,9 @@ class GroundStation:
         age = math.inf
         if self.supervisor is not None and "HEARTBEAT" in self.links[a].state.latest:
             age = self.now_s - self.supervisor.health[a].last_heartbeat_s
-        self.nodes[a].publish(self.t_mission_s, step, age)
+        out = self.nodes[a].publish(self.t_mission_s, step, age)
+        if out is not None:
+            self._deliver_output(out)
 
     def node_wait(self, step: int) -> None:
         """Lockstep: wait until every local node holds its neighbours' outputs of ``step``,

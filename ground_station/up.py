@@ -15,23 +15,22 @@ import os
 import signal
 import subprocess
 import threading
+import time
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 from ground_station.design import Design, design
 from ground_station.mission import Mission
 from ground_station.progress import Progress
-from ground_station.run import GCS_PARTICIPANT, run_lockstep, run_realtime
-from ground_station.station import GroundStation
+from ground_station.run import run_lockstep, run_realtime
+from ground_station.station import GroundStation, Stage
 from ground_station.summary import station_clock, summarize, table, write_json
 from sitl.launch import SIGNING_KEY_ENV, free_tcp_port, free_udp_port, sitl_argv
 from sitl.process import parse_clock
 from tiltswarm.clock_rate import clock_warning
-from tiltswarm.lockstep import ClockMaster, ClockParticipant
 from tiltswarm.zenoh_util import ZenohAuth, open_session
 
-#: Lockstep: a vehicle that has not acknowledged a step in this much wall time is dead.
-ACK_TIMEOUT_S = 3.0
 STOP_TIMEOUT_S = 10.0
 #: ``up(figures=LOG_FIGURES)``: the figures go to the run's own log folder (``LOG/figures``,
 #: whatever name the run's folder gets).
@@ -59,13 +58,7 @@ def preflight(mission: Mission, d: Design, echo=print) -> None:
 
 
 def _start_vehicles(
-    mission: Mission,
-    clock: str,
-    log_dir: Path,
-    endpoint: str,
-    seed: int,
-    auth_file=None,
-    signing_key: bytes | None = None,
+    mission: Mission, clock: str, log_dir: Path, seed: int, signing_key: bytes | None = None
 ):
     procs, agents = {}, []
     env = dict(os.environ)
@@ -74,17 +67,7 @@ def _start_vehicles(
         env[SIGNING_KEY_ENV] = signing_key.hex()
     for a in mission.agents:
         port = free_udp_port()
-        extra = [
-            f"--start={a.start[0]},{a.start[1]}",
-            "--seed",
-            str(seed + a.sysid),
-            "--swarm",
-            mission.swarm,
-        ]
-        if clock == "lockstep":
-            extra += ["--zenoh-connect", endpoint]
-            if auth_file is not None:
-                extra += ["--zenoh-auth", str(auth_file)]
+        extra = [f"--start={a.start[0]},{a.start[1]}", "--seed", str(seed + a.sysid)]
         out = open(log_dir / f"vehicle{a.sysid}.out", "wb")  # noqa: SIM115 (closed in _stop)
         procs[a.sysid] = (
             subprocess.Popen(
@@ -134,7 +117,15 @@ def _exited(procs, log_dir: Path) -> str | None:
     return None
 
 
-def _stop(procs) -> dict[int, int | None]:
+def _stop(procs, ending: Iterable[int] = ()) -> dict[int, int | None]:
+    """Stop every vehicle process. The ``ending`` ones end by themselves (under lockstep, at
+    the station's last step: a SIGTERM during their exit would kill them half-way): they get
+    :data:`STOP_TIMEOUT_S` to do so first. Then SIGTERM, and after :data:`STOP_TIMEOUT_S`
+    SIGKILL."""
+    deadline = time.monotonic() + STOP_TIMEOUT_S
+    for a in ending:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            procs[a][0].wait(max(0.0, deadline - time.monotonic()))
     for p, _ in procs.values():
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
@@ -173,11 +164,8 @@ def up(
     d = the_design or design(mission)
     preflight(mission, d, say)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    if zenoh_auth is not None and zenoh_auth.source is None:
-        raise ValueError("zenoh_auth: the vehicles need the file it was loaded from (source)")
     session = open_session(listen=[endpoint], auth=zenoh_auth)
-    auth_file = zenoh_auth.source if zenoh_auth is not None else None
-    procs, flown = _start_vehicles(mission, clock, log_dir, endpoint, seed, auth_file, signing_key)
+    procs, flown = _start_vehicles(mission, clock, log_dir, seed, signing_key)
     stop_flag = threading.Event()
     old = signal.getsignal(signal.SIGINT)
 
@@ -189,7 +177,13 @@ def up(
 
     with contextlib.suppress(ValueError):  # not in the main thread: no handler
         signal.signal(signal.SIGINT, on_sigint)
-    master = part = station = None
+    station = vclock = None
+    dead: set[int] = set()  # lockstep: vehicles the clock no longer waits for
+
+    def kill(a: int) -> None:
+        procs[a][0].kill()
+        dead.add(a)  # killed: no step waits for its marker
+
     on_tick = progress.update if progress is not None else None
     try:
         station = GroundStation(
@@ -198,59 +192,22 @@ def up(
             session,
             log_path=log_dir / "gs.mcap",
             lockstep=kind == "lockstep",
-            kill_hook=lambda a: procs[a][0].kill(),
+            kill_hook=kill,
             start_check=lambda: _exited(procs, log_dir),
             signing_key=signing_key,
         )
         if kind == "lockstep":
-            vehicles = [f"vehicle/{a}" for a in flown.sysids]
-            master = ClockMaster(
-                session,
-                flown.swarm,
-                {**dict.fromkeys(vehicles, 0), GCS_PARTICIPANT: 1},
-                {**{v: [GCS_PARTICIPANT] for v in vehicles}, GCS_PARTICIPANT: vehicles},
-                step_s=flown.control_period_s,
-                ack_timeout_s=ACK_TIMEOUT_S,
-                start_timeout_s=60.0,
-            )
-            part = ClockParticipant(session, flown.swarm, GCS_PARTICIPANT, phase=1)
-            errors: list[BaseException] = []
-
-            def serve():
-                try:
-                    run_lockstep(station, part, lambda: set(master.dead), on_tick)
-                except BaseException as exc:  # reported below
-                    errors.append(exc)
-
-            th = threading.Thread(target=serve, name="gcs", daemon=True)
-            th.start()
-            master.wait_ready()
-            if GCS_PARTICIPANT in master.dead:
-                raise RuntimeError("the ground station did not join the clock")
-            aborted = False
-            while th.is_alive() and GCS_PARTICIPANT not in master.dead:
-                if stop_flag.is_set() and not aborted:
-                    station.abort("interrupted: landing")
-                    aborted = True
-                if not master.grant():  # the station acknowledged its last step
-                    break
-            th.join(5.0)
-            if errors:
-                raise errors[0]
+            vclock = run_lockstep(station, dead=dead, on_tick=on_tick, should_stop=stop_flag.is_set)
         else:
             run_realtime(station, speed, stop_flag.is_set, on_tick)
     finally:
         if progress is not None:
             progress.close()
-        if master is not None:
-            master.stop()
-        codes = _stop(procs)
+        # lockstep: a vehicle the clock still paced ends by itself after the last step
+        done = vclock is not None and station.stage is Stage.DONE
+        codes = _stop(procs, [a for a in procs if a not in vclock.dead] if done else ())
         if station is not None:
             station.close()
-        if part is not None:
-            part.close()
-        if master is not None:
-            master.close()
         session.close()
         with contextlib.suppress(ValueError):
             signal.signal(signal.SIGINT, old)
@@ -259,8 +216,8 @@ def up(
         "log_dir": str(log_dir),
         "vehicle_exit_codes": {str(k): v for k, v in codes.items()},
     }
-    if master is not None:
-        extra["clock_dead"] = sorted(master.dead)
+    if vclock is not None:
+        extra["clock_dead"] = [f"vehicle/{a}" for a in sorted(vclock.dead)]
     summary = summarize(station, extra)
     echo(table(summary))
     warn = clock_warning(summary["clock"])

@@ -1,78 +1,71 @@
 """The vehicle's side of the lockstep clock (``tiltswarm sitl --clock lockstep``).
 
-Consumes: grants on ``S/clock`` (phase 0); MAVLink messages and the senders' end-of-step
-markers (and, before step 0, their greetings: markers of step -1 that only teach a udpin link
-its peers). Publishes: acknowledgements on ``S/clock/ack/vehicle/<sysid>``; telemetry and its
-own marker on every link after each step. See :mod:`tiltswarm.lockstep` for the protocol.
+Consumes: MAVLink messages and the end-of-step markers of its clock's ground station
+(:data:`CLOCK_SOURCES`; before step 0 its greetings, markers of step -1 that grant ``t = 0``
+and teach a udpin link its peer). Publishes: telemetry and its own marker on every link after
+each step, in one datagram. See :mod:`tiltswarm.lockstep` for the protocol: the vehicle has no
+clock of its own and no zenoh session; its ground station's markers pace it.
 
 Nothing the wall clock decides reaches the flight log: the links are read only at step
 boundaries, the greetings are counted nowhere, messages are applied in (sender, arrival)
 order at the step's start, every record is stamped with simulation time, the log is flushed by
-simulation time, and the loop ends after the master's last grant (its stop, or a SIGTERM
-while waiting for a grant) without reading what arrived after that grant.
+simulation time, and the loop ends after the step its ground station called the last (or on a
+SIGTERM while waiting) without reading what arrived after it.
 """
 
 from __future__ import annotations
 
 import sys
 
-from tiltswarm.lockstep import ClockParticipant, MarkerTracker, marker
-from tiltswarm.zenoh_util import open_session
+from tiltswarm.lockstep import MarkerTracker, marker
+from tiltswarm.mavlink import batched
 
-#: How long a vehicle waits for an expected sender's marker before going on without it.
-MARKER_TIMEOUT_S = 5.0
-#: How long a vehicle waits for the master's first and every later grant.
+#: The MAVLink system ids whose markers pace a lockstep vehicle: the ground station's.
+CLOCK_SOURCES = (255,)
+#: How long (wall) a vehicle waits for its ground station's next marker before it stops.
 GRANT_TIMEOUT_S = 30.0
 
 
-def run_lockstep(vehicle) -> None:
+def run_lockstep(vehicle, sources=CLOCK_SOURCES) -> None:
     cfg = vehicle.cfg
-    if not cfg.zenoh_connect and not cfg.zenoh_listen:
-        raise ValueError("--clock lockstep needs --zenoh-connect or --zenoh-listen")
-    session = open_session(cfg.zenoh_listen, cfg.zenoh_connect, auth=cfg.zenoh_auth)
-    name = f"vehicle/{cfg.sysid}"
-    part = ClockParticipant(session, cfg.swarm, name, phase=0)
     tracker = MarkerTracker()
     vehicle.poll_in_ticks = False
     ph = vehicle.physics
-    try:
-        part.hello()
-        while vehicle.running and ph.time_s < cfg.duration_s:
-            try:
-                grant = part.next_grant(GRANT_TIMEOUT_S, lambda: not vehicle.running)
-            except TimeoutError:
-                print(
-                    f"tiltswarm sitl {cfg.sysid}: no clock grant in {GRANT_TIMEOUT_S:g} s: the "
-                    "clock master is gone (simulation time cannot go on); stopping",
-                    file=sys.stderr,
-                )
-                break
-            if grant is None:
-                break
-            senders = grant.expect.get(name, [])
-            missing = tracker.collect(
-                vehicle.links,
-                lambda senders=senders: senders,
-                grant.step - 1,
-                MARKER_TIMEOUT_S,
-                lambda link, msg: vehicle._reply_link.__setitem__(msg.get_srcSystem(), link),
+    step = 0
+    sources = tuple(sources)
+
+    def learn_link(link, msg) -> None:
+        vehicle._reply_link[msg.get_srcSystem()] = link
+
+    while vehicle.running and ph.time_s < cfg.duration_s:
+        missing = tracker.collect(
+            vehicle.links,
+            lambda: sources,
+            step - 1,
+            GRANT_TIMEOUT_S,
+            learn_link,
+            should_stop=lambda: not vehicle.running,
+        )
+        if not vehicle.running:
+            break
+        if missing:
+            print(
+                f"tiltswarm sitl {cfg.sysid}: no end-of-step marker from ground station "
+                f"{', '.join(map(str, missing))} in {GRANT_TIMEOUT_S:g} s: the clock is gone "
+                "(simulation time cannot go on); stopping",
+                file=sys.stderr,
             )
-            if missing:
-                print(
-                    f"tiltswarm sitl {cfg.sysid}: step {grant.step}: no marker from "
-                    f"{missing} in {MARKER_TIMEOUT_S} s, going on",
-                    file=sys.stderr,
-                )
-            now = ph.time_s
-            for msg in tracker.take():
+            break
+        if tracker.ended(sources):
+            break  # the ground station's last step was ours too
+        now = ph.time_s
+        msgs = tracker.take()
+        target = tracker.granted_s(sources)
+        with batched(vehicle.links):
+            for msg in msgs:
                 vehicle.server.handle(msg, vehicle.link_for(msg).send, now)
-            target = grant.time_s
             while ph.time_s + 0.5 * ph.dt < target:
                 vehicle.step()
-            ms = round(grant.time_s * 1000)
             for link in vehicle.links:
-                link.send(marker(grant.step, ms))
-            part.ack(grant)
-    finally:
-        part.close()
-        session.close()
+                link.send(marker(step, round(target * 1000)))
+        step += 1

@@ -8,7 +8,7 @@ import time
 import pytest
 
 from tests.lockstep_gcs import FLIGHT_STEPS, fly_scripted_vehicle
-from tests.sitl_helpers import Sitl, free_tcp_port, free_udp_port
+from tests.sitl_helpers import Sitl, free_udp_port
 from tiltswarm.flightlog import log_difference, read_flight_log
 from tiltswarm.mavlink import mav
 
@@ -18,7 +18,7 @@ STEPS = FLIGHT_STEPS  # 18 s of simulation at 20 ms a step
 
 
 def _lockstep_run(tmp_path, tag: str):
-    log, result = fly_scripted_vehicle(tmp_path / tag, f"ls-{tag}")
+    log, result = fly_scripted_vehicle(tmp_path / tag)
     assert result["dead"] == [], result["events"]
     return log, result
 
@@ -123,9 +123,7 @@ def test_lockstep_vehicle_without_a_clock_stops_on_sigterm(tmp_path):
 
     port = free_udp_port()
     log_dir = tmp_path / "logs"
-    argv = sitl_argv(
-        1, port, "lockstep", log_dir, ["--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}"]
-    )
+    argv = sitl_argv(1, port, "lockstep", log_dir)
     proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 30

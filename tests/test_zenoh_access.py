@@ -215,9 +215,8 @@ def test_missing_auth_file_environment_and_no_password_in_repr(tmp_path, monkeyp
     [
         ["gs", "--zenoh-auth", "/nonexistent"],
         ["up", "--zenoh-auth", "/nonexistent"],
-        ["sitl", "--sysid", "1", "--no-log", "--zenoh-auth", "/nonexistent"],
     ],
-    ids=["gs", "up", "sitl"],
+    ids=["gs", "up"],
 )
 def test_cli_refuses_a_missing_auth_file(tmp_path, argv):
     if argv[0] == "up":

@@ -440,10 +440,6 @@ def _sitl_config(args: argparse.Namespace):
         params=params,
         faults=[FaultSpec.parse(f) for f in args.fault],
         duration_s=args.duration if args.duration is not None else math.inf,
-        swarm=args.swarm,
-        zenoh_connect=args.zenoh_connect,
-        zenoh_listen=args.zenoh_listen,
-        zenoh_auth=_zenoh_auth(args),
     )
 
 
@@ -484,7 +480,7 @@ CLOCK_HELP = (
     "realtime (default): simulation follows the wall clock - for people watching and for "
     "real ground-station software (QGroundControl, MAVProxy); speedup:F: free-running F times "
     "faster, best effort (the achieved factor is measured, printed and warned about when "
-    "short) - for quick looks; lockstep: a clock master grants every step, as fast as the "
+    "short) - for quick looks; lockstep: the ground station grants every step, as fast as the "
     "processes go and independent of machine load (same seed, same logs) - for tests, "
     "benchmarks and anything you compare"
 )
@@ -582,7 +578,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="udpin:HOST:PORT or udpout:HOST:PORT (repeatable); "
         "default udpin:127.0.0.1:<14540+sysid>",
     )
-    st.add_argument("--clock", default="realtime", help="realtime | speedup:F | lockstep")
+    st.add_argument(
+        "--clock",
+        default="realtime",
+        help="realtime | speedup:F | lockstep (lockstep: the vehicle steps when its ground "
+        "station, sysid 255, grants a step over MAVLink)",
+    )
     st.add_argument("--log", default="logs", metavar="DIR", help="flight-log folder")
     st.add_argument("--no-log", action="store_true", help="write no flight log")
     st.add_argument(
@@ -612,8 +613,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="schedule a fault, e.g. rotor:2@10 (repeatable)",
     )
     st.add_argument("--duration", type=float, help="stop after this much simulation time [s]")
-    st.add_argument("--swarm", default="tiltswarm", help="zenoh key prefix (lockstep clock)")
-    _zenoh_endpoint_args(st, " (lockstep)")
     st.set_defaults(func=_cmd_sitl)
 
     upp = sub.add_parser(

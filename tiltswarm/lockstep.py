@@ -1,37 +1,40 @@
-"""Lockstep clock across processes: a master grants steps over zenoh, participants acknowledge.
+"""Lockstep clock across processes.
 
-Keys (under swarm name ``S``): ``S/clock`` carries grants, ``S/clock/ack/<participant>`` the
-acknowledgements. A participant is named ``<role>/<mavlink sysid>`` (``vehicle/3``,
-``gcs/255``) and belongs to one phase.
+Two levels, both deterministic (the result does not depend on machine load):
 
-One step ``k`` of ``step_s`` simulation seconds:
+**Vehicles follow their ground station over MAVLink.** A ground-station process (its
+:class:`VehicleClock`) paces the vehicles it flies on the links it flies them on; a lockstep
+vehicle has no other clock (no zenoh session). One step ``k`` of ``step_s`` simulation seconds:
 
-1. phase 0 (vehicles): each vehicle first takes every MAVLink message that its expected
-   senders (the grant's ``expect`` list) sent in step ``k - 1`` - it knows it has them all when
-   each sender's end-of-step marker for ``k - 1`` has arrived - then integrates to
-   ``t_k = k step_s``, streams its telemetry stamped ``t_k``, sends its marker ``k`` and acks;
-2. phase 1 (ground station): each node waits for the markers ``k`` of the vehicles it expects,
-   computes, sends setpoints and its marker ``k``, and acks.
+1. each vehicle, holding its ground station's end-of-step marker of step ``k - 1``, takes every
+   MAVLink message that arrived before that marker - in (sender, arrival) order - integrates to
+   the time the marker grants (``t_k``), streams its telemetry stamped ``t_k``, and sends its own
+   marker ``k``; all of it in one datagram;
+2. the ground station, holding the vehicles' markers ``k``, takes their messages, computes,
+   sends its setpoints and commands and then its marker ``k`` granting ``t_{k+1}`` (again one
+   datagram per vehicle).
 
-Markers are MAVLink ``NAMED_VALUE_INT`` messages named ``lockstep`` with ``value = k`` and
-``time_boot_ms = t_k``, sent on the same link after the step's other messages; UDP on
-loopback keeps one sender's datagrams in order. Messages are applied in (sender, arrival)
-order, so a run does not depend on how the machine schedules processes.
+Markers are MAVLink ``NAMED_VALUE_INT`` messages named ``lockstep`` with ``value = k``; a
+vehicle's ``time_boot_ms`` is its ``t_k``, a ground station's is the time it grants next,
+``t_{k+1}`` (:data:`END_OF_RUN_MS`: none, the run ends after step ``k``). UDP on loopback keeps
+one sender's datagrams in order, and each side waits for the other's marker, so every message
+of a step is in before the step is computed. Per step and vehicle: two datagrams, two wake-ups.
 
-Before the first grant a ground station greets its vehicles (:func:`greet`): a udpin vehicle
-learns its peers only from their datagrams. The greeting is a marker of step -1, repeated at
-wall-time pace until the station's own first grant comes; like every marker it is the clock's
-plumbing - no link counter counts it and no vehicle acts on it - so the number of greetings
-the wall clock let through never reaches a log. A participant sends nothing else before its
-first grant (what a vehicle takes at step 0 is what its senders sent "in step -1").
+Before the first step a ground station greets its vehicles (:func:`greet`): a marker of step
+-1 granting ``t_0 = 0``, repeated at wall-time pace until every vehicle's marker 0 is in (a
+udpin vehicle learns its peers only from their datagrams). Like every marker it is the clock's
+plumbing: no link counter counts it and no vehicle acts on it, so the number of greetings the
+wall clock let through never reaches a log. A vehicle whose marker does not come within a
+wall-clock deadline is dead: the ground station goes on without it (and logs it), exactly as its
+heartbeats stop in flight. A vehicle that hears nothing from its ground station for
+``GRANT_TIMEOUT_S`` stops (simulation time cannot go on).
 
-The run ends at a step the participants choose, not at one the wall clock chooses: a
-participant that acknowledges a step as its last (``ack(grant, last=True)``: the ground
-station once its mission is over) makes the master grant nothing more (:attr:`ClockMaster.
-finished`), so every vehicle's last step is the station's last step in every run.
-
-A participant that has not acknowledged within ``ack_timeout_s`` of wall time is dead: the
-master drops it from every later grant and its ``expect`` entries, and goes on without it.
+**Ground-station processes follow a clock master over zenoh** (:class:`ClockMaster`,
+:class:`ClockParticipant`): ``S/clock`` carries grants, ``S/clock/ack/<participant>`` the
+acknowledgements; a participant that acknowledges a step as its last (``ack(grant, last=True)``)
+makes the master grant nothing more, so the run ends at a step the participants choose. A
+participant that has not acknowledged within ``ack_timeout_s`` of wall time is dead. A single
+ground-station process needs no master: :class:`StepClock` grants it every step in-process.
 """
 
 from __future__ import annotations
@@ -49,9 +52,10 @@ from tiltswarm.mavlink import CLOCK_MARKER_NAME, is_clock_marker, mav
 MARKER_NAME = CLOCK_MARKER_NAME.encode()
 
 
-def _reliable_publisher(session, key: str):
+def _reliable_publisher(session, key: str, destination=None):
     """Clock traffic must never be dropped: zenoh's default congestion control drops samples
-    when a queue is full (it did, under CPU load); block instead, and send at once."""
+    when a queue is full (it did, under CPU load); block instead, and send at once.
+    ``destination``: a ``zenoh.Locality`` (``REMOTE``: only other sessions hear it)."""
     import zenoh
 
     return session.declare_publisher(
@@ -59,6 +63,7 @@ def _reliable_publisher(session, key: str):
         congestion_control=zenoh.CongestionControl.BLOCK,
         reliability=zenoh.Reliability.RELIABLE,
         express=True,
+        **({} if destination is None else {"allowed_destination": destination}),
     )
 
 
@@ -83,6 +88,8 @@ is_marker = is_clock_marker
 
 #: The step of a start-up greeting (a marker of no step).
 GREETING_STEP = -1
+#: A ground station's marker granting this time: no further step, the run ends.
+END_OF_RUN_MS = 0xFFFFFFFF
 
 
 def greet(links: Iterable) -> None:
@@ -201,12 +208,16 @@ class MarkerTracker:
 
     def __init__(self) -> None:
         self.latest: dict[int, int] = {}  # sysid -> last marker step
+        self.granted_ms: dict[int, int] = {}  # sysid -> time_boot_ms of that marker
         self.pending: dict[int, list] = {}
 
     def add(self, msg) -> None:
         src = msg.get_srcSystem()
         if is_marker(msg):
-            self.latest[src] = max(self.latest.get(src, -1), int(msg.value))
+            step = int(msg.value)
+            if step >= self.latest.get(src, -2):
+                self.latest[src] = step
+                self.granted_ms[src] = int(msg.time_boot_ms)
         else:
             self.latest.setdefault(src, -1)  # heard from
             self.pending.setdefault(src, []).append(msg)
@@ -223,15 +234,20 @@ class MarkerTracker:
         step: int,
         timeout_s: float,
         on_message: Callable | None = None,
+        should_stop: Callable[[], bool] | None = None,
+        meanwhile: Callable[[], None] | None = None,
     ) -> list[int]:
         """Read ``links`` (:class:`tiltswarm.mavlink.MavLink`) until every sender's marker
-        ``step`` is in, or ``timeout_s`` of wall time passes; returns the senders still missing.
-        ``senders()`` is asked again on each pass (a master may give up on one meanwhile);
-        ``on_message(link, msg)`` sees every message as it arrives."""
+        ``step`` is in, or ``timeout_s`` of wall time passes, or ``should_stop()`` holds;
+        returns the senders still missing. ``senders()`` is asked again on each pass (one may be
+        given up on meanwhile); ``on_message(link, msg)`` sees every message as it arrives;
+        ``meanwhile()`` is called first and then every 0.1 s of waiting (a greeting)."""
         deadline = time.monotonic() + timeout_s
-        socks = [lk.sock for lk in links]
+        by_fd = {lk.sock.fileno(): lk for lk in links}
+        ready = list(links)
+        next_meanwhile = -1.0
         while True:
-            for lk in links:
+            for lk in ready:
                 for msg in lk.recv():
                     if on_message is not None:
                         on_message(lk, msg)
@@ -239,10 +255,24 @@ class MarkerTracker:
             expected = list(senders())
             if self.complete(expected, step):
                 return []
-            left = deadline - time.monotonic()
-            if left <= 0:
+            now = time.monotonic()
+            left = deadline - now
+            if left <= 0 or (should_stop is not None and should_stop()):
                 return [s for s in expected if self.latest.get(s, -2) < step]
-            select.select(socks, [], [], min(left, 0.05))
+            if meanwhile is not None and now >= next_meanwhile:
+                meanwhile()
+                next_meanwhile = now + 0.1
+            wait = min(left, 0.05 if should_stop or meanwhile else left)
+            fds, _, _ = select.select(list(by_fd), [], [], wait)
+            ready = [by_fd[fd] for fd in fds]
+
+    def ended(self, senders: Iterable[int]) -> bool:
+        """A sender's latest marker grants no further step (:data:`END_OF_RUN_MS`)."""
+        return any(self.granted_ms.get(s) == END_OF_RUN_MS for s in senders)
+
+    def granted_s(self, senders: Iterable[int]) -> float:
+        """The time the senders' latest markers grant (the earliest, if they differ) [s]."""
+        return min(self.granted_ms[s] for s in senders) * 1e-3
 
     def take(self) -> list:
         """Every pending message in (sender, arrival) order."""
@@ -368,3 +398,87 @@ class ClockMaster:
     def close(self) -> None:
         self._sub.undeclare()
         self._pub.undeclare()
+
+
+class StepClock:
+    """The clock of a single ground-station process: it grants itself every step, in-process
+    (the same interface as :class:`ClockParticipant`)."""
+
+    def __init__(self, step_s: float) -> None:
+        self.step_s = step_s
+        self.last_step = -1
+        self.finished = False
+
+    def _grant(self) -> Grant | None:
+        if self.finished:
+            return None
+        self.last_step += 1
+        return Grant(self.last_step, 1, round(self.last_step * self.step_s * 1e9), {})
+
+    def first_grant(self, timeout_s: float, meanwhile: Callable[[], None]) -> Grant | None:
+        return self._grant()
+
+    def next_grant(self, timeout_s: float, should_stop=None) -> Grant | None:
+        return self._grant()
+
+    def ack(self, grant: Grant, last: bool = False) -> None:
+        self.finished = self.finished or last
+
+    def hello(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def step_time_ms(step: int, step_s: float) -> int:
+    """``t_step`` in whole milliseconds (the time a marker carries)."""
+    return round(step * step_s * 1000)
+
+
+class VehicleClock:
+    """A ground station's side of its vehicles' clock (module doc): collects the vehicles'
+    messages of a step, declares dead a vehicle whose marker does not come, and ends each
+    step with its own marker on every link.
+
+    ``links``: sysid -> :class:`tiltswarm.mavlink.MavLink`; ``step_s``: the step;
+    ``dead``: sysids given up on (a caller that kills a vehicle adds it at once)."""
+
+    #: wall time a vehicle's marker 0 may take (its process starts meanwhile)
+    START_WAIT_S = 60.0
+    #: wall time any later marker may take before the vehicle is declared dead
+    MARKER_WAIT_S = 3.0
+
+    def __init__(self, links: dict, step_s: float, dead: set[int] | None = None) -> None:
+        self.links = links
+        self.step_s = step_s
+        self.dead: set[int] = dead if dead is not None else set()
+        self.tracker = MarkerTracker()
+        self.events: list[tuple[int, int, str]] = []  # (step, sysid, why) of each death
+
+    def expected(self) -> list[int]:
+        return [s for s in self.links if s not in self.dead]
+
+    def collect(self, step: int) -> list:
+        """Wait for every live vehicle's marker ``step`` (greeting them before step 0); returns
+        their messages of the step in (sender, arrival) order."""
+        links = list(self.links.values())
+        wait = self.START_WAIT_S if step == 0 else self.MARKER_WAIT_S
+        missing = self.tracker.collect(
+            links,
+            self.expected,
+            step,
+            wait,
+            meanwhile=(lambda: greet(links)) if step == 0 else None,
+        )
+        for s in missing:
+            self.dead.add(s)
+            what = "never started" if step == 0 else f"no end-of-step marker {step}"
+            self.events.append((step, s, f"vehicle {s}: {what} in {wait:g} s of wall time"))
+        return [m for m in self.tracker.take() if m.get_srcSystem() in self.links]
+
+    def end_step(self, step: int, last: bool = False) -> None:
+        """Our marker ``step`` on every link: it grants the next step (or ends the run)."""
+        ms = END_OF_RUN_MS if last else step_time_ms(step + 1, self.step_s)
+        for lk in self.links.values():
+            lk.send(marker(step, ms))
