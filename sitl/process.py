@@ -1,7 +1,8 @@
 """``tiltswarm sitl``: one simulated vehicle process speaking MAVLink 2.
 
 Consumes: MAVLink 2 over UDP on every ``--mavlink`` link (commands, setpoints, parameters,
-ground-station heartbeats); clock grants over zenoh under ``--clock lockstep``.
+ground-station heartbeats); under ``--clock lockstep`` its ground station's end-of-step
+markers (``sitl.lockstep_vehicle``).
 Publishes: the MAVLink telemetry streams and replies on every link; an MCAP flight log
 (``DIR/vehicle<N>.mcap``, topics of :data:`tiltswarm.flightlog.VEHICLE_TOPICS`).
 
@@ -34,7 +35,6 @@ from tiltswarm.flightlog import VEHICLE_TOPICS, FlightLogWriter
 from tiltswarm.mavlink import MavLink, batched, mav
 from tiltswarm.params import ParamError, ParamTable
 from tiltswarm.rotation import euler_from_quat
-from tiltswarm.zenoh_util import ZenohAuth
 
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 
@@ -49,8 +49,10 @@ WAKE_PERIOD_S = 0.02
 #: A batch of steps longer than this (simulation time) reads the links on the way, every
 #: ``1 / LINK_POLL_HZ``: the loop is behind the clock (flat out, or the machine is busy).
 LONG_BATCH_S = 0.04
-#: Most datagrams the free-running loop reads from one link before it steps on.
-MAX_DATAGRAMS = 256
+#: Most datagrams the free-running loop reads from one link before it steps on: more than a
+#: wake-up period of a flood fills the socket's buffer with (it must not lose what a
+#: vehicle woken by every message would have read)
+MAX_DATAGRAMS = 8192
 #: ``SO_TIMESTAMPNS`` (Linux; the socket module does not name it).
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
@@ -106,10 +108,6 @@ class VehicleConfig:
     params: dict[str, float] = field(default_factory=dict)
     faults: list[FaultSpec] = field(default_factory=list)
     duration_s: float = math.inf
-    swarm: str = "tiltswarm"
-    zenoh_connect: list[str] = field(default_factory=list)
-    zenoh_listen: list[str] = field(default_factory=list)
-    zenoh_auth: ZenohAuth | None = None  # --zenoh-auth (lockstep clock session)
 
 
 def parse_clock(text: str) -> tuple[str, float]:
