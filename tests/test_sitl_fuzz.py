@@ -19,7 +19,12 @@ BATCH = 500  # frames between two looks at the vehicle's position
 
 
 def test_fuzzed_vehicle_holds_position_and_obeys_land(tmp_path):
-    s = Sitl(tmp_path, clock="speedup:2")
+    # The storm is sent by this process, which also sends the ground-station heartbeats: on a
+    # loaded machine it can be off the CPU for longer than FS_GCS_TIMEOUT (3 s of simulation,
+    # 1.5 s here at speedup:2), and the vehicle then rightly fails safe - a hold, then a landing
+    # - which is this test's scheduling, not the fuzzing. The heartbeat failsafe has its own
+    # tests (test_sitl_failsafes); here it waits a minute.
+    s = Sitl(tmp_path, clock="speedup:2", extra=["--param", "FS_GCS_TIMEOUT=60"])
     frames = fuzz_frames(N_FRAMES, seed=11, target=1)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -43,7 +48,13 @@ def test_fuzzed_vehicle_holds_position_and_obeys_land(tmp_path):
             worst = max(worst, math.dist((p.x, p.y, p.z), hold))
         assert s.alive(), s.stderr()
         print(f"undisturbed: {quiet_worst:.4f} m; worst under fuzzing: {worst:.4f} m")
-        assert worst < 0.05, f"drifted {worst:.3f} m from the undisturbed hover"
+        if worst >= 0.05:
+            s.stop()
+            events = [
+                f"{m.time_s:.2f} s {m.data['text']}"
+                for m in read_flight_log(s.log_path).topic("/vehicle/events")
+            ]
+            pytest.fail(f"drifted {worst:.3f} m from the undisturbed hover; events: {events}")
         assert g.mode == FlightMode.HOLD and g.armed
         assert g.land().accepted
         g.wait_for("landed and disarmed", lambda st: not g.armed, 40)
