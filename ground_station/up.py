@@ -44,8 +44,11 @@ class UpResult:
     returncodes: dict[int, int | None]
 
 
-def preflight(mission: Mission, d: Design, echo=print) -> None:
-    """What the pilot hears before take-off: the design, its warnings, the link impairment."""
+def preflight(mission: Mission, d: Design, echo=print, clock: str | None = None) -> None:
+    """What the pilot hears before take-off: the design, its warnings, the link impairment.
+    With ``clock`` (``up``: the vehicles start here), whether the machine carries the swarm
+    (``ground_station.capacity``: may raise the open-file limit, warn, or refuse with a
+    :class:`~ground_station.capacity.CapacityError` before anything starts)."""
     echo(
         f"design: sigma {d.sigma:.3f} = sigma* {d.sigma_star:.3f} / {d.gain_margin:g} "
         f"(limiting channel {d.limiting_channel}), slowest linear mode 2 % in "
@@ -55,6 +58,10 @@ def preflight(mission: Mission, d: Design, echo=print) -> None:
         echo(f"design warning: {w}")
     if mission.links.active:
         echo(f"simulated link impairment: {mission.links.describe()}")
+    if clock is not None:
+        from ground_station.capacity import check
+
+        check(len(mission.agents), clock, echo)
 
 
 def _start_vehicles(
@@ -162,7 +169,7 @@ def up(
     if figures == LOG_FIGURES:
         figures = log_dir / "figures"
     d = the_design or design(mission)
-    preflight(mission, d, say)
+    preflight(mission, d, say, clock=clock)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     session = open_session(listen=[endpoint], auth=zenoh_auth)
     procs, flown = _start_vehicles(mission, clock, log_dir, seed, signing_key)
