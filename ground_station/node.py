@@ -156,7 +156,14 @@ class AgentNode:
             session, output_key(mission.swarm, agent), zenoh.Locality.REMOTE
         )
         self._token = session.liveliness().declare_token(alive_key(mission.swarm, agent))
+        #: another process subscribes to this output (zenoh's matching status): with none,
+        #: the output is neither encoded nor put
+        self.heard_remotely = False
+        self._matching = self._pub.declare_matching_listener(self._on_matching)
         self._zenoh = zenoh
+
+    def _on_matching(self, status) -> None:
+        self.heard_remotely = status.matching
 
     # ---------------------------------------------------------------- inputs
     def reject(self) -> None:
@@ -230,7 +237,8 @@ class AgentNode:
             status,
             mode,
         )
-        self._pub.put(out.encode())
+        if self.heard_remotely:
+            self._pub.put(out.encode())
         self.published_step = step
         return out
 
@@ -325,5 +333,6 @@ class AgentNode:
         self.law.controller.reset()
 
     def close(self) -> None:
+        self._matching.undeclare()
         self._pub.undeclare()
         self._token.undeclare()

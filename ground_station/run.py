@@ -12,7 +12,7 @@ each vehicle its setpoints and the marker that grants the next step, in one data
 
 from __future__ import annotations
 
-import select
+import selectors
 import time
 from collections.abc import Callable
 
@@ -86,37 +86,47 @@ def run_realtime(
     ``on_tick(station)`` after each tick (the pilot's display)."""
     dt = station.mission.control_period_s
     links = station.links
-    socks = [lk.link.sock for lk in links.values()]
+    # one registration per socket (epoll where there is one): a wake-up costs the sockets
+    # that are ready, not every socket of the swarm
+    sel = selectors.DefaultSelector()
+    for a, lk in links.items():
+        sel.register(lk.link.sock, selectors.EVENT_READ, a)
     clock = StationClock(speed, links, time.monotonic())
     k, aborted = 0, False
     while True:
         if should_stop() and not aborted:
             station.abort("interrupted: landing")
             aborted = True
-        going = station.tick(clock.advance(time.monotonic()))
+        now = time.monotonic()
+        station.note_lateness(now - clock.wall_at(k * dt), dt / clock.rate)
+        going = station.tick(clock.advance(now))
         if on_tick is not None:
             on_tick(station)
         if not going:
+            sel.close()
             return
         k += 1
         while (left := clock.wall_at(k * dt) - time.monotonic()) > 0:
-            ready, _, _ = select.select(socks, [], [], left)
+            ready = [key.data for key, _ in sel.select(left)]
             if not ready:
                 clock.advance(time.monotonic())
                 continue
             t_rx = time.monotonic()
             station.now_s = clock.advance(t_rx)
-            for lk in links.values():
-                lk.poll()
+            for a in ready:
+                links[a].poll()
             if station.supervisor is not None:
-                station.observe()  # stamped on arrival, not at the next tick
+                station.observe(ready)  # stamped on arrival, not at the next tick
             if not station.flying_formation:
                 continue
-            for a in links:
-                if station.new_telemetry(a):
-                    station.node_publish(a, k)
-                    station.node_control(a)
-                    station.processing_s.append(time.monotonic() - t_rx)
+            # every vehicle heard in this wake-up at once: outputs first, then the laws (each
+            # with its neighbours' newest outputs)
+            fresh = [a for a in ready if station.new_telemetry(a)]
+            for a in fresh:
+                station.node_publish(a, k)
+            for a in fresh:
+                station.node_control(a)
+                station.processing_s.append(time.monotonic() - t_rx)
 
 
 def run_lockstep(

@@ -32,8 +32,6 @@ from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 
-import numpy as np
-
 from ground_station.design import Design
 from ground_station.mission import Fault, Mission
 from ground_station.node import AgentNode, Inbox, controller_tf
@@ -297,6 +295,8 @@ class GroundStation:
             Stage.TAKEOFF: self._takeoff,
             Stage.LAND: self._land,
         }
+        self.late_ticks = 0  # realtime: ticks more than a control period late
+        self.late_max_s = 0.0
         self.completed = False
         self.failure: str | None = None
         self.aborted: str | None = None
@@ -400,6 +400,22 @@ class GroundStation:
                 },
             )
 
+    def note_lateness(self, late_s: float, period_s: float) -> None:
+        """Realtime: this tick started ``late_s`` of wall time after its due time. A tick more
+        than a control period late is counted (the summary's ``clock.station_late_ticks``);
+        the first one is said, with the figure, once."""
+        if late_s <= period_s:
+            return
+        self.late_ticks += 1
+        self.late_max_s = max(self.late_max_s, late_s)
+        if self.late_ticks == 1:
+            self._event(
+                "warning",
+                f"ground station behind its control period: a tick {late_s * 1e3:.0f} ms late "
+                f"(period {period_s * 1e3:.0f} ms of wall time); this machine may not fly "
+                "this swarm in real time (--clock lockstep does, at its own pace)",
+            )
+
     def clock_event(self, agent: int, text: str) -> None:
         """The lockstep clock gave up on vehicle ``agent`` (its driver says why)."""
         self._event("clock", text, agent)
@@ -473,11 +489,13 @@ class GroundStation:
             self.stage = Stage.DONE
         return self.stage is not Stage.DONE
 
-    def observe(self) -> None:
+    def observe(self, agents=None) -> None:
         """Hand the supervisor what arrived (stamped with the ground-station time now: the
-        realtime driver calls this as messages arrive, :meth:`tick` once a period)."""
+        realtime driver calls this as messages arrive, for the vehicles it heard from,
+        :meth:`tick` once a period for all)."""
         sup = self.supervisor
-        for a, lk in self.links.items():
+        for a in self.links if agents is None else agents:
+            lk = self.links[a]
             st = lk.state
             seq = self.seq[a]
             hb = st.latest.get("HEARTBEAT")
@@ -487,7 +505,10 @@ class GroundStation:
             if st.received != seq.messages_seen:
                 seq.messages_seen = st.received
                 sup.heard(a, self.now_s)
-        for a, out in list(self._remote.items()):
+        # each output of another process once, as it arrives (a remote agent whose outputs
+        # stop is not heard from again)
+        remote, self._remote = self._remote, {}
+        for a, out in remote.items():
             if out.system_status >= 0 and math.isfinite(out.heartbeat_age_s):
                 sup.heartbeat(a, self.now_s - out.heartbeat_age_s, out.system_status, out.mode)
             sup.heard(a, self.now_s)
@@ -697,8 +718,8 @@ class GroundStation:
             lk.setpoint(*s.hold_setpoint, time_boot_ms=stamp)
             if lk.mode != MODE_OFFBOARD and self._due(a):
                 lk.set_mode_async(MODE_OFFBOARD)
-        slot = np.asarray(r) + np.asarray(res.h)
-        err = float(np.linalg.norm(np.asarray(res.y[:3]) - slot[:3]))
+        slot = [ri + hi for ri, hi in zip(r, res.h, strict=True)]
+        err = math.dist(res.y[:3], slot[:3])
         self.samples.append(Sample(tm, a, err, flying))
         if self._log is not None:
             self._log.write(
@@ -708,7 +729,7 @@ class GroundStation:
                     "t_mission_s": tm,
                     "y": list(res.y),
                     "h": list(res.h),
-                    "slot": slot.tolist(),
+                    "slot": slot,
                     "e": list(res.e),
                     "u": None if res.u is None else list(res.u),
                     "sigma": res.sigma,

@@ -258,7 +258,10 @@ def station_clock(station, clock: str) -> dict:
     from tiltswarm.clock_rate import clock_summary
 
     vehicles = {a: lk.state.clock.factor for a, lk in station.links.items()}
-    return clock_summary(clock, station.clock.factor, vehicles)
+    out = clock_summary(clock, station.clock.factor, vehicles)
+    out["station_late_ticks"] = station.late_ticks  # realtime: ticks > one period late
+    out["station_late_max_ms"] = round(station.late_max_s * 1e3, 1)
+    return out
 
 
 def summarize(station, extra: dict | None = None) -> dict:

@@ -6,6 +6,8 @@ import select
 import threading
 import time
 
+import pytest
+
 from tests.sitl_helpers import free_tcp_port, free_udp_port
 from tiltswarm.lockstep import ClockMaster, ClockParticipant, MarkerTracker, greet, marker
 from tiltswarm.mavlink import MavLink, mav
@@ -102,3 +104,53 @@ def test_a_last_acknowledgement_ends_the_run_at_that_step():
         session.close()
     assert not errors, errors
     assert steps == {"vehicle/1": list(range(8)), "gcs/255": list(range(8))}
+
+
+def test_a_vehicle_that_stops_answering_is_left_out_and_the_run_ends_on_a_marker():
+    """The station's side of the vehicle clock: it greets a vehicle until its marker 0 comes,
+    grants each step with its own marker, gives up on a vehicle whose marker does not come in
+    time (and says so), and its last marker grants no further step."""
+    from tiltswarm.lockstep import END_OF_RUN_MS, VehicleClock
+
+    ports = [free_udp_port(), free_udp_port()]
+    vehicles = [MavLink(f"udpin:127.0.0.1:{p}", s, 1) for s, p in zip((1, 2), ports, strict=True)]
+    gcs = {
+        s: MavLink(f"udpout:127.0.0.1:{p}", 255, 190) for s, p in zip((1, 2), ports, strict=True)
+    }
+    clock = VehicleClock(gcs, 0.02)
+    clock.MARKER_WAIT_S = 0.5
+    trackers = [MarkerTracker(), MarkerTracker()]
+    answered: dict[int, list[int]] = {1: [], 2: []}
+    stop = threading.Event()
+
+    def vehicle(i: int, last_step: int) -> None:  # answers each grant up to last_step
+        link, tracker, step = vehicles[i], trackers[i], 0
+        while not stop.is_set() and step <= last_step:
+            if tracker.collect([link], lambda: [255], step - 1, 0.1):
+                continue
+            if tracker.ended([255]):
+                return
+            assert tracker.granted_s([255]) == pytest.approx(0.02 * step)
+            link.send(marker(step, round(20 * step)))
+            answered[i + 1].append(step)
+            step += 1
+
+    threads = [
+        threading.Thread(target=vehicle, args=(i, n), daemon=True) for i, n in ((0, 99), (1, 3))
+    ]
+    try:
+        for th in threads:
+            th.start()
+        for step in range(10):
+            clock.collect(step)
+            clock.end_step(step, last=step == 9)
+        assert clock.dead == {2}
+        assert [(st, s) for st, s, _ in clock.events] == [(4, 2)]
+        assert "no end-of-step marker 4" in clock.events[0][2]
+        threads[0].join(5)
+        assert answered == {1: list(range(10)), 2: list(range(4))}
+        assert trackers[0].granted_ms[255] == END_OF_RUN_MS
+    finally:
+        stop.set()
+        for lk in [*vehicles, *gcs.values()]:
+            lk.close()
