@@ -36,6 +36,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench._common import cpu_s as _cpu_s
+from bench._common import rss_mb as _rss_mb
 from bench._common import write_result
 from ground_station.vehicle_link import VehicleLink
 from sitl.launch import free_udp_port, sitl_argv
@@ -49,23 +51,6 @@ MISSION_INTERVALS_US = {
     mav.MAVLINK_MSG_ID_ATTITUDE: 2e4,
 }
 MODE_OFFBOARD = 3
-
-
-CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK
-
-
-def _rss_mb(pid: int) -> float:
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 class Swarm:
