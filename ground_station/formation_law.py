@@ -113,12 +113,21 @@ class FormationNode:
         pinning: float,
         reference: Sequence[float],
     ) -> np.ndarray:
-        """``e_i`` of the module docstring; ``neighbours[j] = (a_ij, y_j, h_j)``."""
-        yi, hi, r = np.asarray(y_i, float), np.asarray(h_i, float), np.asarray(reference, float)
-        e = pinning * (r + hi - yi)
+        """``e_i`` of the module docstring; ``neighbours[j] = (a_ij, y_j, h_j)``. Plain float
+        arithmetic per channel (six numbers: numpy's per-call cost is larger than the sums),
+        in the same order of operations as the vector form, so the same result to the bit."""
+        yi = [float(v) for v in y_i]
+        di = [yc - float(hc) for yc, hc in zip(yi, h_i, strict=True)]  # y_i - h_i
+        e = [
+            pinning * ((float(rc) + float(hc)) - yc)
+            for rc, hc, yc in zip(reference, h_i, yi, strict=True)
+        ]
         for a, yj, hj in neighbours.values():
-            e = e + a * ((np.asarray(yj, float) - np.asarray(hj, float)) - (yi - hi))
-        return e
+            e = [
+                ec + a * ((float(yc) - float(hc)) - dc)
+                for ec, yc, hc, dc in zip(e, yj, hj, di, strict=True)
+            ]
+        return np.array(e)
 
     def setpoint(self, y_i, h_i, neighbours, pinning: float, reference, sigma: float) -> np.ndarray:
         """u_i for the coming period. With a ``limit`` the incremental law's step ahead of the
