@@ -96,9 +96,9 @@ def cpu_warning(n: int, clock: str, cores: int | None = None) -> str | None:
     at = "in real time" if kind == "realtime" else f"at {speed:g}x"
     return (
         f"overload: {n} agents {at} need about {e.cores_needed:.2f} cores "
-        f"({n} x {100 * VEHICLE_CORE_FRACTION * speed:.3g} % of a core a vehicle + "
-        f"{100 * STATION_CORE_FRACTION_PER_AGENT * speed:.3g} % a agent for the ground "
-        f"station), {100 * e.fraction:.0f} % of the {e.cores} cores here (more than "
+        f"({n} vehicles x {100 * VEHICLE_CORE_FRACTION * speed:.3g} % of a core + the "
+        f"ground station, {n} x {100 * STATION_CORE_FRACTION_PER_AGENT * speed:.3g} %), "
+        f"{100 * e.fraction:.0f} % of the {e.cores} cores here (more than "
         f"{100 * CPU_WARN_FRACTION:.0f} %): the swarm may fall behind its clock; "
         "--clock lockstep flies it exactly, as fast as the machine allows"
     )
