@@ -25,6 +25,11 @@ GCS_PARTICIPANT = "gcs/255"
 FIRST_GRANT_WAIT_S = 120.0
 
 
+#: Realtime: with this many vehicles or more, a wake-up on telemetry waits COALESCE_S of wall
+#: time (divided by the speed-up) for the rest of the burst before the laws run.
+COALESCE_MIN_VEHICLES = 4
+COALESCE_S = 0.0015
+
 #: Pace: a vehicle's factor counts once it has been measured over this much wall time [s] and
 #: while it was heard within :data:`PACE_HEARD_S` (a killed or frozen one does not hold the
 #: station back); the pace is re-read every :data:`PACE_UPDATE_S` of wall time.
@@ -112,7 +117,13 @@ def run_realtime(
                 clock.advance(time.monotonic())
                 continue
             t_rx = time.monotonic()
-            station.now_s = clock.advance(t_rx)
+            if station.flying_formation and len(links) >= COALESCE_MIN_VEHICLES:
+                # the vehicles' telemetry of a period comes in a burst (their streams keep
+                # one wall-clock grid, docs/sitl.md): sleep the burst out and take it whole -
+                # one wake-up for the swarm instead of one per vehicle
+                time.sleep(max(0.0, min(COALESCE_S / speed, left - (time.monotonic() - t_rx))))
+                ready = [key.data for key, _ in sel.select(0)]
+            station.now_s = clock.advance(time.monotonic())
             for a in ready:
                 links[a].poll()
             if station.supervisor is not None:
