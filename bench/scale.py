@@ -8,7 +8,8 @@ over explicit ``tcp/127.0.0.1`` endpoints (publishers as the lockstep clock's: r
 blocking, express), p50 of 1000 [us]. Figures are also given as ratios to the reference they
 scale with (``ratios``).
 
-Parts (``--parts``, each can run alone; the JSON keeps the other parts' last results):
+Parts (``--parts``, each can run alone; the JSON keeps the other parts' last results, and
+within a part the figures of sizes not measured this time):
 
 * ``gs``: the ground station in this process (``ground_station.up.up``, realtime, 50 Hz;
   the ring-with-chords mission of ``bench/ground_station.py``) flying N real ``tiltswarm
@@ -773,6 +774,25 @@ def _summarize(metrics: dict) -> None:
     }
 
 
+def _run_key(r: dict):
+    return r.get("mission", r.get("agents"))
+
+
+def merge_part(old: dict | None, new: dict) -> dict:
+    """A part's new results over its stored ones: figures and runs of the sizes measured now
+    replace the stored ones, those of other sizes stay (each figure keeps the reference of
+    the run that produced it)."""
+    if not old:
+        return new
+    out = dict(new)
+    out["figures"] = {**old.get("figures", {}), **new["figures"]}
+    if "runs" in new or "runs" in old:
+        keys = {_run_key(r) for r in new.get("runs", [])}
+        kept = [r for r in old.get("runs", []) if _run_key(r) not in keys]
+        out["runs"] = kept + new.get("runs", [])
+    return out
+
+
 def refigure() -> int:
     doc = read_result(NAME)
     if doc is None:
@@ -918,7 +938,7 @@ def main(argv: list[str] | None = None) -> int:
         res["loadavg_1m_end"] = round(os.getloadavg()[0], 2)
         res["others_cpu_cores"] = others.cores()
         print(f"  (the rest of the machine used {res['others_cpu_cores']} cores meanwhile)")
-        metrics[part] = res
+        metrics[part] = merge_part(metrics.get(part), res)
         params[part] = p
         for name, f in res["figures"].items():
             print(_fmt(name, f), flush=True)
