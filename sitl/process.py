@@ -47,8 +47,11 @@ LINK_POLL_HZ = 200
 #: Longest wall-clock sleep of the free-running loop between batches of steps.
 WAKE_PERIOD_S = 0.02
 #: A batch of steps longer than this (simulation time) reads the links on the way, every
-#: ``1 / LINK_POLL_HZ``: the loop is behind the clock (flat out, or the machine is busy).
-LONG_BATCH_S = 0.04
+#: ``1 / LINK_POLL_HZ``: the loop is behind the clock (flat out, or the machine is busy), and
+#: the answers to the telemetry it sends on the way must not wait for the batch's end.
+LONG_BATCH_S = WAKE_PERIOD_S
+#: Latest a message read is applied, ahead of the simulation's present (simulation time).
+HOLD_S = 2 * WAKE_PERIOD_S
 #: Most datagrams the free-running loop reads from one link before it steps on: more than a
 #: wake-up period of a flood fills the socket's buffer with (it must not lose what a
 #: vehicle woken by every message would have read)
@@ -292,10 +295,13 @@ class SitlVehicle:
 
     def _read_links(self, wall0: float, sim0: float, factor: float, hold_s: float) -> None:
         """Read every datagram waiting on the links into the inbox, each with the simulation
-        time of its arrival (the kernel's receive stamp on the loop's clock), at most
-        ``hold_s`` of simulation time ahead of the present step: the control tick of that
-        time handles it (:meth:`_handle_inbox`). Links are read whole here, whatever a link
-        cut says: the cut is decided at the tick of arrival."""
+        time of its arrival, at most ``hold_s`` of simulation time ahead of the present step:
+        the control tick of that time handles it (:meth:`_handle_inbox`). The arrival is the
+        kernel's receive stamp counted from the anchor ``(wall0, sim0)``: the wall time at
+        which the simulation last stood at the present (the end of the last batch of steps,
+        when its telemetry had left), so a vehicle that woke late does not age the answers to
+        its late telemetry by its own delay. Links are read whole here, whatever a link cut
+        says: the cut is decided at the tick of arrival."""
         ph = self.physics
         now_sim = ph.time_s
         latest = now_sim + hold_s
@@ -592,8 +598,11 @@ class SitlVehicle:
         it on the way - the same tick as if the message had woken the loop, for the price of
         no wake-up (a setpoint and a heartbeat of the ground station each cost one before).
         Replies (COMMAND_ACK, PARAM_VALUE, ...) leave at that wake-up, at most a batch after
-        their arrival. Behind the clock (flat out, or a busy machine) a batch of steps reads
-        the links on the way, every ``1 / LINK_POLL_HZ`` of simulation time.
+        their arrival. Arrivals count from the end of the last batch of steps (``anchor``),
+        when the simulation stood at the present and its telemetry had left. Behind the clock
+        (flat out, or a busy machine) a batch of steps longer than a wake-up's reads the links
+        on the way, every ``1 / LINK_POLL_HZ`` of simulation time, and what it reads is applied
+        at the next tick, as a vehicle woken by each message did.
         """
         ph = self.physics
         dt = ph.dt
@@ -603,24 +612,28 @@ class SitlVehicle:
                 link.sock = _StampedSocket(link.sock)
         read_every = self._poll_every * self.divisor
         long_batch = max(read_every, round(LONG_BATCH_S / dt))
-        hold_s = LONG_BATCH_S
+        hold_s = HOLD_S  # 0 while behind the clock: what is read is applied at the next tick
         wall0 = time.monotonic()
         sim0 = ph.time_s
+        anchor = (wall0, sim0)  # (wall, simulation) time when the simulation last was now
         while self.running and ph.time_s < self.cfg.duration_s:
             now = time.monotonic()
             target = min(sim0 + (now - wall0) * factor, self.cfg.duration_s)
             if target - ph.time_s > 0.5 * max(1.0, factor):  # fell far behind: do not spiral
                 wall0, sim0 = now, ph.time_s
                 target = ph.time_s + dt * self.divisor
-            self._read_links(wall0, sim0, factor, hold_s)
+            self._read_links(*anchor, factor, hold_s)
             n = 0
             while ph.time_s + 0.5 * dt < target and n < 4000:
-                if n >= long_batch and n % read_every == 0:
-                    self._read_links(wall0, sim0, factor, hold_s)
+                if n >= long_batch and n % read_every == 0:  # behind: at the next tick
+                    self._read_links(*anchor, factor, 0.0)
                 self.step()
                 n += 1
+            anchor = (time.monotonic(), ph.time_s)
             if ph.time_s + 0.5 * dt < target:
+                hold_s = 0.0
                 continue  # behind the clock: no sleep
+            hold_s = HOLD_S
             next_tick_sim = (ph.steps // self.divisor + 1) * self.divisor * dt
             # sleep a batch, but wake for the next telemetry message that falls due, so it
             # leaves at its timestamp (a 50 Hz stream: as many wake-ups as the batches); the
