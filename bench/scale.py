@@ -295,8 +295,11 @@ def part_gs(counts, flight_s, ref, cache) -> dict:
         med, worst = rates.get("median"), rates.get("worst")
         # the target is at 50 Hz: a starved station that sends fewer setpoints spends less;
         # its figure is scaled to 50 Hz by the setpoints it did deliver (median vehicle)
-        cpu = raw if raw is None or not med else round(raw * 50.0 / min(50.0, med), 3)
-        why = None if cpu is not None else (r.get("failure") or "no formation window")
+        if raw is not None and not med:  # no setpoint delivered: no cost per setpoint stream
+            cpu, why = None, r.get("failure") or "no setpoint received"
+        else:
+            cpu = raw if raw is None else round(raw * 50.0 / min(50.0, med), 3)
+            why = None if cpu is not None else (r.get("failure") or "no formation window")
         if cpu is not None and worst is not None and worst < 49.0:
             why = f"50 Hz not held (worst vehicle {worst:.1f} Hz): scaled from {raw:.3g} %"
         figs[f"gs_cpu_pct_per_agent_n{n}"] = figure(
