@@ -796,6 +796,14 @@ def merge_part(old: dict | None, new: dict) -> dict:
     return out
 
 
+def _stored_ref(part: dict, figs: dict, tag: str) -> dict:
+    """The reference of the run that made the stored figures of ``tag`` (a size)."""
+    for name, f in figs.items():
+        if name.endswith(f"_{tag}") and "reference" in f:
+            return f["reference"]
+    return part["reference"]
+
+
 def refigure() -> int:
     doc = read_result(NAME)
     if doc is None:
@@ -806,16 +814,18 @@ def refigure() -> int:
         if part not in metrics:
             continue
         m = metrics[part]
-        ref, runs = m["reference"], m["runs"]
+        old = m.get("figures", {})
+
+        figs = {}
         with contextlib.redirect_stdout(io.StringIO()):
-            if part == "lockstep":
-                figs = {}
-                for r in runs:
-                    figs.update(lockstep_figures(r, ref))
-            else:
-                cache = {r["agents"]: r for r in runs}
-                fn = part_gs if part == "gs" else part_realtime
-                figs = fn(list(cache), None, ref, cache)["figures"]
+            for r in m["runs"]:
+                if part == "lockstep":
+                    tag = "builtin" if r["mission"] == "builtin" else f"n{r['agents']}"
+                    figs.update(lockstep_figures(r, _stored_ref(m, old, tag)))
+                else:
+                    n = r["agents"]
+                    fn = part_gs if part == "gs" else part_realtime
+                    figs.update(fn([n], None, _stored_ref(m, old, f"n{n}"), {n: r})["figures"])
         m["figures"] = figs
         for name, f in figs.items():
             print(_fmt(name, f))
