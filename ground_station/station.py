@@ -47,6 +47,10 @@ from tiltswarm.swarm_keys import AgentOutput, PayloadError, Topology, agent_of_k
 RETRY_S = 0.5
 #: GCS HEARTBEAT period to the vehicles [s].
 GCS_HEARTBEAT_S = 0.1
+#: Stream-rate requests are repeated (the acknowledgements counted afresh) this often [s]: a
+#: vehicle on a busy machine took longer than RETRY_S to answer all three, and a retry every
+#: RETRY_S threw its answers away before they were complete.
+CONFIGURE_RETRY_S = 2.0
 #: How long the vehicles may take to accept their stream rates [s of wall time].
 CONFIGURE_TIMEOUT_S = 20.0
 TAKEOFF_TIMEOUT_S = 40.0
@@ -433,9 +437,9 @@ class GroundStation:
             s.last_sent_s = -math.inf
         self._event("stage", f"{stage.value}{': ' + why if why else ''}")
 
-    def _due(self, a: int) -> bool:
+    def _due(self, a: int, period_s: float = RETRY_S) -> bool:
         s = self.seq[a]
-        if self.now_s - s.last_sent_s >= RETRY_S:
+        if self.now_s - s.last_sent_s >= period_s:
             s.last_sent_s = self.now_s
             return True
         return False
@@ -567,7 +571,7 @@ class GroundStation:
             s = self.seq[a]
             acks = [k for k in lk.state.acks if k.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL]
             s.configured = sum(k.accepted for k in acks) >= len(rates)
-            if not s.configured and self._due(a):
+            if not s.configured and self._due(a, CONFIGURE_RETRY_S):
                 lk.state.acks[:] = [k for k in lk.state.acks if k not in acks]
                 for mid, iv in rates.items():
                     lk.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mid, iv)

@@ -24,6 +24,10 @@ from tiltswarm.mavlink import batched
 CLOCK_SOURCES = (255,)
 #: How long (wall) a vehicle waits for its ground station's next marker before it stops.
 GRANT_TIMEOUT_S = 30.0
+#: ... for the greeting and the first marker: the station grants step 1 only once every
+#: vehicle of the swarm has started and answered step 0 (a hundred processes starting on a
+#: busy two-core machine took over 30 s).
+FIRST_GRANT_TIMEOUT_S = 600.0
 
 
 def run_lockstep(vehicle, sources=CLOCK_SOURCES) -> None:
@@ -38,11 +42,12 @@ def run_lockstep(vehicle, sources=CLOCK_SOURCES) -> None:
         vehicle._reply_link[msg.get_srcSystem()] = link
 
     while vehicle.running and ph.time_s < cfg.duration_s:
+        wait_s = FIRST_GRANT_TIMEOUT_S if step <= 1 else GRANT_TIMEOUT_S
         missing = tracker.collect(
             vehicle.links,
             lambda: sources,
             step - 1,
-            GRANT_TIMEOUT_S,
+            wait_s,
             learn_link,
             should_stop=lambda: not vehicle.running,
         )
@@ -51,7 +56,7 @@ def run_lockstep(vehicle, sources=CLOCK_SOURCES) -> None:
         if missing:
             print(
                 f"tiltswarm sitl {cfg.sysid}: no end-of-step marker from ground station "
-                f"{', '.join(map(str, missing))} in {GRANT_TIMEOUT_S:g} s: the clock is gone "
+                f"{', '.join(map(str, missing))} in {wait_s:g} s: the clock is gone "
                 "(simulation time cannot go on); stopping",
                 file=sys.stderr,
             )

@@ -444,8 +444,10 @@ class VehicleClock:
     ``links``: sysid -> :class:`tiltswarm.mavlink.MavLink`; ``step_s``: the step;
     ``dead``: sysids given up on (a caller that kills a vehicle adds it at once)."""
 
-    #: wall time a vehicle's marker 0 may take (its process starts meanwhile)
+    #: wall time a vehicle's marker 0 may take (its process starts meanwhile), and more per
+    #: vehicle: the processes of a large swarm start one after another
     START_WAIT_S = 60.0
+    START_WAIT_PER_VEHICLE_S = 2.0
     #: wall time any later marker may take before the vehicle is declared dead
     MARKER_WAIT_S = 3.0
 
@@ -463,7 +465,8 @@ class VehicleClock:
         """Wait for every live vehicle's marker ``step`` (greeting them before step 0); returns
         their messages of the step in (sender, arrival) order."""
         links = list(self.links.values())
-        wait = self.START_WAIT_S if step == 0 else self.MARKER_WAIT_S
+        start = self.START_WAIT_S + self.START_WAIT_PER_VEHICLE_S * len(self.links)
+        wait = start if step == 0 else self.MARKER_WAIT_S
         missing = self.tracker.collect(
             links,
             self.expected,
