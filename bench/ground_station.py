@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import math
 import resource
 import statistics
 import sys
@@ -33,61 +32,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import write_result
-from ground_station.mission import CHANNELS, parse_mission
+from ground_station.generate import pinned_for, ring_mission
+from ground_station.mission import parse_mission
 from tiltswarm.flightlog import read_flight_log
-
-
-def ring_mission(n: int, flight_s: float, pinned: int = 1, formations: int = 1) -> dict:
-    """A ring of ``n`` agents with chords across it, a circle formation around a hover
-    reference at 2 m. ``pinned``: that many agents, spread around the ring, see the reference
-    (agent 1 first); ``formations`` = 2: the circle, then an ellipse half-way through the
-    flight (a formation change in the schedule)."""
-    radius = max(2.0, 0.9 * n / (2 * math.pi))
-    edges = [[i, i % n + 1, 1.0] for i in range(1, n + 1)]
-    edges += [[i, (i + n // 2 - 1) % n + 1, 1.0] for i in range(1, n // 2 + 1) if n > 4]
-    seen, uniq = set(), []
-    for i, j, w in edges:
-        if i != j and (min(i, j), max(i, j)) not in seen:
-            seen.add((min(i, j), max(i, j)))
-            uniq.append([i, j, w])
-    ang = [2 * math.pi * k / n for k in range(n)]
-
-    def ring(ax: float, ay: float) -> dict:
-        return {
-            str(k + 1): [ax * radius * math.cos(a), ay * radius * math.sin(a), 0, 0, 0, 0]
-            for k, a in enumerate(ang)
-        }
-
-    schedule = [{"t": 0.0, "name": "circle", "offsets": ring(1.0, 1.0)}]
-    if formations >= 2:
-        schedule.append({"t": round(flight_s / 2, 3), "name": "ellipse", "offsets": ring(1.3, 0.8)})
-    pins = sorted({1 + (k * n) // max(1, pinned) for k in range(max(1, min(pinned, n)))})
-    return {
-        "name": f"ring of {n}",
-        "duration_s": flight_s,
-        "controller": {c: {"num": [1.0, 3.0], "den": [1.0, 1.0]} for c in CHANNELS},
-        "agents": [
-            {
-                "sysid": k + 1,
-                "start": [
-                    round((radius + 0.5) * math.cos(a), 3),
-                    round((radius + 0.5) * math.sin(a), 3),
-                ],
-            }
-            for k, a in enumerate(ang)
-        ],
-        "graph": {"edges": uniq, "pinning": {str(p): 1.0 for p in pins}},
-        "reference": [{"t": 0.0, "r": [0.0, 0.0, -2.0, 0.0, 0.0, 0.0]}],
-        "formation": schedule,
-        "health": {"connect_timeout_s": 60.0},
-    }
 
 
 def run(n: int, flight_s: float) -> dict:
     from ground_station import station as station_mod
     from ground_station.up import up
 
-    mission = parse_mission(ring_mission(n, flight_s), f"ring{n}")
+    mission = parse_mission(ring_mission(n, flight_s, pinned_for(n)), f"ring{n}")
     cpu = {}
     orig = station_mod.GroundStation._set_stage
 

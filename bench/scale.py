@@ -12,7 +12,7 @@ Parts (``--parts``, each can run alone; the JSON keeps the other parts' last res
 within a part the figures of sizes not measured this time):
 
 * ``gs``: the ground station in this process (``ground_station.up.up``, realtime, 50 Hz;
-  the ring-with-chords mission of ``bench/ground_station.py``) flying N real ``tiltswarm
+  ``ground_station.generate.ring_mission``, ``pinned_for(n)`` pinned) flying N real ``tiltswarm
   sitl`` processes. CPU of this process (getrusage: every thread, zenoh's included) per wall
   second of formation flight, per agent, % of one core (target <= 1 %); the worst vehicle's
   setpoint rate (setpoints received per second, from its log's ``/vehicle/setpoint_rx``).
@@ -32,8 +32,9 @@ within a part the figures of sizes not measured this time):
   for every new LOCAL_POSITION_NED, GCS heartbeats at 10 Hz. CPU % of one core of the vehicle
   process (/proc) over the window (>= 10 s; target <= 2.5 %).
 * ``lockstep``: ``tiltswarm up --clock lockstep --no-figures --quiet --summary-json``: the
-  built-in mission (target >= 5x), a generated 24-agent mission (ring with chords, 3 pinned
-  agents, a circle then an ellipse; target >= 1x) and a 100-agent one (5 pinned; target: it
+  built-in mission (target >= 5x), a generated 24-agent mission (``ground_station.generate``:
+  ring with chords, ``pinned_for(n)`` pinned agents, a circle then an ellipse; target >= 1x)
+  and a 100-agent one (target: it
   completes, peak memory < 8 GB). Realtime factor = the summary's ``clock.achieved_median``
   (simulated seconds per wall second); also the wall time of the whole command and the whole
   run's factor (the station's last event time / that wall time). Memory: the sum of RSS over
@@ -90,7 +91,7 @@ from bench._common import (
     tree_memory_mb,
     write_result,
 )
-from bench.ground_station import ring_mission
+from ground_station.generate import pinned_for, ring_mission
 
 NAME = "scale"
 PARTS = ("gs", "realtime", "vehicle", "lockstep", "launch")
@@ -234,7 +235,7 @@ def realtime_run(n: int, flight_s: float) -> dict:
     from ground_station.mission import parse_mission
     from ground_station.up import up
 
-    mission = parse_mission(ring_mission(n, flight_s), f"ring{n}")
+    mission = parse_mission(ring_mission(n, flight_s, pinned_for(n)), f"ring{n}")
     watch = _Watch()
     others = OthersCpu()
     t_start = time.monotonic()
@@ -460,7 +461,7 @@ def lockstep_run(which, flight_s: float, limit_s: float, tmp: Path) -> dict:
     n = 6
     if which != "builtin":
         n = int(which)
-        doc = ring_mission(n, flight_s, pinned=3 if n <= 30 else 5, formations=2)
+        doc = ring_mission(n, flight_s, pinned_for(n), formations=2)
         doc["health"]["connect_timeout_s"] = 120.0
         mfile = run_dir / "mission.toml"
         mfile.write_bytes(tomli_w.dumps(doc).encode())
