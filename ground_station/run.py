@@ -97,6 +97,7 @@ def run_realtime(
     for a, lk in links.items():
         sel.register(lk.link.sock, selectors.EVENT_READ, a)
     clock = StationClock(speed, links, time.monotonic())
+    station.poll_in_tick = False  # the loop below reads the links
     k, aborted = 0, False
     while True:
         if should_stop() and not aborted:

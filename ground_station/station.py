@@ -299,6 +299,10 @@ class GroundStation:
             Stage.TAKEOFF: self._takeoff,
             Stage.LAND: self._land,
         }
+        #: tick() reads every link itself; the drivers of run.py read them instead (the
+        #: realtime one the sockets that are ready, as they come: a tick that read the
+        #: telemetry first would leave its law unrun until the vehicle's next sample)
+        self.poll_in_tick = not self.lockstep
         self.late_ticks = 0  # realtime: ticks more than a control period late
         self.late_max_s = 0.0
         self.completed = False
@@ -464,7 +468,7 @@ class GroundStation:
         self.now_s = now_s
         self.clock.add(self._ticks * self.mission.control_period_s, self.wall())
         self._ticks += 1
-        if not self.lockstep:  # under lockstep the driver hands over each step's messages
+        if self.poll_in_tick:  # else the driver hands over the messages as they come
             for lk in self.links.values():
                 lk.poll()
         for lk in self.links.values():

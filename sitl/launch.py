@@ -28,11 +28,36 @@ def free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
+#: Where free ports are looked for: below the kernel's ephemeral range (read from
+#: /proc/sys/net/ipv4/ip_local_port_range), from this port up.
+FIXED_PORTS_FROM = 10000
+
+
+def _ephemeral_low() -> int:
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that is free now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A UDP port on 127.0.0.1 that is free now, below the kernel's ephemeral range: a
+    vehicle binds its port a moment after it is chosen, and meanwhile the ground station opens
+    a socket per vehicle on ephemeral ports; a port from that range could be taken by one of
+    them first ("Address already in use", seen at 30 vehicles)."""
+    import random
+
+    low = _ephemeral_low()
+    for _ in range(200):
+        port = random.randrange(FIXED_PORTS_FROM, low) if low > FIXED_PORTS_FROM + 100 else 0
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return s.getsockname()[1]
+    raise OSError("no free UDP port on 127.0.0.1")
 
 
 def sitl_argv(

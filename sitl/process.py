@@ -592,6 +592,12 @@ class SitlVehicle:
         periods are multiples of the batch: no more wake-ups than the batches, and the ground
         station's setpoint comes back within a few ms instead of up to a batch later).
 
+        Simulation time starts on the machine-wide grid of ``WAKE_PERIOD_S / factor`` of the
+        monotonic clock (:func:`_on_grid`): every vehicle of a swarm sends its telemetry of a
+        period at the same wall-clock instants, so the ground station takes the swarm's
+        telemetry in a few wake-ups instead of one per vehicle (30 vehicles in real time: 39
+        setpoints a second each instead of 29, and 4.7 % of a core a vehicle instead of 5.4 %).
+
         A message does not wake the loop: the kernel stamps each datagram as it arrives
         (``SO_TIMESTAMPNS``), the loop reads the links when it wakes, before it catches the
         simulation up to the present, and the control tick of each message's arrival handles
@@ -613,14 +619,17 @@ class SitlVehicle:
         read_every = self._poll_every * self.divisor
         long_batch = max(read_every, round(LONG_BATCH_S / dt))
         hold_s = HOLD_S  # 0 while behind the clock: what is read is applied at the next tick
-        wall0 = time.monotonic()
+        # simulation time 0 on the machine-wide grid of WAKE_PERIOD_S / factor (the monotonic
+        # clock is one for every process): the vehicles of a swarm then send their telemetry
+        # of a period together, and a ground station takes them in one wake-up, not N
+        wall0 = _on_grid(time.monotonic(), ph.time_s, factor)
         sim0 = ph.time_s
         anchor = (wall0, sim0)  # (wall, simulation) time when the simulation last was now
         while self.running and ph.time_s < self.cfg.duration_s:
             now = time.monotonic()
             target = min(sim0 + (now - wall0) * factor, self.cfg.duration_s)
             if target - ph.time_s > 0.5 * max(1.0, factor):  # fell far behind: do not spiral
-                wall0, sim0 = now, ph.time_s
+                wall0, sim0 = _on_grid(now, ph.time_s, factor), ph.time_s
                 target = ph.time_s + dt * self.divisor
             self._read_links(*anchor, factor, hold_s)
             n = 0
@@ -701,6 +710,15 @@ class _StampedSocket:
 
 
 _TIMESPEC = struct.Struct("qq")
+
+
+def _on_grid(now: float, t_sim: float, factor: float) -> float:
+    """The wall time, not before ``now``, for simulation time ``t_sim`` such that every multiple
+    of :data:`WAKE_PERIOD_S` of simulation time falls on the machine-wide grid of
+    ``WAKE_PERIOD_S / factor`` of the monotonic clock (one clock for every process)."""
+    grid = WAKE_PERIOD_S / factor
+    phase = (t_sim % WAKE_PERIOD_S) / factor
+    return math.ceil((now - phase) / grid) * grid + phase
 
 
 def _unique(path: Path) -> Path:

@@ -324,6 +324,9 @@ class MavLink:
         return out
 
     def _parse(self, data: bytes) -> list:
+        frames = _frames(data)
+        if frames is not None:
+            return self._decode_frames(data, frames)
         mav = self.mav
         msgs = []
         try:
@@ -347,6 +350,59 @@ class MavLink:
         mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
         mav.have_prefix_error = False
         return msgs
+
+    def _decode_frames(self, data: bytes, frames: list[tuple[int, int]]) -> list:
+        """A datagram of whole MAVLink 2 frames: each decoded by pymavlink's ``decode`` (CRC,
+        signature, fields), as its stream parser would, without its byte-at-a-time framing
+        (most of the cost of a receive)."""
+        mav = self.mav
+        mav.total_bytes_received += len(data)
+        msgs = []
+        for start, end in frames:
+            try:
+                m = mav.decode(bytearray(data[start:end]))
+            except mavlink2.MAVError as exc:
+                self.stats.count_bad(str(exc.message))
+                mav.total_receive_errors += 1
+                continue
+            except Exception as exc:  # as in the stream parser's path
+                self.stats.count_bad(f"{type(exc).__name__}: {exc}")
+                continue
+            mav.total_packets_received += 1
+            if isinstance(m, mavlink2.MAVLink_unknown):
+                self.stats.count_bad(f"unknown message id {m.get_msgId()}")
+                continue
+            msgs.append(m)
+            if not is_clock_marker(m):  # the clock's plumbing is not counted
+                self.stats.rx_messages += 1
+        return msgs
+
+
+_V2_MARKER = mavlink2.PROTOCOL_MARKER_V2
+_V2_OVERHEAD = mavlink2.HEADER_LEN_V2 + 2  # header and CRC around the payload
+_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+
+
+def _frames(data: bytes) -> list[tuple[int, int]] | None:
+    """``(start, end)`` of each frame when ``data`` is nothing but whole MAVLink 2 frames with
+    valid incompat flags (what every sender here puts in a datagram), else None: then the
+    stream parser takes the datagram, with its account of what is wrong."""
+    out = []
+    i, n = 0, len(data)
+    while i < n:
+        if data[i] != _V2_MARKER or i + 3 > n:
+            return None
+        flags = data[i + 2]
+        if flags & ~_SIGNED:
+            return None
+        end = (
+            i + data[i + 1] + _V2_OVERHEAD + (mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN if flags else 0)
+        )
+        if end > n:
+            return None
+        out.append((i, end))
+        i = end
+    return out or None
 
 
 @contextlib.contextmanager
