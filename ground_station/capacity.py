@@ -27,10 +27,10 @@ from pathlib import Path
 # Per-agent costs. They come from bench/scale.py (parts "vehicle" and "gs") and will be
 # updated from its results (bench/results/scale.json) as the code gets faster.
 #: One ``tiltswarm sitl`` process in realtime, hovering in offboard with the mission's
-#: streams and its log on: fraction of one core.
-VEHICLE_CORE_FRACTION = 0.03
-#: The ground station in realtime at 50 Hz, per agent: fraction of one core.
-STATION_CORE_FRACTION_PER_AGENT = 0.02
+#: streams and its log on: fraction of one core (4.7-5.4 % each with 30 flying at once).
+VEHICLE_CORE_FRACTION = 0.05
+#: The ground station in realtime at 50 Hz, per agent: fraction of one core (0.7-1 %).
+STATION_CORE_FRACTION_PER_AGENT = 0.01
 #: Warn when the estimated load exceeds this fraction of the cores available.
 CPU_WARN_FRACTION = 0.70
 

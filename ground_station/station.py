@@ -47,9 +47,10 @@ from tiltswarm.swarm_keys import AgentOutput, PayloadError, Topology, agent_of_k
 RETRY_S = 0.5
 #: GCS HEARTBEAT period to the vehicles [s].
 GCS_HEARTBEAT_S = 0.1
-#: Stream-rate requests are repeated (the acknowledgements counted afresh) this often [s]: a
-#: vehicle on a busy machine took longer than RETRY_S to answer all three, and a retry every
-#: RETRY_S threw its answers away before they were complete.
+#: Stream-rate requests are repeated (the acknowledgements counted afresh) this often [s] on a
+#: wall clock (realtime, speed-up): 30 vehicles on a busy machine answered slower than RETRY_S
+#: and a retry threw their answers away before they were complete. Under lockstep a vehicle
+#: answers at the next step, and the retry stays RETRY_S (of granted time).
 CONFIGURE_RETRY_S = 2.0
 #: How long the vehicles may take to accept their stream rates [s of wall time].
 CONFIGURE_TIMEOUT_S = 20.0
@@ -575,7 +576,8 @@ class GroundStation:
             s = self.seq[a]
             acks = [k for k in lk.state.acks if k.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL]
             s.configured = sum(k.accepted for k in acks) >= len(rates)
-            if not s.configured and self._due(a, CONFIGURE_RETRY_S):
+            retry = RETRY_S if self.lockstep else CONFIGURE_RETRY_S
+            if not s.configured and self._due(a, retry):
                 lk.state.acks[:] = [k for k in lk.state.acks if k not in acks]
                 for mid, iv in rates.items():
                     lk.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mid, iv)

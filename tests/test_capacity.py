@@ -28,9 +28,9 @@ def test_cpu_warning_above_the_threshold_proposes_lockstep():
     w = cap.cpu_warning(fits + 1, "realtime", cores=2)
     assert w is not None and "\n" not in w
     assert "--clock lockstep" in w and "2 cores" in w and f"{fits + 1} agents" in w
-    # 30 agents in real time on 2 cores: 1.5 cores, 75 %
+    # 30 agents in real time on 2 cores: 1.8 cores, 90 %
     w30 = cap.cpu_warning(30, "realtime", cores=2)
-    assert "1.50 cores" in w30 and "75 %" in w30
+    assert "1.80 cores" in w30 and "90 %" in w30
     # more cores carry them; a speed-up multiplies the load
     assert cap.cpu_warning(30, "realtime", cores=4) is None
     assert cap.cpu_warning(6, "speedup:10", cores=2) is not None
