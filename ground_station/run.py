@@ -147,6 +147,7 @@ def run_lockstep(
     dead: set[int] | None = None,
     on_tick: Callable[[GroundStation], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
+    running: Callable[[int], bool] | None = None,
 ) -> VehicleClock:
     """Fly the mission under lockstep until it is over (or ``part``'s master stops).
 
@@ -157,12 +158,14 @@ def run_lockstep(
     vehicles given up on (a caller that kills one adds it, so no step waits for it);
     ``on_tick(station)`` after each step's work (the pilot's display: it must not act on the
     flight); ``should_stop()``: the pilot asked to stop (the station lands first, as in
-    realtime). Returns the vehicle clock (its ``dead`` and ``events``)."""
+    realtime); ``running(sysid)``: whether that vehicle's process still runs, if the caller
+    knows (one that exited is not waited for). Returns the vehicle clock (its ``dead`` and
+    ``events``)."""
     m = station.mission
     if part is None:
         part = StepClock(m.control_period_s)
     links = {lk.target: lk.link for lk in station.links.values()}
-    vclock = VehicleClock(links, m.control_period_s, dead)
+    vclock = VehicleClock(links, m.control_period_s, dead, running)
     by_sysid = {lk.target: lk for lk in station.links.values()}
     part.hello()
     grant = part.first_grant(FIRST_GRANT_WAIT_S, lambda: None)

@@ -72,8 +72,10 @@ def _start_vehicles(
     env.pop(SIGNING_KEY_ENV, None)
     if signing_key is not None:  # in the environment, not on the command line (ps shows it)
         env[SIGNING_KEY_ENV] = signing_key.hex()
+    ports: set[int] = set()
     for a in mission.agents:
-        port = free_udp_port()
+        port = free_udp_port(exclude=ports)
+        ports.add(port)
         extra = [f"--start={a.start[0]},{a.start[1]}", "--seed", str(seed + a.sysid)]
         out = open(log_dir / f"vehicle{a.sysid}.out", "wb")  # noqa: SIM115 (closed in _stop)
         procs[a.sysid] = (
@@ -204,7 +206,13 @@ def up(
             signing_key=signing_key,
         )
         if kind == "lockstep":
-            vclock = run_lockstep(station, dead=dead, on_tick=on_tick, should_stop=stop_flag.is_set)
+            vclock = run_lockstep(
+                station,
+                dead=dead,
+                on_tick=on_tick,
+                should_stop=stop_flag.is_set,
+                running=lambda a: procs[a][0].poll() is None,
+            )
         else:
             run_realtime(station, speed, stop_flag.is_set, on_tick)
     finally:

@@ -41,16 +41,19 @@ def _ephemeral_low() -> int:
         return 32768
 
 
-def free_udp_port() -> int:
+def free_udp_port(exclude=()) -> int:
     """A UDP port on 127.0.0.1 that is free now, below the kernel's ephemeral range: a
     vehicle binds its port a moment after it is chosen, and meanwhile the ground station opens
     a socket per vehicle on ephemeral ports; a port from that range could be taken by one of
-    them first ("Address already in use", seen at 30 vehicles)."""
+    them first ("Address already in use", seen at 30 vehicles). ``exclude``: ports already
+    handed out and not bound yet (a swarm's vehicles each get their own)."""
     import random
 
     low = _ephemeral_low()
     for _ in range(200):
         port = random.randrange(FIXED_PORTS_FROM, low) if low > FIXED_PORTS_FROM + 100 else 0
+        if port in exclude:
+            continue
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             try:
                 s.bind(("127.0.0.1", port))

@@ -442,7 +442,8 @@ class VehicleClock:
     step with its own marker on every link.
 
     ``links``: sysid -> :class:`tiltswarm.mavlink.MavLink`; ``step_s``: the step;
-    ``dead``: sysids given up on (a caller that kills a vehicle adds it at once)."""
+    ``dead``: sysids given up on (a caller that kills a vehicle adds it at once);
+    ``running(sysid)``: whether its process still runs, where the caller knows."""
 
     #: wall time a vehicle's marker 0 may take (its process starts meanwhile), and more per
     #: vehicle: the processes of a large swarm start one after another
@@ -451,15 +452,33 @@ class VehicleClock:
     #: wall time any later marker may take before the vehicle is declared dead
     MARKER_WAIT_S = 3.0
 
-    def __init__(self, links: dict, step_s: float, dead: set[int] | None = None) -> None:
+    def __init__(
+        self,
+        links: dict,
+        step_s: float,
+        dead: set[int] | None = None,
+        running: Callable[[int], bool] | None = None,
+    ) -> None:
         self.links = links
         self.step_s = step_s
         self.dead: set[int] = dead if dead is not None else set()
+        #: ``running(sysid)``: the vehicle's process still runs (None: not known here)
+        self.running = running
         self.tracker = MarkerTracker()
         self.events: list[tuple[int, int, str]] = []  # (step, sysid, why) of each death
 
     def expected(self) -> list[int]:
         return [s for s in self.links if s not in self.dead]
+
+    def _expected_at_start(self) -> list[int]:
+        """Before step 0: a vehicle whose process has exited is not waited for (later steps
+        leave that to the marker deadline, which does not depend on when the exit is seen)."""
+        if self.running is not None:
+            for s in self.links:
+                if s not in self.dead and not self.running(s):
+                    self.dead.add(s)
+                    self.events.append((0, s, f"vehicle {s}: its process exited at start"))
+        return self.expected()
 
     def collect(self, step: int) -> list:
         """Wait for every live vehicle's marker ``step`` (greeting them before step 0); returns
@@ -469,7 +488,7 @@ class VehicleClock:
         wait = start if step == 0 else self.MARKER_WAIT_S
         missing = self.tracker.collect(
             links,
-            self.expected,
+            self._expected_at_start if step == 0 else self.expected,
             step,
             wait,
             meanwhile=(lambda: greet(links)) if step == 0 else None,
