@@ -17,9 +17,7 @@ reader reads whatever a crash left behind and says how far it got.
 from __future__ import annotations
 
 import json
-import struct
 import time
-import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -177,34 +175,6 @@ VEHICLE_TOPICS: dict[str, tuple[str, dict]] = {
 }
 
 
-# MCAP records (https://mcap.dev/spec), written here rather than by ``mcap.writer``: the same
-# bytes as mcap's Writer with its defaults (zstd chunks, message / chunk / metadata indexes,
-# statistics, summary offsets, no data-section CRC), at a fraction of its cost per message
-# and without its import (about 20-50 ms of a vehicle's start-up: dataclasses, importlib.metadata).
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x01, 0x02, 0x03, 0x04, 0x05
-_OP_CHUNK, _OP_MESSAGE_INDEX, _OP_CHUNK_INDEX, _OP_ATTACHMENT_INDEX = 0x06, 0x07, 0x08, 0x0A
-_OP_STATISTICS, _OP_METADATA, _OP_METADATA_INDEX = 0x0B, 0x0C, 0x0D
-_OP_SUMMARY_OFFSET, _OP_DATA_END = 0x0E, 0x0F
-#: opcode, record length, channel id, sequence, log time, publish time (then the data)
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
-_MESSAGE_HEAD_FIELDS = 2 + 4 + 8 + 8
-
-
-def _mcap_str(text: str) -> bytes:
-    b = text.encode()
-    return struct.pack("<I", len(b)) + b
-
-
-def _mcap_map(d: dict[str, str]) -> bytes:
-    body = b"".join(_mcap_str(k) + _mcap_str(v) for k, v in d.items())
-    return struct.pack("<I", len(body)) + body
-
-
-def _mcap_record(opcode: int, body: bytes) -> bytes:
-    return struct.pack("<BQ", opcode, len(body)) + body
-
-
 class FlightLogWriter:
     """Writes JSON messages to an MCAP file, crash-safe to ``flush_interval_s``.
 
@@ -222,10 +192,13 @@ class FlightLogWriter:
         chunk_size: int = 256 * 1024,
         flush_clock: Callable[[], float] | None = None,
     ) -> None:
+        from mcap.writer import CompressionType, Writer
+
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "wb")  # noqa: SIM115 (closed in close())
-        self._pos = 0  # bytes written to the file
+        self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="tiltswarm")
         self._topics = topics
         self._channels: dict[str, int] = {}
         self._flush_interval = flush_interval_s
@@ -234,148 +207,28 @@ class FlightLogWriter:
         self._seq: dict[str, int] = {}
         self.messages = 0
         self._closed = False
-        self._chunk_size = chunk_size
-        # the chunk in progress: records, message times, message index per channel
-        self._chunk = bytearray()
-        self._chunk_messages = 0
-        self._chunk_start = self._chunk_end = 0
-        self._chunk_index: dict[int, list[int]] = {}  # channel -> [time, offset, ...]
-        # the summary
-        self._schema_records: list[bytes] = []
-        self._channel_records: list[bytes] = []
-        self._chunk_indexes: list[bytes] = []
-        self._metadata_indexes: list[bytes] = []
-        self._counts: dict[int, int] = {}
-        self._start_ns = self._end_ns = 0
-        self._write(MCAP_MAGIC + _mcap_record(_OP_HEADER, _mcap_str("") + _mcap_str("tiltswarm")))
         if metadata:
-            self._add_metadata("tiltswarm", {k: str(v) for k, v in metadata.items()})
-
-    # ------------------------------------------------------------------ MCAP records
-    def _write(self, data: bytes) -> None:
-        self._fh.write(data)
-        self._pos += len(data)
-
-    def _add_metadata(self, name: str, data: dict[str, str]) -> None:
-        rec = _mcap_record(_OP_METADATA, _mcap_str(name) + _mcap_map(data))
-        index = struct.pack("<QQ", self._pos, len(rec)) + _mcap_str(name)
-        self._metadata_indexes.append(_mcap_record(_OP_METADATA_INDEX, index))
-        self._write(rec)
+            self._w.add_metadata("tiltswarm", {k: str(v) for k, v in metadata.items()})
 
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
             schema_name, schema = self._topics[topic]
-            sid = len(self._schema_records) + 1
-            data = json.dumps(schema).encode()
-            rec = _mcap_record(
-                _OP_SCHEMA,
-                struct.pack("<H", sid)
-                + _mcap_str(schema_name)
-                + _mcap_str(SCHEMA_ENCODING)
-                + struct.pack("<I", len(data))
-                + data,
-            )
-            self._schema_records.append(rec)
-            self._add_to_chunk(rec)
-            cid = len(self._channel_records) + 1
-            rec = _mcap_record(
-                _OP_CHANNEL,
-                struct.pack("<HH", cid, sid)
-                + _mcap_str(topic)
-                + _mcap_str(MESSAGE_ENCODING)
-                + _mcap_map({}),
-            )
-            self._channel_records.append(rec)
-            self._add_to_chunk(rec)
+            sid = self._w.register_schema(schema_name, SCHEMA_ENCODING, json.dumps(schema).encode())
+            cid = self._w.register_channel(topic, MESSAGE_ENCODING, sid)
             self._channels[topic] = cid
             self._seq[topic] = 0
         return cid
 
-    def _add_to_chunk(self, rec: bytes) -> None:
-        self._chunk += rec
-        if len(self._chunk) > self._chunk_size:  # as mcap's Writer: the records may split
-            self._finish_chunk()
-
-    def _finish_chunk(self) -> None:
-        if not self._chunk_messages:
-            return
-        import zstandard
-
-        raw = bytes(self._chunk)
-        packed = zstandard.compress(raw)
-        start, end = self._chunk_start, self._chunk_end
-        chunk = _mcap_record(
-            _OP_CHUNK,
-            struct.pack("<QQQI", start, end, len(raw), zlib.crc32(raw))
-            + _mcap_str("zstd")
-            + struct.pack("<Q", len(packed))
-            + packed,
-        )
-        chunk_at = self._pos
-        self._write(chunk)
-        index_at = self._pos
-        offsets = []
-        indexes = bytearray()
-        for cid, entries in self._chunk_index.items():
-            offsets.append(struct.pack("<HQ", cid, index_at + len(indexes)))
-            indexes += _mcap_record(
-                _OP_MESSAGE_INDEX,
-                struct.pack(f"<HI{len(entries)}Q", cid, len(entries) * 8, *entries),
-            )
-        self._write(bytes(indexes))
-        self._chunk_indexes.append(
-            _mcap_record(
-                _OP_CHUNK_INDEX,
-                struct.pack("<QQQQI", start, end, chunk_at, len(chunk), len(offsets) * 10)
-                + b"".join(offsets)
-                + struct.pack("<Q", len(indexes))
-                + _mcap_str("zstd")
-                + struct.pack("<QQ", len(packed), len(raw)),
-            )
-        )
-        self._chunk = bytearray()
-        self._chunk_messages = 0
-        self._chunk_start = self._chunk_end = 0
-        self._chunk_index = {}
-
-    # ------------------------------------------------------------------ the interface
     def write(self, topic: str, time_ns: int, record: dict[str, Any]) -> None:
         """Append one message stamped with simulation time ``time_ns``."""
-        cid = self._channels.get(topic)
-        if cid is None:
-            cid = self._channel(topic)
+        cid = self._channel(topic)
         seq = self._seq[topic]
         self._seq[topic] = seq + 1
-        data = orjson.dumps(record)
-        chunk = self._chunk
-        if self._chunk_messages:
-            if time_ns < self._chunk_start:
-                self._chunk_start = time_ns
-        else:
-            self._chunk_start = time_ns
-        if time_ns > self._chunk_end:
-            self._chunk_end = time_ns
-        entries = self._chunk_index.get(cid)
-        if entries is None:
-            entries = self._chunk_index[cid] = []
-        entries += (time_ns, len(chunk))
-        self._chunk_messages += 1
-        chunk += _MESSAGE_HEAD.pack(
-            _OP_MESSAGE, _MESSAGE_HEAD_FIELDS + len(data), cid, seq, time_ns, time_ns
+        self._w.add_message(
+            cid, log_time=time_ns, publish_time=time_ns, sequence=seq, data=orjson.dumps(record)
         )
-        chunk += data
-        if self.messages:
-            if time_ns < self._start_ns:
-                self._start_ns = time_ns
-        else:
-            self._start_ns = time_ns
-        if time_ns > self._end_ns:
-            self._end_ns = time_ns
-        self._counts[cid] = self._counts.get(cid, 0) + 1
         self.messages += 1
-        if len(chunk) > self._chunk_size:
-            self._finish_chunk()
         now = self._clock()
         if now - self._last_flush >= self._flush_interval:
             self.flush()
@@ -384,54 +237,12 @@ class FlightLogWriter:
     def flush(self) -> None:
         """Close the chunk in progress and push it to the file."""
         if not self._closed:
-            self._finish_chunk()
-            self._fh.flush()
+            self._w.flush()
 
     def close(self) -> None:
         if self._closed:
             return
-        self._finish_chunk()
-        self._write(_mcap_record(_OP_DATA_END, struct.pack("<I", 0)))
-        summary_start = self._pos
-        summary = bytearray()
-        groups = []
-
-        def group(opcode: int, records: list[bytes]) -> None:
-            at = len(summary)
-            for rec in records:
-                summary.extend(rec)
-            groups.append((opcode, summary_start + at, len(summary) - at))
-
-        group(_OP_SCHEMA, self._schema_records)
-        group(_OP_CHANNEL, self._channel_records)
-        counts = b"".join(struct.pack("<HQ", c, n) for c, n in self._counts.items())
-        stats = struct.pack(
-            "<QHIIIIQQI",
-            self.messages,
-            len(self._schema_records),
-            len(self._channel_records),
-            0,
-            len(self._metadata_indexes),
-            len(self._chunk_indexes),
-            self._start_ns,
-            self._end_ns,
-            len(counts),
-        )
-        group(_OP_STATISTICS, [_mcap_record(_OP_STATISTICS, stats + counts)])
-        group(_OP_CHUNK_INDEX, self._chunk_indexes)
-        group(_OP_ATTACHMENT_INDEX, [])
-        group(_OP_METADATA_INDEX, self._metadata_indexes)
-        offsets_start = summary_start + len(summary)
-        for opcode, at, length in groups:
-            summary += _mcap_record(_OP_SUMMARY_OFFSET, struct.pack("<BQQ", opcode, at, length))
-        footer_start = summary_start if summary else 0
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", _OP_FOOTER, 20, footer_start, offsets_start), crc)
-        self._write(bytes(summary))
-        self._write(
-            _mcap_record(_OP_FOOTER, struct.pack("<QQI", footer_start, offsets_start, crc))
-            + MCAP_MAGIC
-        )
+        self._w.finish()
         self._fh.close()
         self._closed = True
 
