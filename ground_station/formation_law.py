@@ -72,15 +72,6 @@ class DiscreteController:
     def channels(self) -> int:
         return len(self._parts)
 
-    @property
-    def states(self) -> list[np.ndarray]:
-        """The state of each channel's controller."""
-        out, i = [], 0
-        for Ad, *_ in self._parts:
-            out.append(self._x[i : i + Ad.shape[0]])
-            i += Ad.shape[0]
-        return out
-
     def reset(self) -> None:
         self._x[:] = 0.0
 

@@ -164,9 +164,9 @@ def run_lockstep(
     m = station.mission
     if part is None:
         part = StepClock(m.control_period_s)
-    links = {lk.target: lk.link for lk in station.links.values()}
-    vclock = VehicleClock(links, m.control_period_s, dead, running)
     by_sysid = {lk.target: lk for lk in station.links.values()}
+    links = {s: lk.link for s, lk in by_sysid.items()}
+    vclock = VehicleClock(links, m.control_period_s, dead, running)
     part.hello()
     grant = part.first_grant(FIRST_GRANT_WAIT_S, lambda: None)
     seen_deaths, aborted = 0, False

@@ -334,12 +334,8 @@ class MavLink:
             while m is not None:
                 if isinstance(m, mavlink2.MAVLink_bad_data):
                     self.stats.count_bad(str(m.reason))
-                elif isinstance(m, mavlink2.MAVLink_unknown):
-                    self.stats.count_bad(f"unknown message id {m.get_msgId()}")
                 else:
-                    msgs.append(m)
-                    if not is_clock_marker(m):  # the clock's plumbing is not counted
-                        self.stats.rx_messages += 1
+                    self._take(m, msgs)
                 m = mav.parse_char(b"")
         except Exception as exc:  # pymavlink raises on some corrupt input even when robust
             self.stats.count_bad(f"{type(exc).__name__}: {exc}")
@@ -369,13 +365,17 @@ class MavLink:
                 self.stats.count_bad(f"{type(exc).__name__}: {exc}")
                 continue
             mav.total_packets_received += 1
-            if isinstance(m, mavlink2.MAVLink_unknown):
-                self.stats.count_bad(f"unknown message id {m.get_msgId()}")
-                continue
-            msgs.append(m)
-            if not is_clock_marker(m):  # the clock's plumbing is not counted
-                self.stats.rx_messages += 1
+            self._take(m, msgs)
         return msgs
+
+    def _take(self, m, msgs: list) -> None:
+        """A decoded message: kept and counted, or counted as refused (an unknown id)."""
+        if isinstance(m, mavlink2.MAVLink_unknown):
+            self.stats.count_bad(f"unknown message id {m.get_msgId()}")
+            return
+        msgs.append(m)
+        if not is_clock_marker(m):  # the clock's plumbing is not counted
+            self.stats.rx_messages += 1
 
 
 _V2_MARKER = mavlink2.PROTOCOL_MARKER_V2
