@@ -1,48 +1,21 @@
-"""The ``tiltswarm`` command line.
+"""The ``tiltswarm`` command line: the entry point, on top of every package (nothing imports it).
 
 Subcommands arrive with their issues; each has ``--help``. Bad input exits non-zero with a
-one-line reason on stderr.
+one-line reason on stderr. The vehicle's subcommands (``sitl``, ``demo``) are
+:mod:`sitl.commands`; the rest are here, each handler importing what it runs only when it runs,
+so that a vehicle process starts without the ground station or identification loaded.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from sitl.commands import add_demo_parser, add_sitl_parser, signing_arg, signing_key
 from tiltswarm import __version__
-
-
-class CliError(Exception):
-    """Bad input from the user: reported as one line on stderr, exit status 2."""
-
-
-def _cmd_demo_spiral(args: argparse.Namespace) -> int:
-    from sitl.demos import fly_spiral, format_spiral
-
-    if not args.duration > 0:
-        raise CliError(f"--duration must be positive, got {args.duration}")
-    summary = fly_spiral(
-        args.out, duration_s=args.duration, seed=args.seed, noise=not args.no_noise
-    )
-    print(format_spiral(summary))
-    print(f"wrote {args.out}/spiral.png, spiral_attitude.png, spiral.json")
-    return 0
-
-
-def _cmd_demo_boundary_layer(args: argparse.Namespace) -> int:
-    from sitl.demos import boundary_layer_comparison
-
-    summary = boundary_layer_comparison(args.out)
-    for label, r in summary["runs"].items():
-        print(
-            f"{label:>15}: tilt command variation {r['tilt_variation_rad_s']:.4f} rad/s, "
-            f"rotor {r['rotor_variation_rad_s2']:.2f} rad/s^2"
-        )
-    print(f"wrote {args.out}/boundary_layer.png, boundary_layer.json")
-    return 0
+from tiltswarm.usage import CliError, usage
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
@@ -212,38 +185,6 @@ def _load_mission(path, links=()):
     return m
 
 
-def _signing_key(args: argparse.Namespace) -> bytes | None:
-    """``--signing-key HEX``, else the ``TILTSWARM_SIGNING_KEY`` environment variable (which
-    keeps the secret off command lines: ``tiltswarm up`` hands it to its vehicles that way)."""
-    import os
-
-    from sitl.launch import SIGNING_KEY_ENV
-
-    text = args.signing_key
-    what = "--signing-key"
-    if text is None and os.environ.get(SIGNING_KEY_ENV):
-        text, what = os.environ[SIGNING_KEY_ENV], SIGNING_KEY_ENV
-    if text is None:
-        return None
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        raise CliError(f"{what}: not a hexadecimal string") from None
-    if len(key) != 32:
-        raise CliError(f"{what}: need 32 bytes (64 hex digits), got {len(key)}")
-    return key
-
-
-def _signing_arg(p: argparse.ArgumentParser) -> None:
-    from sitl.launch import SIGNING_KEY_ENV
-
-    p.add_argument(
-        "--signing-key",
-        metavar="HEX",
-        help=f"MAVLink 2 signing secret (32 bytes; default: ${SIGNING_KEY_ENV})",
-    )
-
-
 def _link_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--link",
@@ -269,7 +210,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     parse_clock(args.clock)
     auth = _zenoh_auth(args)
     mission = _load_mission(args.mission, args.link)
-    key = _signing_key(args)
+    key = signing_key(args)
     from ground_station.progress import Progress
     from ground_station.up import LOG_FIGURES
 
@@ -322,7 +263,7 @@ def _cmd_gs(args: argparse.Namespace) -> int:
         agents,
         supervise=not args.no_supervisor,
         log_path=Path(args.log) / "gs.mcap" if args.log else None,
-        signing_key=_signing_key(args),
+        signing_key=signing_key(args),
     )
     import signal
     import threading
@@ -393,67 +334,6 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
-    try:
-        vals = tuple(float(x) for x in text.split(","))
-    except ValueError:
-        raise CliError(f"{what} {text!r}: expected {' or '.join(map(str, n))} numbers") from None
-    if len(vals) not in n or not all(math.isfinite(v) for v in vals):
-        raise CliError(f"{what} {text!r}: expected {' or '.join(map(str, n))} finite numbers")
-    return vals
-
-
-def _sitl_config(args: argparse.Namespace):
-    from sitl.process import FaultSpec, VehicleConfig, parse_clock
-
-    if not 1 <= args.sysid <= 255:
-        raise CliError(f"--sysid {args.sysid}: must be 1..255")
-    urls = args.mavlink or [f"udpin:127.0.0.1:{14540 + args.sysid}"]
-    parse_clock(args.clock)
-    home = _floats(args.home, (3,), "--home")
-    if not (-90 <= home[0] <= 90 and -180 <= home[1] <= 180):
-        raise CliError(f"--home {args.home!r}: latitude or longitude out of range")
-    start = _floats(args.start, (2, 3), "--start")
-    start = (start[0], start[1], start[2] if len(start) == 3 else 0.0)
-    key = _signing_key(args)
-    params = {}
-    for item in args.param:
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise CliError(f"--param {item!r}: expected NAME=VALUE")
-        try:
-            params[name.strip()] = float(value)
-        except ValueError:
-            raise CliError(f"--param {item!r}: value is not a number") from None
-    if args.duration is not None and not args.duration > 0:
-        raise CliError(f"--duration must be positive, got {args.duration}")
-    return VehicleConfig(
-        sysid=args.sysid,
-        mavlink_urls=urls,
-        clock=args.clock,
-        log_dir=None if args.no_log else Path(args.log),
-        home=home,
-        start_ned=start,
-        start_yaw_rad=math.radians(args.yaw_deg),
-        seed=args.seed,
-        signing_key=key,
-        params=params,
-        faults=[FaultSpec.parse(f) for f in args.fault],
-        duration_s=args.duration if args.duration is not None else math.inf,
-    )
-
-
-def _cmd_sitl(args: argparse.Namespace) -> int:
-    import os
-
-    # before numpy loads: a vehicle's matrices are 6x6, and OpenBLAS's thread pool only costs
-    # start-up (about 0.1 s of CPU a process, which 30 vehicles started at once feel)
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    from sitl.process import main as sitl_main
-
-    return sitl_main(_sitl_config(args))
-
-
 def _zenoh_endpoint_args(p: argparse.ArgumentParser, purpose: str) -> None:
     for flag, what in (("--zenoh-connect", "to connect to"), ("--zenoh-listen", "to listen on")):
         p.add_argument(
@@ -502,21 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"tiltswarm {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
-    demo = sub.add_parser("demo", help="single-vehicle demonstrations (figures + JSON)")
-    demo_sub = demo.add_subparsers(dest="demo", metavar="DEMO")
-    sp = demo_sub.add_parser("spiral", help="fly the spiral of the paper's Fig. 4-5")
-    sp.add_argument("--out", type=Path, default=Path("out/spiral"), help="output folder")
-    sp.add_argument("--duration", type=float, default=60.0, help="flight time [s]")
-    sp.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
-    sp.add_argument("--no-noise", action="store_true", help="perfect state estimate")
-    sp.set_defaults(func=_cmd_demo_spiral)
-    bl = demo_sub.add_parser(
-        "boundary-layer", help="sgn versus boundary-layer reaching law (chattering figure)"
-    )
-    bl.add_argument("--out", type=Path, default=Path("out/boundary_layer"), help="output folder")
-    bl.set_defaults(func=_cmd_demo_boundary_layer)
-    demo.set_defaults(func=lambda a: _usage(demo))
+    add_demo_parser(sub)
 
     ex = sub.add_parser("excite", help="fly an identification flight and leave its MCAP log")
     ex.add_argument("--sysid", type=int, default=1, help="vehicle system id")
@@ -561,59 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--out", type=Path, default=Path("out/paper"), help="output folder")
     pp.add_argument("--json", type=Path, help="also write the summary JSON (no time series) here")
     pp.set_defaults(func=_cmd_paper)
-
-    st = sub.add_parser(
-        "sitl",
-        help="one simulated vehicle speaking MAVLink 2",
-        description="One software-in-the-loop tricopter: physics, onboard flight software, "
-        "MAVLink 2 links and an MCAP flight log. Faults: KIND[:INSTANCE]@T[:DURATION] with "
-        "KIND rotor, tilt, sensor or link (e.g. rotor:2@10, link@12:3).",
-    )
-    st.add_argument("--sysid", type=int, required=True, help="MAVLink system id (1..255)")
-    st.add_argument(
-        "--mavlink",
-        action="append",
-        metavar="URL",
-        default=[],
-        help="udpin:HOST:PORT or udpout:HOST:PORT (repeatable); "
-        "default udpin:127.0.0.1:<14540+sysid>",
-    )
-    st.add_argument(
-        "--clock",
-        default="realtime",
-        help="realtime | speedup:F | lockstep (lockstep: the vehicle steps when its ground "
-        "station, sysid 255, grants a step over MAVLink)",
-    )
-    st.add_argument("--log", default="logs", metavar="DIR", help="flight-log folder")
-    st.add_argument("--no-log", action="store_true", help="write no flight log")
-    st.add_argument(
-        "--home",
-        default="47.397742,8.545594,488.0",
-        metavar="LAT,LON,ALT",
-        help="home (origin of local NED) in degrees and metres AMSL",
-    )
-    st.add_argument(
-        "--start", default="0,0", metavar="N,E[,D]", help="start position in the home frame [m]"
-    )
-    st.add_argument("--yaw-deg", type=float, default=0.0, help="start heading [deg]")
-    st.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
-    _signing_arg(st)
-    st.add_argument(
-        "--param",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="set a parameter at start (SIM_, SENS_ or vehicle; repeatable)",
-    )
-    st.add_argument(
-        "--fault",
-        action="append",
-        default=[],
-        metavar="SPEC",
-        help="schedule a fault, e.g. rotor:2@10 (repeatable)",
-    )
-    st.add_argument("--duration", type=float, help="stop after this much simulation time [s]")
-    st.set_defaults(func=_cmd_sitl)
+    add_sitl_parser(sub)
 
     upp = sub.add_parser(
         "up",
@@ -632,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     _quiet_arg(upp)
     _zenoh_auth_arg(upp)
     _link_arg(upp)
-    _signing_arg(upp)
+    signing_arg(upp)
     upp.set_defaults(func=_cmd_up)
 
     gsp = sub.add_parser(
@@ -651,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     gsp.add_argument("--summary-json", metavar="FILE", help="write the summary as JSON")
     _quiet_arg(gsp)
     _link_arg(gsp)
-    _signing_arg(gsp)
+    signing_arg(gsp)
     gsp.set_defaults(func=_cmd_gs)
 
     an = sub.add_parser(
@@ -681,16 +495,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _usage(parser: argparse.ArgumentParser) -> int:
-    parser.print_help(sys.stderr)
-    return 2
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not hasattr(args, "func"):
-        return _usage(parser)
+        return usage(parser)
     try:
         return int(args.func(args))
     except CliError as exc:
