@@ -289,6 +289,12 @@ def _cmd_gs(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_router(args: argparse.Namespace) -> int:
+    from tiltswarm.zenoh_router import run_router
+
+    return run_router(args.listen, args.connect, _zenoh_auth(args))
+
+
 def _cmd_analyze(args: argparse.Namespace) -> int:
     import json
     from dataclasses import replace
@@ -334,10 +340,12 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _zenoh_endpoint_args(p: argparse.ArgumentParser, purpose: str) -> None:
-    for flag, what in (("--zenoh-connect", "to connect to"), ("--zenoh-listen", "to listen on")):
+def _zenoh_endpoint_args(
+    p: argparse.ArgumentParser, purpose: str, prefix: str = "--zenoh-"
+) -> None:
+    for flag, what in (("connect", "to connect to"), ("listen", "to listen on")):
         p.add_argument(
-            flag,
+            prefix + flag,
             action="append",
             default=[],
             metavar="ENDPOINT",
@@ -467,6 +475,18 @@ def build_parser() -> argparse.ArgumentParser:
     _link_arg(gsp)
     signing_arg(gsp)
     gsp.set_defaults(func=_cmd_gs)
+
+    rtp = sub.add_parser(
+        "router",
+        help="a zenoh router for one host of a swarm that spans hosts (docs/multihost.md)",
+        description="A zenoh router-mode session: the processes of this host attach to it "
+        "(--zenoh-mode client --zenoh-connect), it links to the other hosts' routers. "
+        "Multicast scouting off, the tiltswarm lease, zenoh auth as everywhere. Prints one "
+        "line when up; runs until SIGINT / SIGTERM. Listens on tcp/0.0.0.0:7447 when no "
+        "--listen is given.",
+    )
+    _zenoh_endpoint_args(rtp, " (repeatable)", prefix="--")
+    rtp.set_defaults(func=_cmd_router)
 
     an = sub.add_parser(
         "analyze",

@@ -1,9 +1,17 @@
-"""Zenoh sessions the way tiltswarm opens them: peer mode, explicit endpoints, no multicast.
+"""Zenoh sessions the way tiltswarm opens them: explicit endpoints, no multicast, a short lease.
 
 Endpoints are zenoh locators such as ``tcp/127.0.0.1:7447``. Peers find each other only
 through the endpoints they are given (``connect``) or offer (``listen``); multicast scouting is
-off so that a test or a swarm never picks up a stranger on the LAN. To go through a zenoh
-router instead, give the router's endpoint as ``connect`` and ``mode="client"``.
+off so that a test or a swarm never picks up a stranger on the LAN.
+
+Modes: ``peer`` (the default, one machine: processes linked directly over loopback);
+``router`` (``tiltswarm router``, one per host when the swarm spans hosts: it listens for the
+processes of its host and links to the other hosts' routers, ``docs/multihost.md``);
+``client`` (a process attached to its host's router: ``connect=[router endpoint]``).
+
+Every session tiltswarm opens announces the lease :data:`LEASE_MS` (zenoh's default is 10 s),
+so a process that is alive but frozen, or cut off with its TCP link still open, is dropped by
+the others - and its liveliness tokens deleted - within that lease.
 
 Access control (:class:`ZenohAuth`, ``--zenoh-auth FILE``): zenoh's user/password
 authentication, ``transport/auth/usrpwd/{user,password,dictionary_file}``. A session with it
@@ -17,12 +25,34 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 #: Environment variable naming the credentials file when ``--zenoh-auth`` is not given.
 AUTH_ENV = "TILTSWARM_ZENOH_AUTH"
+
+MODES = ("peer", "client", "router")
+
+#: Link lease [ms] every tiltswarm session announces (``transport/link/tx/lease``; zenoh's
+#: default is 10000). Zenoh closes a link when nothing arrived on it for the lease its *sender*
+#: announced (measured: a frozen process announcing 800 ms is dropped in 0.7 s by a peer on the
+#: default lease; the reverse takes the 10 s), and closing the link deletes the liveliness tokens
+#: that came over it. A frozen (SIGSTOP) or silently partitioned ground-station node - its TCP
+#: socket open, nothing sent - is therefore seen lost within this lease instead of 10 s: between
+#: ``LEASE_MS - LEASE_MS / KEEP_ALIVES_PER_LEASE`` and ``LEASE_MS`` after it froze, well inside
+#: the 1 s issue 14 asks for (``bench/reliability.py --frozen``). Why not shorter: a live link is
+#: dropped by mistake only when its sender's keep-alives stop for ``LEASE_MS - LEASE_MS /
+#: KEEP_ALIVES_PER_LEASE`` = 600 ms. Keep-alives come from zenoh's own Rust threads (no GIL),
+#: so that takes a process starved of CPU for 0.6 s or a TCP retransmission stall longer than
+#: 0.4 s, which a loaded 2-core machine and a LAN do not reach (measured with CPU burners
+#: beside it: no live token lost); a lossy long-haul link may need a longer lease.
+LEASE_MS = 800
+#: Keep-alive messages per lease when no data flows (``transport/link/tx/keep_alive``, zenoh's
+#: default 4: one every 200 ms here; zenoh's note cites ITU-T G.8013/Y.1731, a link failed after
+#: 3.5 missed intervals).
+KEEP_ALIVES_PER_LEASE = 4
 
 
 @dataclass(frozen=True)
@@ -131,23 +161,30 @@ def session_config(
     extra_json5: dict[str, str] | None = None,
     auth: ZenohAuth | None = None,
 ):
-    """A ``zenoh.Config`` for the given endpoints (``extra_json5``: more ``key -> json5``;
-    ``auth``: user/password authentication, none by default)."""
+    """A ``zenoh.Config`` for the given endpoints and mode (``peer``, ``client`` or ``router``)
+    with the lease :data:`LEASE_MS` and multicast scouting off (``extra_json5``: more ``key ->
+    json5``; ``auth``: user/password authentication, none by default). A router gets the same
+    lease and authentication as every other session, so a process frozen behind it is dropped
+    as fast and a stranger is refused by it as by a peer."""
     import zenoh
 
-    if mode not in ("peer", "client"):
-        raise ValueError(f"zenoh mode {mode!r}: expected peer or client")
+    if mode not in MODES:
+        raise ValueError(f"zenoh mode {mode!r}: expected {', '.join(MODES)}")
     for ep in (*listen, *connect):
         if "/" not in ep:
             raise ValueError(
                 f"zenoh endpoint {ep!r}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447"
             )
+    if mode == "client" and not connect:
+        raise ValueError("zenoh client mode: give the router's endpoint to connect to")
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/gossip/enabled", "true")
+    c.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
+    c.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVES_PER_LEASE))
     if auth is not None:
         # zenoh reports a bad dictionary only when the session opens, and less clearly
         _credential_lines(Path(auth.dictionary_file), "zenoh dictionary_file")
@@ -158,12 +195,40 @@ def session_config(
     return c
 
 
+def zenoh_error_text(exc: BaseException) -> str:
+    """A zenoh error on one line without the Rust source locations it carries (``... at
+    /root/.cargo/.../tcp.rs:61.``)."""
+    text = re.sub(r"\s+at\s+\S+\.rs:\d+\.?", "", str(exc))
+    text = re.sub(r"\s+", " ", text).strip().rstrip(".")
+    # zenoh wraps the cause in [...]: drop brackets left unbalanced by the cut
+    if text.count("[") != text.count("]"):
+        text = text.replace("[", "").replace("]", "")
+    return text
+
+
 def open_session(
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
     mode: str = "peer",
     auth: ZenohAuth | None = None,
 ):
+    """``zenoh.open`` of :func:`session_config`. Raises ``ValueError`` with zenoh's reason on
+    one line when the session cannot open (an endpoint zenoh cannot parse or resolve, a listen
+    port in use, no router at a client's endpoint)."""
     import zenoh
 
-    return zenoh.open(session_config(listen, connect, mode, auth=auth))
+    config = session_config(listen, connect, mode, auth=auth)
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        where = ", ".join(
+            part
+            for part in (
+                f"listen {' '.join(listen)}" if listen else "",
+                f"connect {' '.join(connect)}" if connect else "",
+            )
+            if part
+        )
+        raise ValueError(
+            f"zenoh {mode} session ({where or 'no endpoints'}): {zenoh_error_text(exc)}"
+        ) from None
