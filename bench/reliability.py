@@ -71,7 +71,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench._common import write_result
+from bench._common import read_result, write_result
 from ground_station.mission import Mission, default_mission_doc, parse_mission
 from ground_station.station import GroundStation, _AgentSeq
 from ground_station.supervisor import MAV_STATE_ACTIVE, MODE_OFFBOARD, Supervisor
@@ -85,6 +85,8 @@ MISSED = 3
 #: How the supervisor words a MAVLink loss (nothing heard / no HEARTBEAT for the window).
 LINK_REASONS = ("heartbeat", "link silent")
 TARGET_KILL_S = 0.5
+#: A frozen node (SIGSTOP) detected within this [s] (issue 14, point 5).
+TARGET_FROZEN_S = 1.0
 #: A link cut lasts the window plus this [s]: long enough to be declared, no longer.
 CUT_MARGIN_S = 0.25
 ANCHORS = {
@@ -113,8 +115,10 @@ CHILD_ENV = dict(
 
 NODE_CHILD = r"""
 import sys, time
-from tiltswarm.zenoh_util import open_session
-session = open_session(connect=[sys.argv[1]])
+import zenoh
+from tiltswarm.zenoh_util import session_config
+lease = {"transport/link/tx/lease": sys.argv[3]}
+session = zenoh.open(session_config(connect=[sys.argv[1]], extra_json5=lease))
 token = session.liveliness().declare_token(sys.argv[2])
 print("ready", flush=True)
 while True:
@@ -460,13 +464,17 @@ def heartbeat_runs(rate_hz: float, kills: int, silent: int, tmp: Path, seed: int
 
 # ---------------------------------------------------------------------------- liveliness
 class Node:
-    """A child process holding the liveliness token of agent ``agent``."""
+    """A child process holding the liveliness token of agent ``agent``; its session announces
+    the lease ``lease_ms`` (the frozen side's lease is the one that counts). ``on_signal(agent)``
+    runs before every signal sent to it (its token may go from then on)."""
 
-    def __init__(self, agent: int, endpoint: str) -> None:
-        self.agent = agent
+    def __init__(
+        self, agent: int, endpoint: str, lease_ms: int, on_signal: Callable[[int], None]
+    ) -> None:
+        self.agent, self.lease_ms, self.on_signal = agent, lease_ms, on_signal
         self.key = alive_key(DEFAULT_SWARM, agent)
         self.proc = subprocess.Popen(
-            [sys.executable, "-c", NODE_CHILD, endpoint, self.key],
+            [sys.executable, "-c", NODE_CHILD, endpoint, self.key, str(lease_ms)],
             env=CHILD_ENV,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
@@ -474,6 +482,7 @@ class Node:
         )
 
     def signal(self, sig: int) -> float:
+        self.on_signal(self.agent)
         t = time.monotonic()
         with contextlib.suppress(ProcessLookupError):
             os.kill(self.proc.pid, sig)
@@ -482,87 +491,165 @@ class Node:
     def close(self) -> None:
         if self.proc.poll() is None:
             self.signal(signal.SIGKILL)
+            self.signal(signal.SIGCONT)  # a stopped process dies only once continued
         self.proc.wait(10)
 
 
-def liveliness_runs(kills: int, frozen: int, seed: int) -> dict:
-    import zenoh
+class Watcher:
+    """This process's session (listening, the tiltswarm lease) and its liveliness subscriber on
+    ``S/agent/*/alive``, fed to the supervisor of the agent under trial as
+    ``GroundStation._on_alive`` feeds it, every sample stamped with its arrival time. A DELETE
+    of an agent that was not signalled is a live token lost by mistake (``spurious``)."""
 
-    from tiltswarm.zenoh_util import open_session
+    def __init__(self) -> None:
+        import zenoh
 
-    rng = random.Random(seed)
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    session = open_session(listen=[endpoint])
-    lease_ms = float(zenoh.Config().get_json("transport/link/tx/lease"))
-    lock = threading.Lock()
-    seen: dict[int, list[tuple[bool, float]]] = {}
-    current: dict[int, Supervisor] = {}
+        from tiltswarm.zenoh_util import open_session
 
-    def on_alive(sample) -> None:  # as GroundStation._on_alive, with the arrival time
-        t = time.monotonic()
-        agent = agent_of_key(str(sample.key_expr))
-        alive = sample.kind == zenoh.SampleKind.PUT
-        with lock:
-            seen.setdefault(agent, []).append((alive, t))
-            sup = current.get(agent)
-        if sup is not None:
-            sup.liveliness(agent, alive)
+        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.session = open_session(listen=[self.endpoint])
+        self.lock = threading.Lock()
+        self.seen: dict[int, list[tuple[bool, float]]] = {}
+        self.current: dict[int, Supervisor] = {}
+        self.signalled: set[int] = set()
+        self.spurious: list[int] = []
+        put = zenoh.SampleKind.PUT
 
-    sub = session.liveliness().declare_subscriber(
-        f"{DEFAULT_SWARM}/agent/*/alive", on_alive, history=True
-    )
-    agents = iter(range(1, 255))
-    pool = Pool(lambda: Node(next(agents), endpoint), ahead=2)
+        def on_alive(sample) -> None:
+            t = time.monotonic()
+            agent = agent_of_key(str(sample.key_expr))
+            alive = sample.kind == put
+            with self.lock:
+                self.seen.setdefault(agent, []).append((alive, t))
+                if not alive and agent not in self.signalled:
+                    self.spurious.append(agent)
+                sup = self.current.get(agent)
+            if sup is not None:
+                sup.liveliness(agent, alive)
 
-    def trial(sig: int, timeout_s: float) -> dict:
+        self.sub = self.session.liveliness().declare_subscriber(
+            f"{DEFAULT_SWARM}/agent/*/alive", on_alive, history=True
+        )
+
+    def wait_alive(self, node: Node, timeout_s: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not any(alive for alive, _ in self.seen.get(node.agent, [])):
+            if time.monotonic() > deadline or node.proc.poll() is not None:
+                raise RuntimeError(f"liveliness token of agent {node.agent} never seen")
+            time.sleep(0.005)
+
+    def trial(self, pool: Pool, sig: int, timeout_s: float, rng: random.Random) -> dict:
+        """Signal the next node of ``pool`` at a random phase of a control period and measure
+        to its DELETE and to the supervisor declaring it lost."""
         node = pool.take()
         a = node.agent
         try:
-            deadline = time.monotonic() + 30.0
-            while not any(alive for alive, _ in seen.get(a, [])):
-                if time.monotonic() > deadline or node.proc.poll() is not None:
-                    raise RuntimeError(f"liveliness token of agent {a} never seen")
-                time.sleep(0.005)
+            self.wait_alive(node)
             sup = new_supervisor(lone_mission(a, 0.2, 100))  # window 500 s: the token decides
             sup.heartbeat(a, time.monotonic(), MAV_STATE_ACTIVE, MODE_OFFBOARD)
-            with lock:
-                current[a] = sup
+            with self.lock:
+                self.current[a] = sup
             loop = Loop(sup, {})
             rec = {}
-            t_kill_at = time.monotonic() + rng.uniform(0.05, 0.05 + loop.period_s)
+            t_hit_at = time.monotonic() + rng.uniform(0.05, 0.05 + loop.period_s)
 
             def hit() -> None:
                 rec["t"] = node.signal(sig)
 
-            if not loop.run(lambda: bool(sup.losses), timeout_s, (lambda: t_kill_at, hit)):
+            if not loop.run(lambda: bool(sup.losses), timeout_s, (lambda: t_hit_at, hit)):
                 raise RuntimeError(f"liveliness of agent {a}: no loss within {timeout_s} s")
             loss = sup.losses[0]
             if "t" not in rec or not loss.reason.startswith("liveliness"):
                 raise RuntimeError(f"agent {a} lost before the signal ({loss.reason})")
-            with lock:
-                t_del = next(t for alive, t in seen[a] if not alive)
+            with self.lock:
+                t_del = next(t for alive, t in self.seen[a] if not alive)
             return {"latency_s": loss.t_detected_s - rec["t"], "delete_s": t_del - rec["t"]}
         finally:
             node.close()
-            with lock:
-                current.pop(a, None)
+            with self.lock:
+                self.current.pop(a, None)
 
+    def node(self, agent: int, lease_ms: int) -> Node:
+        """A node process connecting to this session; its token may go once it is signalled."""
+        return Node(agent, self.endpoint, lease_ms, self._signalled)
+
+    def _signalled(self, agent: int) -> None:
+        with self.lock:
+            self.signalled.add(agent)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+def liveliness_runs(w: Watcher, agents, kills: int, seed: int) -> dict:
+    """Node processes killed (SIGKILL): their kernel closes the TCP link."""
+    from tiltswarm.zenoh_util import LEASE_MS
+
+    rng = random.Random(seed)
+    pool = Pool(lambda: w.node(next(agents), LEASE_MS), ahead=2)
     try:
-        rows = [trial(signal.SIGKILL, 10.0) for _ in range(kills)]
-        pool.ahead = min(pool.ahead, frozen)
-        stopped = [trial(signal.SIGSTOP, 3 * lease_ms / 1e3 + 10.0) for _ in range(frozen)]
-        pool.ahead = 0
+        rows = [w.trial(pool, signal.SIGKILL, 10.0, rng) for _ in range(kills)]
     finally:
         pool.close()
-        sub.undeclare()
-        session.close()
-    out = {
+    return {
         "kill": stats([r["latency_s"] for r in rows]),
         "delete_arrival": stats([r["delete_s"] for r in rows]),
-        "lease_s": lease_ms / 1e3,
     }
-    if stopped:
-        out["frozen"] = stats([r["latency_s"] for r in stopped])
+
+
+def frozen_runs(
+    w: Watcher, agents, frozen: int, reference: int, soak_s: float, burners: int, seed: int
+) -> dict:
+    """Node processes frozen (SIGSTOP: socket open, nothing sent) with the tiltswarm lease and,
+    for reference, with zenoh's default lease; then ``soak_s`` of live nodes holding their
+    tokens. All of it beside ``burners`` busy loops per core: a live token that vanishes is
+    counted (``spurious_losses``)."""
+    import zenoh
+
+    from bench.lockstep_stress import Burners
+    from tiltswarm.zenoh_util import KEEP_ALIVES_PER_LEASE, LEASE_MS
+
+    default_ms = int(zenoh.Config().get_json("transport/link/tx/lease"))
+    rng = random.Random(seed)
+    out: dict = {"lease_s": LEASE_MS / 1e3, "keep_alive": KEEP_ALIVES_PER_LEASE}
+    with Burners(burners, False, seed) as load:
+        out["load"] = load.describe if burners else "none"
+        n_spurious = len(w.spurious)
+        pool = Pool(lambda: w.node(next(agents), LEASE_MS), ahead=min(2, frozen))
+        try:
+            rows = [
+                w.trial(pool, signal.SIGSTOP, 3 * LEASE_MS / 1e3 + 10.0, rng) for _ in range(frozen)
+            ]
+        finally:
+            pool.close()
+        out["tiltswarm_lease"] = stats([r["latency_s"] for r in rows])
+        out["tiltswarm_lease"]["delete_arrival"] = stats([r["delete_s"] for r in rows])
+        pool = Pool(lambda: w.node(next(agents), default_ms), ahead=min(1, reference))
+        try:
+            ref = [
+                w.trial(pool, signal.SIGSTOP, 3 * default_ms / 1e3 + 10.0, rng)
+                for _ in range(reference)
+            ]
+        finally:
+            pool.close()
+        out["zenoh_default_lease"] = {
+            "lease_s": default_ms / 1e3,
+            **stats([r["latency_s"] for r in ref]),
+        }
+        soak = [w.node(next(agents), LEASE_MS) for _ in range(4)]
+        try:
+            for node in soak:
+                w.wait_alive(node)
+            t_end = time.monotonic() + soak_s
+            while time.monotonic() < t_end:
+                time.sleep(0.1)
+        finally:
+            for node in soak:
+                node.close()
+        out["soak"] = {"nodes": len(soak), "duration_s": soak_s}
+        with w.lock:
+            out["spurious_losses"] = len(w.spurious) - n_spurious
     return out
 
 
@@ -594,8 +681,9 @@ def fmt(s: dict | None, digits: int = 3) -> str:
     return f"{s['median_s']:.{digits}f} / {s['max_s']:.{digits}f}"
 
 
-def table(metrics: dict, rates: list[float], control_s: float) -> str:
+def table(metrics: dict, control_s: float) -> str:
     rows = [("method", "window", "kill -9: median / max", "silent link: median / max", "n")]
+    rates = sorted(m["rate_hz"] for k, m in metrics.items() if k.startswith("heartbeat_"))
     for r in rates:
         m = metrics[key_of(r)]
         rows.append(
@@ -607,29 +695,45 @@ def table(metrics: dict, rates: list[float], control_s: float) -> str:
                 f"{m['kill']['n']} / {m.get('silent_link', {}).get('n', 0)}",
             )
         )
-    lv = metrics["liveliness"]
-    rows.append(
-        (
-            "zenoh liveliness, node process killed (TCP closed) -> Supervisor",
-            "-",
-            fmt(lv["kill"]) + " s",
-            "-",
-            f"{lv['kill']['n']}",
-        )
-    )
-    rows.append(
-        ("  the same, DELETE arrival alone", "-", fmt(lv["delete_arrival"], 4) + " s", "-", "")
-    )
-    if "frozen" in lv:
+    lv = metrics.get("liveliness")
+    if lv:
         rows.append(
             (
-                "zenoh liveliness, node frozen (SIGSTOP, socket open)",
-                f"lease {lv['lease_s']:g} s",
+                "zenoh liveliness, node process killed (TCP closed) -> Supervisor",
                 "-",
-                fmt(lv["frozen"], 2) + " s",
-                f"{lv['frozen']['n']}",
+                fmt(lv["kill"]) + " s",
+                "-",
+                f"{lv['kill']['n']}",
             )
         )
+        rows.append(
+            ("  the same, DELETE arrival alone", "-", fmt(lv["delete_arrival"], 4) + " s", "-", "")
+        )
+    fr = metrics.get("frozen")
+    if fr:
+        ts, ref = fr["tiltswarm_lease"], fr["zenoh_default_lease"]
+        rows.append(
+            (
+                f"zenoh liveliness, node frozen (SIGSTOP, socket open) -> Supervisor, {fr['load']}",
+                f"lease {fr['lease_s']:g} s",
+                "-",
+                fmt(ts, 3) + " s",
+                f"{ts['n']}",
+            )
+        )
+        rows.append(
+            ("  the same, DELETE arrival alone", "", "-", fmt(ts["delete_arrival"], 3) + " s", "")
+        )
+        if ref.get("n"):
+            rows.append(
+                (
+                    "  reference: zenoh's default lease",
+                    f"lease {ref['lease_s']:g} s",
+                    "-",
+                    fmt(ref, 2) + " s",
+                    f"{ref['n']}",
+                )
+            )
     for a in ANCHORS.values():
         w = f"{a['window_s']:g} s"
         rows.append((a["what"] + " (fixed, cited)", w, f"<= {w}", f"<= {w}", ""))
@@ -638,15 +742,26 @@ def table(metrics: dict, rates: list[float], control_s: float) -> str:
     lines.insert(1, "  ".join("-" * w for w in widths))
     t = metrics["targets_met"]
     lines.append("")
-    lines.append(
-        f"target kill -9 detected <= {TARGET_KILL_S} s (max): "
-        + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in t["kill_le_0_5_s"].items())
-    )
-    lines.append(
-        f"target silent link <= {MISSED} missed heartbeats + one control period "
-        f"({control_s * 1e3:.0f} ms) (max): "
-        + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in t["silent_le_3_missed"].items())
-    )
+    if t["kill_le_0_5_s"]:
+        lines.append(
+            f"target kill -9 detected <= {TARGET_KILL_S} s (max): "
+            + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in t["kill_le_0_5_s"].items())
+        )
+    if t["silent_le_3_missed"]:
+        lines.append(
+            f"target silent link <= {MISSED} missed heartbeats + one control period "
+            f"({control_s * 1e3:.0f} ms) (max): "
+            + ", ".join(
+                f"{k} {'met' if v else 'NOT met'}" for k, v in t["silent_le_3_missed"].items()
+            )
+        )
+    if "frozen_le_1_s" in t:
+        lines.append(
+            f"target frozen node detected <= {TARGET_FROZEN_S:g} s (max), no live token lost: "
+            + ("met" if t["frozen_le_1_s"] else "NOT met")
+            + f" ({fr['spurious_losses']} live tokens lost during the part, "
+            f"{fr['soak']['nodes']} nodes held {fr['soak']['duration_s']:g} s beside the load)"
+        )
     return "\n".join(lines)
 
 
@@ -654,54 +769,115 @@ def key_of(rate_hz: float) -> str:
     return f"heartbeat_{rate_hz:g}hz"
 
 
+PARTS = ("heartbeat", "liveliness", "frozen")
+
+
+def targets(metrics: dict, control_s: float) -> dict:
+    hb = {k: m for k, m in metrics.items() if k.startswith("heartbeat_")}
+    out: dict = {
+        "kill_le_0_5_s": {k: m["kill"]["max_s"] <= TARGET_KILL_S for k, m in hb.items()},
+        "silent_le_3_missed": {
+            k: m["silent_link"]["max_s"] <= MISSED / m["rate_hz"] + control_s
+            for k, m in hb.items()
+            if "silent_link" in m
+        },
+    }
+    if "liveliness" in metrics:
+        out["kill_le_0_5_s"]["liveliness"] = metrics["liveliness"]["kill"]["max_s"] <= TARGET_KILL_S
+    if "frozen" in metrics:
+        fr = metrics["frozen"]
+        out["frozen_le_1_s"] = (
+            fr["tiltswarm_lease"]["max_s"] <= TARGET_FROZEN_S and fr["spurious_losses"] == 0
+        )
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument(
+        "--parts",
+        default=",".join(PARTS),
+        help=f"which parts to run, comma-separated ({', '.join(PARTS)}); the stored figures of "
+        "the others are kept in the JSON",
+    )
     ap.add_argument("--kills", type=int, default=20, help="kills (and link cuts) per method")
     ap.add_argument("--rates", default="1,5,10", help="HEARTBEAT rates [Hz]")
     ap.add_argument("--silent", type=int, default=None, help="link cuts per rate (default --kills)")
-    ap.add_argument("--frozen", type=int, default=3, help="SIGSTOPped zenoh nodes (lease expiry)")
+    ap.add_argument("--frozen", type=int, default=10, help="SIGSTOPped nodes, tiltswarm lease")
+    ap.add_argument(
+        "--frozen-reference", type=int, default=1, help="SIGSTOPped nodes, zenoh's default lease"
+    )
+    ap.add_argument(
+        "--soak", type=float, default=20.0, help="live nodes held this long beside the load [s]"
+    )
+    ap.add_argument(
+        "--burners", type=int, default=1, help="busy loops per core during the frozen part"
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-write", action="store_true", help="print only, no results JSON")
     args = ap.parse_args()
+    parts = [p for p in args.parts.split(",") if p]
+    if not parts or set(parts) - set(PARTS):
+        ap.error(f"--parts: a comma-separated choice of {', '.join(PARTS)}")
     if not 1 <= args.kills <= 200:
         ap.error("--kills: 1..200")
+    if args.frozen < 1 or args.frozen_reference < 0 or args.soak < 0 or args.burners < 0:
+        ap.error("--frozen >= 1, --frozen-reference, --soak and --burners >= 0")
     silent = args.kills if args.silent is None else args.silent
     rates = [float(x) for x in args.rates.split(",")]
     t_wall = time.monotonic()
     Gate.load()
     control_s = lone_mission(1, 10.0, MISSED).control_period_s
-    metrics: dict = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for k, r in enumerate(rates):
-            t = time.monotonic()
-            m = metrics[key_of(r)] = heartbeat_runs(r, args.kills, silent, Path(tmp), args.seed + k)
-            print(
-                f"HEARTBEAT {r:g} Hz: kill {fmt(m['kill'])} s, silent link "
-                f"{fmt(m.get('silent_link'))} s ({time.monotonic() - t:.0f} s)",
-                flush=True,
-            )
-    t = time.monotonic()
-    metrics["liveliness"] = liveliness_runs(args.kills, args.frozen, args.seed + 100)
-    print(
-        f"liveliness: kill {fmt(metrics['liveliness']['kill'])} s ({time.monotonic() - t:.0f} s)",
-        flush=True,
-    )
+    stored = read_result("reliability") if parts != list(PARTS) and not args.no_write else None
+    metrics: dict = dict(stored["metrics"]) if stored else {}
+    if "heartbeat" in parts:
+        for k in [k for k in metrics if k.startswith("heartbeat_")]:
+            del metrics[k]
+        with tempfile.TemporaryDirectory() as tmp:
+            for k, r in enumerate(rates):
+                t = time.monotonic()
+                m = heartbeat_runs(r, args.kills, silent, Path(tmp), args.seed + k)
+                metrics[key_of(r)] = m
+                print(
+                    f"HEARTBEAT {r:g} Hz: kill {fmt(m['kill'])} s, silent link "
+                    f"{fmt(m.get('silent_link'))} s ({time.monotonic() - t:.0f} s)",
+                    flush=True,
+                )
+    if "liveliness" in parts or "frozen" in parts:
+        w = Watcher()
+        agents = iter(range(1, 255))
+        try:
+            if "liveliness" in parts:
+                t = time.monotonic()
+                metrics["liveliness"] = lv = liveliness_runs(w, agents, args.kills, args.seed + 100)
+                print(f"liveliness: kill {fmt(lv['kill'])} s ({time.monotonic() - t:.0f} s)")
+            if "frozen" in parts:
+                t = time.monotonic()
+                metrics["frozen"] = fr = frozen_runs(
+                    w,
+                    agents,
+                    args.frozen,
+                    args.frozen_reference,
+                    args.soak,
+                    args.burners,
+                    args.seed + 200,
+                )
+                print(
+                    f"frozen: lease {fr['lease_s']:g} s {fmt(fr['tiltswarm_lease'])} s, "
+                    f"reference lease {fr['zenoh_default_lease']['lease_s']:g} s "
+                    f"{fmt(fr['zenoh_default_lease'], 2)} s, {fr['spurious_losses']} live tokens "
+                    f"lost ({fr['load']}; {time.monotonic() - t:.0f} s)",
+                    flush=True,
+                )
+        finally:
+            w.close()
     metrics["anchors"] = ANCHORS
-    metrics["targets_met"] = {
-        "kill_le_0_5_s": {
-            **{key_of(r): metrics[key_of(r)]["kill"]["max_s"] <= TARGET_KILL_S for r in rates},
-            "liveliness": metrics["liveliness"]["kill"]["max_s"] <= TARGET_KILL_S,
-        },
-        "silent_le_3_missed": {
-            key_of(r): metrics[key_of(r)]["silent_link"]["max_s"] <= MISSED / r + control_s
-            for r in rates
-            if "silent_link" in metrics[key_of(r)]
-        },
-    }
+    metrics["targets_met"] = targets(metrics, control_s)
     metrics["control_period_s"] = control_s
     metrics["wall_s"] = time.monotonic() - t_wall
+    metrics["parts_run"] = parts
     print()
-    print(table(metrics, rates, control_s))
+    print(table(metrics, control_s))
     print(f"\nwall time {metrics['wall_s']:.0f} s")
     if not args.no_write:
         print(f"wrote {write_result('reliability', metrics, vars(args))}")

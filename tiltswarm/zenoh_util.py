@@ -154,6 +154,29 @@ def zenoh_auth_from(path: Path | str | None) -> ZenohAuth | None:
     return None if path is None else load_zenoh_auth(path)
 
 
+#: zenoh link protocols whose address is HOST:PORT
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def check_endpoint(endpoint: str) -> None:
+    """Raise ``ValueError`` unless ``endpoint`` reads as a zenoh endpoint, ``PROTO/ADDRESS``
+    (``HOST:PORT`` for the IP protocols). Checked before the session opens: a router or a peer
+    retries its ``connect`` endpoints in the background instead of failing on them."""
+    proto, sep, rest = endpoint.partition("/")
+    if not sep or not proto or not rest:
+        raise ValueError(
+            f"zenoh endpoint {endpoint!r}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447"
+        )
+    if proto in _IP_PROTOCOLS:
+        address = re.split(r"[?#]", rest, maxsplit=1)[0]
+        host, sep, port = address.rpartition(":")
+        if not sep or not host or not port.isdigit() or int(port) > 65535:
+            raise ValueError(
+                f"zenoh endpoint {endpoint!r}: expected {proto}/HOST:PORT, e.g. "
+                f"{proto}/127.0.0.1:7447"
+            )
+
+
 def session_config(
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
@@ -171,10 +194,7 @@ def session_config(
     if mode not in MODES:
         raise ValueError(f"zenoh mode {mode!r}: expected {', '.join(MODES)}")
     for ep in (*listen, *connect):
-        if "/" not in ep:
-            raise ValueError(
-                f"zenoh endpoint {ep!r}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447"
-            )
+        check_endpoint(ep)
     if mode == "client" and not connect:
         raise ValueError("zenoh client mode: give the router's endpoint to connect to")
     c = zenoh.Config()
