@@ -22,8 +22,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from identification.laguerre import discretize
-from identification.ni_properties import elements
+from tiltswarm.lti import discretize, elements
 
 LAWS = ("printed", "incremental")
 

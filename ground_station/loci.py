@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from identification.ni_properties import PropertyError, _poly_jw_products, _siso_polys, elements
+from tiltswarm.lti import PropertyError, elements, poly_jw_products, siso_polys
 
 
 class GraphError(ValueError):
@@ -96,8 +96,8 @@ def _channel_pairs(K, M, allow_origin: bool = False):
         raise PropertyError(f"K has {len(ks)} channels but M has {len(ms)}")
     out = []
     for j, (k, m) in enumerate(zip(ks, ms, strict=True)):
-        nk, dk = _siso_polys(k)
-        nm, dm = _siso_polys(m)
+        nk, dk = siso_polys(k)
+        nm, dm = siso_polys(m)
         _check_stable(nk, dk, f"k_{j + 1}", False)
         _check_stable(nm, dm, f"m_{j + 1}", allow_origin)
         out.append((np.polymul(nk, nm), np.polymul(dk, dm)))
@@ -107,7 +107,7 @@ def _channel_pairs(K, M, allow_origin: bool = False):
 def negative_crossings(num: np.ndarray, den: np.ndarray) -> list[tuple[float, float]]:
     """``(w, x)`` where ``g = num/den`` crosses the negative real axis at ``x < 0``, ``w >= 0``
     (including ``w = 0`` and ``w = inf`` when the locus ends there on the negative axis)."""
-    Q, _ = _poly_jw_products(num, den)
+    Q, _ = poly_jw_products(num, den)
     out = []
     Qt = np.trim_zeros(Q, "f")
     ws: list[float] = [0.0]
@@ -221,7 +221,7 @@ def loci_general(L_G, KM_at, omega: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------- Section 6
 def in_u_class(delta, n_grid: int = 4000) -> bool:
     """Membership of eq. (36): stable, ``delta(0) > 0`` and phase in ``[-pi, pi/2]`` for w >= 0."""
-    num, den = _siso_polys(delta)
+    num, den = siso_polys(delta)
     _check_stable(num, den, "delta", False)
     if not np.polyval(num, 0.0) / np.polyval(den, 0.0) > 0:
         return False
@@ -241,7 +241,7 @@ def with_uncertainty(M, delta):
         [
             [
                 np.polymul(
-                    *[_siso_polys(m)[0], np.polyadd(_siso_polys(delta)[0], _siso_polys(delta)[1])]
+                    *[siso_polys(m)[0], np.polyadd(siso_polys(delta)[0], siso_polys(delta)[1])]
                 )
                 if i == j
                 else [0]
@@ -251,7 +251,7 @@ def with_uncertainty(M, delta):
         ],
         [
             [
-                np.polymul(_siso_polys(m)[1], _siso_polys(delta)[1]) if i == j else [1]
+                np.polymul(siso_polys(m)[1], siso_polys(delta)[1]) if i == j else [1]
                 for j, m in enumerate(elements(M))
             ]
             for i in range(len(elements(M)))

@@ -8,8 +8,9 @@ Each agent i runs the plant ``M(s)`` (diagonal, m channels) and the law (37)
 Channels are decoupled, so each channel is one LTI system over all agents (vectorized with
 Kronecker products). A run is a list of :class:`Segment` s (topology, gains, reference and
 formation constant within a segment); within a segment the state is advanced by the exact
-zero-order-hold discretization ``expm`` of the closed loop, so the result has no integration
-error at the sample times whatever the stiffness (the paper's gains of 1e7 make it stiff).
+zero-order-hold discretization of the closed loop (:func:`tiltswarm.lti.discretize`), so the
+result has no integration error at the sample times whatever the stiffness (the paper's gains
+of 1e7 make it stiff).
 """
 
 from __future__ import annotations
@@ -17,9 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
-from identification.ni_properties import elements
+from tiltswarm.lti import discretize, elements
 
 
 @dataclass(frozen=True)
@@ -118,12 +118,8 @@ def simulate(K, M, segments: list[Segment], t_end_s: float, dt_s: float = 0.01) 
             if x is None:
                 x = np.zeros(A.shape[0])
             w = np.concatenate([seg.offsets[:, j], [seg.reference[j]]])
-            n = A.shape[0]
-            aug = np.zeros((n + 1, n + 1))
-            aug[:n, :n] = A * dt_s
-            aug[:n, n] = B @ w * dt_s
-            F = expm(aug)
-            Ad, bd = F[:n, :n], F[:n, n]
+            Ad, bd = discretize(A, (B @ w)[:, None], dt_s)  # w held over the segment
+            bd = bd[:, 0]
             k0, k1 = bounds[si], bounds[si + 1]
             tgt = seg.reference[j] + seg.offsets[:, j]
             for k in range(k0, k1 + (1 if si == len(segs) - 1 else 0)):

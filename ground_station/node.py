@@ -35,7 +35,7 @@ def controller_tf(mission: Mission):
     """The mission's diagonal K(s) as one python-control system."""
     import control
 
-    from ground_station.paper_case import diagonal_tf
+    from tiltswarm.lti import diagonal_tf
 
     return diagonal_tf(
         [

@@ -33,7 +33,8 @@ from ground_station.loci import (
     with_uncertainty,
 )
 from ground_station.network_sim import NetworkResponse, Segment, settling, simulate
-from identification.ni_properties import classify, elements
+from identification.ni_properties import classify
+from tiltswarm.lti import diagonal_tf, elements
 
 CHANNELS = ("x", "y", "z", "phi", "theta", "psi")
 M_COEFFS = (  # (b1, b0, a1, a0) of m_j = (b1 s + b0) / (s^2 + a1 s + a0), eq. (28)-(33)
@@ -63,16 +64,6 @@ SWITCH_S = 10.0
 T_END_S = 20.0
 FAULT_AGENT = 3  # agent 4, 0-based
 DELTA = ([1.0], [1.0, 1.0, 1.0])  # 1 / (s^2 + s + 1)
-
-
-def diagonal_tf(gs):
-    import control
-
-    n = len(gs)
-    return control.tf(
-        [[gs[i].num[0][0] if i == j else [0.0] for j in range(n)] for i in range(n)],
-        [[gs[i].den[0][0] if i == j else [1.0] for j in range(n)] for i in range(n)],
-    )
 
 
 def paper_plant():

@@ -15,7 +15,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import expm
+
+from tiltswarm.lti import discretize
 
 
 def laguerre_ss(pole: float, order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -40,16 +41,6 @@ def laguerre_ss(pole: float, order: int) -> tuple[np.ndarray, np.ndarray, np.nda
     B = np.zeros((n, 1))
     B[0, 0] = math.sqrt(2.0 * pole)
     return A, B, C
-
-
-def discretize(A: np.ndarray, B: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact zero-order-hold discretization ``(A_d, B_d)``."""
-    n, m = A.shape[0], B.shape[1]
-    aug = np.zeros((n + m, n + m))
-    aug[:n, :n] = A * dt_s
-    aug[:n, n:] = B * dt_s
-    F = expm(aug)
-    return F[:n, :n], F[:n, n:]
 
 
 def filter_bank(u: np.ndarray, dt_s: float, pole: float, order: int) -> np.ndarray:

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from identification.laguerre import discretize
+from tiltswarm.lti import discretize
 
 
 def regressor(A: np.ndarray, C: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:

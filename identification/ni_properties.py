@@ -32,77 +32,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tiltswarm.lti import PropertyError, elements, poly_jw_products, siso_polys
+
 TOL = 1e-9  # relative tolerance on signs
 
 
-class PropertyError(ValueError):
-    """A system the checks cannot judge (unstable where stability is required, not square,
-    not diagonal, improper)."""
-
-
 # ------------------------------------------------------------------------------- helpers
-def _siso_polys(g) -> tuple[np.ndarray, np.ndarray]:
-    """Numerator and denominator (highest power first) of a SISO system."""
-    import control
-
-    if isinstance(g, control.StateSpace):
-        g = control.ss2tf(g)
-    if not isinstance(g, control.TransferFunction):
-        raise PropertyError(f"expected a python-control system, got {type(g).__name__}")
-    if g.ninputs != 1 or g.noutputs != 1:
-        raise PropertyError("expected a SISO system here")
-    num = np.trim_zeros(np.atleast_1d(np.asarray(g.num[0][0], dtype=float)), "f")
-    den = np.trim_zeros(np.atleast_1d(np.asarray(g.den[0][0], dtype=float)), "f")
-    if den.size == 0:
-        raise PropertyError("denominator is zero")
-    if num.size == 0:
-        num = np.zeros(1)
-    if num.size > den.size:
-        raise PropertyError(
-            f"improper transfer function (numerator degree {num.size - 1} > "
-            f"denominator degree {den.size - 1})"
-        )
-    return num, den
-
-
-def elements(sys) -> list:
-    """The diagonal elements of a square, diagonal MIMO system (a SISO system: itself)."""
-    import control
-
-    if isinstance(sys, control.StateSpace):
-        sys = control.ss2tf(sys)
-    if not isinstance(sys, control.TransferFunction):
-        raise PropertyError(f"expected a python-control system, got {type(sys).__name__}")
-    if sys.ninputs != sys.noutputs:
-        raise PropertyError(f"system is not square ({sys.noutputs} outputs, {sys.ninputs} inputs)")
-    m = sys.ninputs
-    out = []
-    for i in range(m):
-        for j in range(m):
-            if i != j and np.any(np.abs(np.asarray(sys.num[i][j], dtype=float)) > 0):
-                raise PropertyError(f"system is not diagonal (element {i},{j} is not zero)")
-        out.append(control.tf(sys.num[i][i], sys.den[i][i]))
-    return out
-
-
-def _poly_jw_products(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Coefficients (in x = w^2, highest first) of Q and R with
-    ``Im[n(jw) d(-jw)] = w Q(w^2)`` and ``Re[n(jw) d(-jw)] = R(w^2)``."""
-    # p(s) = n(s) d(-s); on s = jw its even part is real, its odd part imaginary
-    d_minus = den * np.array([(-1) ** (len(den) - 1 - k) for k in range(len(den))])
-    p = np.polymul(num, d_minus)[::-1]  # ascending powers of s
-    re = []  # coefficients of w^(2k): s^(2k) = (jw)^(2k) = (-1)^k w^(2k)
-    im = []  # coefficients of w^(2k+1): s^(2k+1) = j (-1)^k w^(2k+1)
-    for k, c in enumerate(p):
-        if k % 2 == 0:
-            re.append(c * (-1) ** (k // 2))
-        else:
-            im.append(c * (-1) ** (k // 2))
-    R = np.array(re[::-1]) if re else np.zeros(1)
-    Q = np.array(im[::-1]) if im else np.zeros(1)
-    return Q, R
-
-
 def _sign_changes(poly: np.ndarray) -> list[float]:
     """Positive frequencies w where the polynomial in x = w^2 has a real positive root."""
     poly = np.trim_zeros(poly, "f")
@@ -174,12 +109,12 @@ def _bands(changes: list[float], sign_at) -> list[tuple[float, float]]:
 
 def siso_properties(g, grid_points: int = 2000) -> SisoProperties:
     """Classify one SISO system by the frequency-domain test (module docstring)."""
-    num, den = _siso_polys(g)
+    num, den = siso_polys(g)
     poles = np.roots(den) if den.size > 1 else np.array([])
     stable = bool(np.all(poles.real < 0))
     if np.any(poles.real > 1e-12):
         raise PropertyError(f"system has poles in the right half-plane: {poles[poles.real > 0]}")
-    Q, R = _poly_jw_products(num, den)
+    Q, R = poly_jw_products(num, den)
     scale_q = max(np.max(np.abs(Q)), 1e-300)
     scale_r = max(np.max(np.abs(R)), 1e-300)
     mags = np.abs(poles[np.abs(poles) > 0]) if poles.size else np.array([1.0])
@@ -338,7 +273,7 @@ def ni_lemma_siso(g) -> NiCertificate:
     """Lemma 1 on a minimal realization of a SISO system."""
     import control
 
-    num, den = _siso_polys(g)
+    num, den = siso_polys(g)
     # cancel common roots first so that the realization is minimal (no slycot needed)
     g_min = control.minreal(control.tf(num, den), verbose=False)
     ss = control.tf2ss(g_min)

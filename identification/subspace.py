@@ -71,7 +71,8 @@ def choose_order(sv: np.ndarray, max_order: int) -> int:
 def _bank_free_responses(n_samples: int, dt_s: float, pole: float, order: int) -> np.ndarray:
     """(order + 1, N): the bank's state response to an impulse, sampled exactly; its rows span
     ``e^(-p t) t^m``, m = 0..order (the bank's A is -p I plus a nilpotent part)."""
-    from identification.laguerre import bank_states, discretize, laguerre_ss
+    from identification.laguerre import bank_states, laguerre_ss
+    from tiltswarm.lti import discretize
 
     A, B, _ = laguerre_ss(pole, order)
     Ad, _ = discretize(A, B, dt_s)

@@ -7,7 +7,7 @@ import pytest
 from ground_station.formation_law import DiscreteController, FormationNode
 from ground_station.loci import laplacian_from_adjacency, pinned_laplacian
 from ground_station.network_sim import Segment, simulate
-from ground_station.paper_case import diagonal_tf
+from tiltswarm.lti import diagonal_tf
 from tiltswarm.swarm_keys import (
     AgentOutput,
     PayloadError,

@@ -33,14 +33,6 @@ FOR_GROUND_STATION = {
 }
 #: Breaches being mended ("module: what it imports"); the test holds them to exactly this list.
 KNOWN = {
-    "ground_station/formation_law.py: identification.laguerre.discretize",
-    "ground_station/formation_law.py: identification.ni_properties.elements",
-    "ground_station/loci.py: identification.ni_properties.PropertyError",
-    "ground_station/loci.py: identification.ni_properties._poly_jw_products",
-    "ground_station/loci.py: identification.ni_properties._siso_polys",
-    "ground_station/loci.py: identification.ni_properties.elements",
-    "ground_station/network_sim.py: identification.ni_properties.elements",
-    "ground_station/paper_case.py: identification.ni_properties.elements",
     "identification/excite.py: ground_station.vehicle_link",
     "identification/excite.py: sitl.launch",
 }

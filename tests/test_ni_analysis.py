@@ -22,7 +22,6 @@ from ground_station.network_sim import Segment, simulate
 from ground_station.paper_case import (
     G_PAPER,
     L_PAPER,
-    diagonal_tf,
     paper_controller,
     paper_plant,
     records,
@@ -36,6 +35,7 @@ from identification.ni_properties import (
     siso_properties,
 )
 from tests.sitl_helpers import tiltswarm_cmd
+from tiltswarm.lti import diagonal_tf
 
 s = control.tf("s")
 

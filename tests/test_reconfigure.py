@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from ground_station.loci import closed_loop_stable, pinned_laplacian
-from ground_station.paper_case import L_PAPER, diagonal_tf
+from ground_station.paper_case import L_PAPER
 from ground_station.reconfigure import components, laplacian_of, reconfigure
+from tiltswarm.lti import diagonal_tf
 
 AGENTS = [1, 2, 3, 4, 5, 6]
 EDGES = [(i + 1, j + 1, 1.0) for i in range(6) for j in range(i + 1, 6) if L_PAPER[i, j] < 0]
