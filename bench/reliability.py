@@ -29,9 +29,14 @@ moment a real :class:`ground_station.supervisor.Supervisor` declares the agent l
   (``history=True``), waits for the PUT, kills the child with SIGKILL and measures until the
   DELETE (``delete_arrival``) and until the supervisor, fed that DELETE as
   ``GroundStation._on_alive`` feeds it, declares the agent lost (``kill``). A killed process's
-  TCP socket is closed by its kernel, so this is zenoh noticing a closed link; a frozen or
-  partitioned node (socket open, nothing sent) is noticed only when the zenoh lease expires
-  (``--frozen N`` measures that with SIGSTOP; ``lease_s`` is the configured lease).
+  TCP socket is closed by its kernel, so this is zenoh noticing a closed link.
+* **zenoh liveliness, frozen** (``--parts frozen``): the same with SIGSTOP (socket open,
+  nothing sent): noticed when the lease the frozen node announced expires. ``--frozen N``
+  nodes on the tiltswarm lease (``tiltswarm.zenoh_util.LEASE_MS``, target <= 1 s) and, as the
+  reference, ``--frozen-reference N`` on zenoh's default lease (10 s), all beside
+  ``--burners`` busy loops per core; then ``--soak`` seconds of four live nodes beside the same
+  load. A live token deleted during the part (a lease expired by mistake) is counted in
+  ``spurious_losses`` and fails the target.
 
 The vehicles sit disarmed on the ground, so the supervisor (:class:`BenchSupervisor`) takes
 their heartbeats with ``mode = OFFBOARD``: only its MAVLink rule (whatever
@@ -47,7 +52,8 @@ MAVSDK declares a system disconnected after 3 s without HEARTBEAT
 ``FS_GCS_TIMEOUT`` defaults to 5 s; PX4's ``COM_DL_LOSS_T`` (GCS connection loss) defaults
 to 10 s (``src/modules/commander/commander_params.yaml``).
 
-    python bench/reliability.py [--kills 20] [--rates 1,5,10] [--frozen 3]
+    python bench/reliability.py [--parts heartbeat,liveliness,frozen] [--kills 20] [--rates 1,5,10]
+        [--frozen 10] [--frozen-reference 1] [--soak 20] [--burners 1]
 """
 
 from __future__ import annotations
@@ -582,20 +588,33 @@ class Watcher:
         self.session.close()
 
 
-def liveliness_runs(w: Watcher, agents, kills: int, seed: int) -> dict:
-    """Node processes killed (SIGKILL): their kernel closes the TCP link."""
+def liveliness_runs(
+    kills: int, frozen: int = 0, seed: int = 0, w: Watcher | None = None, agents=None
+) -> dict:
+    """Node processes killed (SIGKILL): their kernel closes the TCP link. ``frozen`` > 0 adds
+    :func:`frozen_runs` of that many nodes (no reference, no soak, no load) as ``"frozen"``.
+    Without ``w``, a watcher session of its own."""
     from tiltswarm.zenoh_util import LEASE_MS
 
+    own = w is None
+    w = Watcher() if w is None else w
+    agents = iter(range(1, 255)) if agents is None else agents
     rng = random.Random(seed)
     pool = Pool(lambda: w.node(next(agents), LEASE_MS), ahead=2)
     try:
         rows = [w.trial(pool, signal.SIGKILL, 10.0, rng) for _ in range(kills)]
+        pool.close()
+        out = {
+            "kill": stats([r["latency_s"] for r in rows]),
+            "delete_arrival": stats([r["delete_s"] for r in rows]),
+        }
+        if frozen:
+            out["frozen"] = frozen_runs(w, agents, frozen, 0, 0.0, 0, seed + 1)
     finally:
         pool.close()
-    return {
-        "kill": stats([r["latency_s"] for r in rows]),
-        "delete_arrival": stats([r["delete_s"] for r in rows]),
-    }
+        if own:
+            w.close()
+    return out
 
 
 def frozen_runs(
@@ -637,7 +656,7 @@ def frozen_runs(
             "lease_s": default_ms / 1e3,
             **stats([r["latency_s"] for r in ref]),
         }
-        soak = [w.node(next(agents), LEASE_MS) for _ in range(4)]
+        soak = [w.node(next(agents), LEASE_MS) for _ in range(4 if soak_s > 0 else 0)]
         try:
             for node in soak:
                 w.wait_alive(node)
@@ -849,7 +868,9 @@ def main() -> None:
         try:
             if "liveliness" in parts:
                 t = time.monotonic()
-                metrics["liveliness"] = lv = liveliness_runs(w, agents, args.kills, args.seed + 100)
+                metrics["liveliness"] = lv = liveliness_runs(
+                    args.kills, 0, args.seed + 100, w, agents
+                )
                 print(f"liveliness: kill {fmt(lv['kill'])} s ({time.monotonic() - t:.0f} s)")
             if "frozen" in parts:
                 t = time.monotonic()
