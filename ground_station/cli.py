@@ -58,8 +58,9 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 
 
 def _cmd_excite(args: argparse.Namespace) -> int:
+    from ground_station.excite import fly, start_sitl
     from ground_station.vehicle_link import VehicleLink
-    from identification.excite import ExcitationPlan, amplitude_from_text, fly, start_sitl
+    from identification.excite import ExcitationPlan, amplitude_from_text
 
     try:
         amp = amplitude_from_text(args.amplitude) if args.amplitude else None

@@ -32,10 +32,7 @@ FOR_GROUND_STATION = {
     "identification.excite": None,
 }
 #: Breaches being mended ("module: what it imports"); the test holds them to exactly this list.
-KNOWN = {
-    "identification/excite.py: ground_station.vehicle_link",
-    "identification/excite.py: sitl.launch",
-}
+KNOWN: set[str] = set()
 
 
 def modules(package: str) -> list[Path]:
