@@ -38,15 +38,16 @@ from tiltswarm.flightlog import read_flight_log
 
 
 def run(n: int, flight_s: float) -> dict:
-    from ground_station import station as station_mod
+    from ground_station import shard as shard_mod
+    from ground_station.station import Stage
     from ground_station.up import up
 
     mission = parse_mission(ring_mission(n, flight_s, pinned_for(n)), f"ring{n}")
     cpu = {}
-    orig = station_mod.GroundStation._set_stage
+    orig = shard_mod.Shard._set_stage
 
     def timed_stage(self, stage, why=""):  # CPU of this process over the formation flight
-        if stage is station_mod.Stage.FORMATION:
+        if stage is Stage.FORMATION:
             cpu["t0"] = resource.getrusage(resource.RUSAGE_SELF)
             cpu["w0"] = self.now_s
         elif "t0" in cpu and "t1" not in cpu:
@@ -54,16 +55,16 @@ def run(n: int, flight_s: float) -> dict:
             cpu["w1"] = self.now_s
         orig(self, stage, why)
 
-    station_mod.GroundStation._set_stage = timed_stage
+    shard_mod.Shard._set_stage = timed_stage
     captured = {}
-    orig_close = station_mod.GroundStation.close
+    orig_close = shard_mod.Shard.close
 
     def keep(self):
         captured["processing_s"] = list(self.processing_s)
         captured["t0_s"] = self.t0_s
         orig_close(self)
 
-    station_mod.GroundStation.close = keep
+    shard_mod.Shard.close = keep
     try:
         with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
             res = up(mission, "realtime", Path(tmp), seed=0)
@@ -76,8 +77,8 @@ def run(n: int, flight_s: float) -> dict:
                 if len(rx) > 1:
                     rates.append((len(rx) - 1) / (rx[-1].time_s - rx[0].time_s))
     finally:
-        station_mod.GroundStation._set_stage = orig
-        station_mod.GroundStation.close = orig_close
+        shard_mod.Shard._set_stage = orig
+        shard_mod.Shard.close = orig_close
     u0, u1 = cpu["t0"], cpu["t1"]
     busy = (u1.ru_utime - u0.ru_utime) + (u1.ru_stime - u0.ru_stime)
     wall = cpu["w1"] - cpu["w0"]

@@ -6,13 +6,14 @@ moment a real :class:`ground_station.supervisor.Supervisor` declares the agent l
 
 * **heartbeat, kill -9**: a fresh ``tiltswarm sitl`` process per kill (realtime clock,
   ``--no-log``), a ground-station :class:`~ground_station.vehicle_link.VehicleLink` to it, its
-  streams set with ``MAV_CMD_SET_MESSAGE_INTERVAL`` as ``GroundStation._configure`` sets them
+  streams set with ``MAV_CMD_SET_MESSAGE_INTERVAL`` as ``Shard._configure`` sets them
   (HEARTBEAT at the rate, LOCAL_POSITION_NED and ATTITUDE at 50 Hz); the supervisor is built
   from the built-in mission cut down to that one agent with ``[health] heartbeat_rate_hz =
   RATE, missed_heartbeats = 3`` and is driven as ``ground_station.run.run_realtime`` drives the
   station: a tick every control period (20 ms) and, in between, the links polled as soon as a
-  datagram arrives and what came in handed over by the real ``GroundStation.observe``, stamped
-  with its arrival time (the supervisor still decides only at ticks, as in ``run_realtime``).
+  datagram arrives and what came in handed over by the real ``Shard.observe`` and the
+  coordinator's ``apply_health``, stamped with its arrival time (the supervisor still decides
+  only at ticks, as in ``run_realtime``).
   The process is killed (SIGKILL) at a uniformly random phase after a heartbeat arrived.
 * **heartbeat, silent link**: the vehicle stays alive but cuts its MAVLink both ways
   (``MAV_CMD_INJECT_FAILURE``, ``FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL``, for window + 0.25 s),
@@ -28,7 +29,7 @@ moment a real :class:`ground_station.supervisor.Supervisor` declares the agent l
   ``tiltswarm/agent/<id>/alive``, as a ground-station node does; this process subscribes
   (``history=True``), waits for the PUT, kills the child with SIGKILL and measures until the
   DELETE (``delete_arrival``) and until the supervisor, fed that DELETE as
-  ``GroundStation._on_alive`` feeds it, declares the agent lost (``kill``). A killed process's
+  ``Coordinator._on_alive`` feeds it, declares the agent lost (``kill``). A killed process's
   TCP socket is closed by its kernel, so this is zenoh noticing a closed link.
 * **zenoh liveliness, frozen** (``--parts frozen``): the same with SIGSTOP (socket open,
   nothing sent): noticed when the lease the frozen node announced expires. ``--frozen N``
@@ -78,8 +79,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import read_result, write_result
+from ground_station.coordinator import apply_health
 from ground_station.mission import Mission, default_mission_doc, parse_mission
-from ground_station.station import GroundStation, _AgentSeq
+from ground_station.shard import Shard, _AgentSeq, health_report
 from ground_station.supervisor import MAV_STATE_ACTIVE, MODE_OFFBOARD, Supervisor
 from ground_station.vehicle_link import VehicleLink
 from sitl.launch import free_tcp_port, free_udp_port, sitl_argv
@@ -174,10 +176,17 @@ def new_supervisor(mission: Mission) -> Supervisor:
 
 
 class StationView:
-    """What ``GroundStation.observe`` reads of its station, and that method itself: the bench
-    hands messages to the supervisor through the ground station's own code path."""
+    """What ``Shard.observe`` reads of its shard, and that method itself, then the shard's
+    health report handed to the supervisor as the coordinator hands it (``apply_health``):
+    the bench feeds the supervisor through the ground station's own code path."""
 
-    observe = GroundStation.observe
+    _observe = Shard.observe
+
+    def observe(self) -> None:
+        self._observe()
+        apply_health(
+            self.supervisor, self._seen, self.links, health_report(self.seq, self.now_s), self.now_s
+        )
 
     def __init__(self, sup: Supervisor, links: dict[int, VehicleLink]) -> None:
         self.supervisor, self.links = sup, links
@@ -189,16 +198,16 @@ class StationView:
             )
             for a, lk in links.items()
         }
-        self._remote: dict = {}  # no zenoh node outputs here
+        self._seen = {a: s.heartbeats_seen for a, s in self.seq.items()}
         self.now_s = 0.0
 
 
 class Loop:
     """A supervisor driven as ``run_realtime`` drives the station: a tick every control period
-    (poll the links, ``GroundStation.observe``, ``update``) and, in between, the links read as
-    soon as a datagram arrives and observed at once, stamped with the arrival time (the
-    ``time.monotonic()`` taken before the poll). ``hooks(now)`` run after every poll, with that
-    stamp."""
+    (poll the links, ``Shard.observe`` and ``apply_health``, ``update``) and, in between, the
+    links read as soon as a datagram arrives and observed at once, stamped with the arrival
+    time (the ``time.monotonic()`` taken before the poll). ``hooks(now)`` run after every
+    poll, with that stamp."""
 
     def __init__(self, sup: Supervisor, links: dict[int, VehicleLink]) -> None:
         self.sup, self.links = sup, links
@@ -286,7 +295,7 @@ class Vehicle:
         except TimeoutError:
             raise RuntimeError(f"sitl on {self.port} silent: {self.stderr()[-400:]}") from None
         period_s = lone_mission(self.sysid, rate_hz, MISSED).control_period_s
-        for mid, iv in (  # the stream rates GroundStation._configure sets
+        for mid, iv in (  # the stream rates Shard._configure sets
             (mav.MAVLINK_MSG_ID_HEARTBEAT, 1e6 / rate_hz),
             (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 * period_s),
             (mav.MAVLINK_MSG_ID_ATTITUDE, 1e6 * period_s),
@@ -504,7 +513,7 @@ class Node:
 class Watcher:
     """This process's session (listening, the tiltswarm lease) and its liveliness subscriber on
     ``S/agent/*/alive``, fed to the supervisor of the agent under trial as
-    ``GroundStation._on_alive`` feeds it, every sample stamped with its arrival time. A DELETE
+    ``Coordinator._on_alive`` feeds it, every sample stamped with its arrival time. A DELETE
     of an agent that was not signalled is a live token lost by mistake (``spurious``)."""
 
     def __init__(self) -> None:

@@ -9,6 +9,7 @@ so that a vehicle process starts without the ground station or identification lo
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -213,7 +214,13 @@ def _cmd_up(args: argparse.Namespace) -> int:
     mission = _load_mission(args.mission, args.link)
     key = signing_key(args)
     from ground_station.progress import Progress
-    from ground_station.up import LOG_FIGURES
+    from ground_station.up import LOG_FIGURES, split_agents
+
+    if args.gs_processes is not None:
+        try:
+            split_agents(list(mission.sysids), args.gs_processes)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
 
     with Progress("quiet" if args.quiet else "auto", clock=args.clock) as progress:
         res = up(
@@ -226,6 +233,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
             zenoh_auth=auth,
             signing_key=key,
             progress=progress,
+            gs_processes=args.gs_processes,
         )
     if not res.summary["completed"]:
         print(f"tiltswarm: mission not completed: {res.summary['failure']}", file=sys.stderr)
@@ -233,59 +241,112 @@ def _cmd_up(args: argparse.Namespace) -> int:
     return 0
 
 
+def _agent_list(text: str, flag: str) -> list[int]:
+    try:
+        out = [int(a) for a in text.split(",")]
+    except ValueError:
+        raise CliError(f"{flag} {text!r}: expected sysids like 1,2,3") from None
+    if len(set(out)) != len(out):
+        raise CliError(f"{flag} {text!r}: an agent named twice")
+    return out
+
+
 def _cmd_gs(args: argparse.Namespace) -> int:
-    from ground_station.design import design
-    from ground_station.run import run_realtime
-    from ground_station.station import GroundStation
-    from ground_station.summary import summarize, table, write_json
-    from tiltswarm.zenoh_util import open_session
-
-    auth = _zenoh_auth(args)
-    mission = _load_mission(args.mission, args.link)
-    agents = None
-    if args.agents:
-        try:
-            agents = [int(a) for a in args.agents.split(",")]
-        except ValueError:
-            raise CliError(f"--agents {args.agents!r}: expected sysids like 1,2,3") from None
-    from ground_station.progress import Progress
-    from ground_station.summary import station_clock
-    from ground_station.up import preflight
-    from tiltswarm.clock_rate import clock_warning
-
-    progress = Progress("quiet" if args.quiet else "auto")
-    d = design(mission)
-    preflight(mission, d, progress.say)
-    session = open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_mode, auth)
-    station = GroundStation(
-        mission,
-        d,
-        session,
-        agents,
-        supervise=not args.no_supervisor,
-        log_path=Path(args.log) / "gs.mcap" if args.log else None,
-        signing_key=signing_key(args),
-    )
     import signal
     import threading
 
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
+    from ground_station.coordinator import Coordinator, CoordinatorError, remote_kill
+    from ground_station.design import design
+    from ground_station.progress import Progress
+    from ground_station.run import run_lockstep, run_realtime
+    from ground_station.shard import Shard, ShardLink
+    from ground_station.summary import station_clock, summarize, table, write_json
+    from ground_station.up import preflight
+    from sitl.process import parse_clock
+    from tiltswarm.clock_rate import clock_warning
+    from tiltswarm.swarm_keys import check_name
+    from tiltswarm.zenoh_util import open_session
+
+    kind, speed = parse_clock(args.clock)
+    auth = _zenoh_auth(args)
+    mission = _load_mission(args.mission, args.link)
+    agents = _agent_list(args.agents, "--agents") if args.agents else None
+    # no role named: the whole station (coordinator and every agent) in this process
+    run_coordinator = args.coordinator or agents is None
+    if agents is None and not args.coordinator:
+        agents = list(mission.sysids)
+    name = args.shard_name or (
+        f"gs-{'-'.join(map(str, agents))}" if agents and len(agents) <= 4 else f"gs-{os.getpid()}"
+    )
     try:
-        run_realtime(station, 1.0, stop.is_set, progress.update)
+        check_name(name, "--shard-name")
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    progress = Progress("quiet" if args.quiet else "auto", clock=args.clock)
+    d = design(mission)
+    preflight(mission, d, progress.say)
+    lockstep = kind == "lockstep"
+    session = open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_mode, auth)
+    coordinator = shard = link = None
+    try:
+        if run_coordinator:
+            try:
+                coordinator = Coordinator(
+                    mission,
+                    d,
+                    session,
+                    log_path=Path(args.log) / "gs.mcap" if args.log else None,
+                    lockstep=lockstep,
+                )
+            except CoordinatorError as exc:
+                raise CliError(str(exc)) from None
+        if agents:
+            try:
+                shard = Shard(
+                    mission,
+                    d,
+                    session,
+                    agents,
+                    name=name,
+                    lockstep=lockstep,
+                    signing_key=signing_key(args),
+                    kill_hook=remote_kill(session, mission.swarm),
+                )
+            except ValueError as exc:
+                raise CliError(str(exc)) from None
+            if coordinator is None:
+                link = ShardLink(session, mission.swarm, name)
+        stop = threading.Event()
+        signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
+        signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
+        try:
+            if lockstep:
+                run_lockstep(shard, coordinator, link, progress.update, stop.is_set)
+            else:
+                run_realtime(shard, coordinator, link, speed, stop.is_set, progress.update)
+        finally:
+            progress.close()
     finally:
-        progress.close()
-        station.close()
+        for x in (link, shard, coordinator):
+            if x is not None:
+                x.close()
         session.close()
-    summary = summarize(station, {"clock": station_clock(station, "realtime")})
-    print(table(summary))
-    warn = clock_warning(summary["clock"])
-    if warn:
-        print(f"warning: {warn}")
+    station = coordinator if coordinator is not None else shard
+    summary = summarize(station, {"clock": station_clock(station, args.clock)})
+    if coordinator is not None:
+        print(table(summary))
+        warn = clock_warning(summary["clock"])
+        if warn:
+            print(f"warning: {warn}")
+    else:
+        print(f"shard {name}: agents {agents}: {shard.stage.value}")
     if args.summary_json:
         write_json(summary, args.summary_json)
-    if not summary["completed"]:
-        print(f"tiltswarm: mission not completed: {summary['failure']}", file=sys.stderr)
+    failure = station.failure or station.aborted
+    if coordinator is None and failure is None and not shard.completed:
+        failure = f"shard {name} stopped in stage {shard.stage.value}"
+    if failure or (coordinator is not None and not summary["completed"]):
+        print(f"tiltswarm: mission not completed: {failure or summary['failure']}", file=sys.stderr)
         return 1
     return 0
 
@@ -452,6 +513,13 @@ def build_parser() -> argparse.ArgumentParser:
     upp.add_argument("--figures", metavar="DIR", help="figure folder (default LOG/figures)")
     upp.add_argument("--no-figures", action="store_true", help="write no figures")
     upp.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the vehicles")
+    upp.add_argument(
+        "--gs-processes",
+        type=int,
+        metavar="K",
+        help="ground-station shard processes (default: 1 up to 48 agents, then one more a "
+        "48, at most one a core)",
+    )
     _quiet_arg(upp)
     _zenoh_auth_arg(upp)
     _link_arg(upp)
@@ -460,14 +528,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     gsp = sub.add_parser(
         "gs",
-        help="ground-station nodes alone, for vehicles started elsewhere",
-        description="Formation nodes (all, or --agents) and the supervisor, realtime. Nodes "
-        "in other processes or machines are reached over zenoh (--zenoh-listen / "
-        "--zenoh-connect, or a router with --zenoh-mode client).",
+        help="a ground station for vehicles started elsewhere: whole, a shard or the coordinator",
+        description="One mission's ground station, whole or in parts on any host: with neither "
+        "--agents nor --coordinator, the coordinator and every agent's vehicle link and node "
+        "in this process; --agents 1,2,...: a shard flying those agents' vehicles (their "
+        "MAVLink URLs from the mission file) and nodes, following the mission's coordinator; "
+        "--coordinator: the mission clock, the supervisor and the mission's log (with --agents "
+        "too: both). Processes reach each other over zenoh (--zenoh-listen / --zenoh-connect, "
+        "or a host's router with --zenoh-mode client: docs/multihost.md).",
     )
     gsp.add_argument("mission", metavar="MISSION.toml", nargs="?", help="mission file")
-    gsp.add_argument("--agents", help="comma-separated sysids whose nodes run here")
-    gsp.add_argument("--no-supervisor", action="store_true", help="another process supervises")
+    gsp.add_argument("--agents", help="comma-separated sysids whose vehicles and nodes run here")
+    gsp.add_argument(
+        "--coordinator", action="store_true", help="run the mission's coordinator here"
+    )
+    gsp.add_argument(
+        "--shard-name", metavar="NAME", help="this shard's name (default from --agents)"
+    )
+    gsp.add_argument("--clock", default="realtime", help=CLOCK_HELP)
     _zenoh_endpoint_args(gsp, "")
     gsp.add_argument("--zenoh-mode", default="peer", help="peer or client (through a router)")
     gsp.add_argument("--log", metavar="DIR", help="write LOG/gs.mcap")

@@ -438,3 +438,90 @@ def default_mission_doc() -> dict:
 
 def default_mission() -> Mission:
     return parse_mission(default_mission_doc(), "built-in")
+
+
+def _spec_doc(spec) -> dict:
+    d = spec.to_dict()
+    if d["burst"] is None:
+        del d["burst"]
+    return d
+
+
+def mission_doc(m: Mission) -> dict:
+    """The mission file of ``m`` (a TOML document :func:`parse_mission` reads back into an
+    equal mission): what ``tiltswarm up`` hands the ground-station processes it starts."""
+    doc = {
+        "name": m.name,
+        "swarm": m.swarm,
+        "control_rate_hz": m.control_rate_hz,
+        "duration_s": m.duration_s,
+        "law": {
+            "form": m.law,
+            "sigma": m.sigma,
+            "gain_margin": m.gain_margin,
+            "max_increment": list(m.max_increment),
+            "delay_s": m.delay_s,
+            **({"model": m.model} if m.model is not None else {}),
+        },
+        "controller": {c: {"num": list(n), "den": list(d)} for c, (n, d) in m.controller.items()},
+        "agents": [
+            {"sysid": a.sysid, "mavlink": a.mavlink, "start": list(a.start)} for a in m.agents
+        ],
+        "graph": {
+            "edges": [[i, j, w] for i, j, w in m.edges],
+            "pinning": {str(a): g for a, g in m.pinning.items()},
+        },
+        "reference": [{"t": t, "r": list(r)} for t, r in m.reference],
+        "formation": [
+            {"t": t, "name": name, "offsets": {str(a): list(h) for a, h in offs.items()}}
+            for (t, offs), name in zip(m.formation, m.formation_names, strict=True)
+        ],
+        "health": {
+            "heartbeat_rate_hz": m.heartbeat_rate_hz,
+            "missed_heartbeats": m.missed_heartbeats,
+            "connect_timeout_s": m.connect_timeout_s,
+        },
+        "faults": [
+            {
+                "t": f.t_s,
+                "agent": f.agent,
+                "kind": f.kind,
+                "instance": f.instance,
+                "duration_s": f.duration_s,
+            }
+            for f in m.faults
+        ],
+        "links": {
+            "seed": m.links.seed,
+            "mavlink": _spec_doc(m.links.mavlink),
+            "zenoh": _spec_doc(m.links.zenoh),
+            "agent": {str(a): _spec_doc(s) for a, s in m.links.agent.items()},
+            "partition": [
+                {"t": p.t_s, "duration_s": p.duration_s, "groups": [sorted(g) for g in p.groups]}
+                for p in m.links.partitions
+            ],
+        },
+    }
+    return doc
+
+
+def write_mission(m: Mission, path: Path | str) -> Path:
+    """``m`` as a mission file (:func:`mission_doc`)."""
+    import tomli_w
+
+    p = Path(path)
+    p.write_text(tomli_w.dumps(mission_doc(m)))
+    return p
+
+
+def mission_hash(m: Mission) -> str:
+    """What every ground-station process of one mission must agree on, as 12 hex digits: the
+    whole mission but the vehicles' MAVLink URLs (each host names its own vehicles' links)."""
+    import hashlib
+
+    import orjson
+
+    doc = mission_doc(m)
+    for a in doc["agents"]:
+        del a["mavlink"]
+    return hashlib.sha256(orjson.dumps(doc, option=orjson.OPT_SORT_KEYS)).hexdigest()[:12]

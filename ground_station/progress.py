@@ -170,7 +170,7 @@ class Progress:
         if self._steps is None:
             m = station.mission
             self._steps = m.formation_steps
-            if not station.events:
+            if station.stage.value == "connect" and station.failure is None:
                 self.say(
                     f"[gs {station.now_s:7.2f} s] stage: {station.stage.value}: "
                     f"waiting for {len(station.links)} vehicle(s)"
@@ -208,8 +208,7 @@ class Progress:
         }
         worst = max(errs.values()) if errs else None
         rms = math.sqrt(sum(e * e for e in errs.values()) / len(errs)) if errs else None
-        factors = [lk.state.clock.recent for lk in station.links.values()]
-        factors = [f for f in factors if f is not None]
+        factors = station.vehicle_recent_factors()
         return Status(
             stage=station.stage.value,
             t_gs_s=station.now_s,

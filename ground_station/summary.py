@@ -257,7 +257,7 @@ def station_clock(station, clock: str) -> dict:
     vehicle's telemetry stamps against wall time; :mod:`tiltswarm.clock_rate`)."""
     from tiltswarm.clock_rate import clock_summary
 
-    vehicles = {a: lk.state.clock.factor for a, lk in station.links.items()}
+    vehicles = station.vehicle_factors()
     out = clock_summary(clock, station.clock.factor, vehicles)
     out["station_late_ticks"] = station.late_ticks  # realtime: ticks > one period late
     out["station_late_max_ms"] = round(station.late_max_s * 1e3, 1)

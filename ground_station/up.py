@@ -2,15 +2,17 @@
 
 Starts one ``tiltswarm sitl`` per mission agent (each on a free loopback UDP port, at its
 start position, logging to ``LOG/vehicle<N>.mcap``), a zenoh peer session on a free loopback
-TCP port, the ground station (nodes + supervisor, ``LOG/gs.mcap``) and, with
-``--clock lockstep``, the clock master; flies the mission; lands; stops every process (also on
-Ctrl-C, after landing); writes the summary and the figures. ``zenoh_auth`` (``--zenoh-auth``)
-protects the session and goes to the vehicles with ``--zenoh-connect``.
+TCP port, the mission's coordinator (``LOG/gs.mcap``) and its ground-station shards: in this
+process (``gs_processes = 1``) or as ``tiltswarm gs --agents ...`` processes attached to this
+one's zenoh session (``LOG/mission.toml``, output in ``LOG/gs-<k>.out``); flies the mission;
+lands; stops every process (also on Ctrl-C, after landing); writes the summary and the figures.
+``zenoh_auth`` (``--zenoh-auth``) protects the session and goes to the shard processes.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import signal
 import subprocess
@@ -20,18 +22,24 @@ from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from ground_station.coordinator import Coordinator, serve_kills
 from ground_station.design import Design, design
-from ground_station.mission import Mission
+from ground_station.mission import Mission, write_mission
 from ground_station.progress import Progress
 from ground_station.run import run_lockstep, run_realtime
-from ground_station.station import GroundStation, Stage
+from ground_station.shard import Shard
+from ground_station.station import Stage
 from ground_station.summary import station_clock, summarize, table, write_json
-from sitl.launch import SIGNING_KEY_ENV, free_tcp_port, free_udp_port, sitl_argv
+from sitl.launch import SIGNING_KEY_ENV, free_tcp_port, free_udp_port, sitl_argv, tiltswarm_argv
 from sitl.process import parse_clock
 from tiltswarm.clock_rate import clock_warning
 from tiltswarm.zenoh_util import ZenohAuth, open_session
 
 STOP_TIMEOUT_S = 10.0
+#: One ground-station process carries this many agents before ``up`` splits the station
+#: (issue 13: 0.7-1.2 % of a core an agent at 50 Hz; half a core for the station leaves the
+#: rest to the vehicles).
+AGENTS_PER_GS_PROCESS = 48
 #: ``up(figures=LOG_FIGURES)``: the figures go to the run's own log folder (``LOG/figures``,
 #: whatever name the run's folder gets).
 LOG_FIGURES = "LOG/figures"
@@ -149,6 +157,86 @@ def _stop(procs, ending: Iterable[int] = ()) -> dict[int, int | None]:
     return codes
 
 
+def default_gs_processes(n_agents: int, cores: int | None = None) -> int:
+    """Ground-station processes for ``n_agents``: one up to :data:`AGENTS_PER_GS_PROCESS`,
+    then one more a block of that many, never more than the cores."""
+    from ground_station.capacity import available_cores
+
+    cores = available_cores() if cores is None else cores
+    return max(1, min(cores, math.ceil(n_agents / AGENTS_PER_GS_PROCESS)))
+
+
+def split_agents(sysids: list[int], k: int) -> list[list[int]]:
+    """``sysids`` in ``k`` contiguous groups as even as they come (shard ``i`` gets group i)."""
+    if not 1 <= k <= len(sysids):
+        raise ValueError(f"--gs-processes: 1..{len(sysids)} (one agent a process at most), got {k}")
+    base, extra = divmod(len(sysids), k)
+    out, at = [], 0
+    for i in range(k):
+        n = base + (1 if i < extra else 0)
+        out.append(list(sysids[at : at + n]))
+        at += n
+    return out
+
+
+def _start_shards(
+    flown: Mission,
+    groups: list[list[int]],
+    clock: str,
+    log_dir: Path,
+    endpoint: str,
+    signing_key: bytes | None,
+    zenoh_auth: ZenohAuth | None,
+) -> dict[str, tuple[subprocess.Popen, object]]:
+    """One ``tiltswarm gs --agents ...`` process a group, attached to ``endpoint``."""
+    path = write_mission(flown, log_dir / "mission.toml")
+    env = dict(os.environ)
+    env.pop(SIGNING_KEY_ENV, None)
+    if signing_key is not None:
+        env[SIGNING_KEY_ENV] = signing_key.hex()
+    procs = {}
+    for k, agents in enumerate(groups, 1):
+        name = f"gs-{k}"
+        argv = [
+            *tiltswarm_argv(),
+            "gs",
+            str(path),
+            "--agents",
+            ",".join(map(str, agents)),
+            "--shard-name",
+            name,
+            "--clock",
+            clock,
+            "--zenoh-connect",
+            endpoint,
+            # each listens too: zenoh peers route nothing for each other, and gossip links
+            # every shard to every other through the endpoints they offer
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{free_tcp_port()}",
+            "--quiet",
+        ]
+        if zenoh_auth is not None:
+            if zenoh_auth.source is None:
+                raise ValueError("--gs-processes with zenoh authentication needs its file")
+            argv += ["--zenoh-auth", str(zenoh_auth.source)]
+        out = open(log_dir / f"{name}.out", "wb")  # noqa: SIM115 (closed in _stop)
+        procs[name] = (
+            subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=env),
+            out,
+        )
+    return procs
+
+
+def _shard_exited(procs, log_dir: Path) -> str | None:
+    for name, (p, _) in procs.items():
+        if p.poll() is not None:
+            out = log_dir / f"{name}.out"
+            lines = out.read_text(errors="replace").strip().splitlines() if out.exists() else []
+            last = lines[-1] if lines else "no output"
+            return f"ground-station shard {name} exited (exit code {p.returncode}): {last}"
+    return None
+
+
 def up(
     mission: Mission,
     clock: str = "realtime",
@@ -161,11 +249,15 @@ def up(
     zenoh_auth: ZenohAuth | None = None,
     signing_key: bytes | None = None,
     progress: Progress | None = None,
+    gs_processes: int | None = None,
 ) -> UpResult:
     """Fly ``mission`` (module doc). ``progress``: the pilot's display before and during the
     flight (None: those lines go to ``echo``); the final summary goes to ``echo``.
-    ``figures``: a folder, :data:`LOG_FIGURES` (the run's log folder's ``figures/``) or None."""
+    ``figures``: a folder, :data:`LOG_FIGURES` (the run's log folder's ``figures/``) or None.
+    ``gs_processes``: ground-station shard processes (None: :func:`default_gs_processes`)."""
     kind, speed = parse_clock(clock)
+    k = default_gs_processes(len(mission.agents)) if gs_processes is None else gs_processes
+    groups = split_agents(list(mission.sysids), k)
     say = progress.say if progress is not None else echo
     log_dir = fresh_log_dir(Path(log_dir), say)
     if figures == LOG_FIGURES:
@@ -186,54 +278,78 @@ def up(
 
     with contextlib.suppress(ValueError):  # not in the main thread: no handler
         signal.signal(signal.SIGINT, on_sigint)
-    station = vclock = None
-    dead: set[int] = set()  # lockstep: vehicles the clock no longer waits for
+    coordinator = shard = vclock = None
+    shard_procs: dict = {}
+    kills = None
 
     def kill(a: int) -> None:
         procs[a][0].kill()
-        dead.add(a)  # killed: no step waits for its marker
 
     on_tick = progress.update if progress is not None else None
+    lockstep = kind == "lockstep"
     try:
-        station = GroundStation(
-            flown,
-            d,
-            session,
-            log_path=log_dir / "gs.mcap",
-            lockstep=kind == "lockstep",
-            kill_hook=kill,
-            start_check=lambda: _exited(procs, log_dir),
-            signing_key=signing_key,
+        coordinator = Coordinator(
+            flown, d, session, log_path=log_dir / "gs.mcap", lockstep=lockstep
         )
-        if kind == "lockstep":
+        if k == 1:
+            shard = Shard(
+                flown,
+                d,
+                session,
+                name="gs-1",
+                lockstep=lockstep,
+                kill_hook=kill,
+                start_check=lambda: _exited(procs, log_dir),
+                signing_key=signing_key,
+            )
+        else:
+            kills = serve_kills(session, flown.swarm, kill)
+            shard_procs = _start_shards(
+                flown, groups, clock, log_dir, endpoint, signing_key, zenoh_auth
+            )
+            coordinator.start_check = lambda: (
+                _exited(procs, log_dir) or _shard_exited(shard_procs, log_dir)
+            )
+        if lockstep:
             vclock = run_lockstep(
-                station,
-                dead=dead,
+                shard,
+                coordinator,
                 on_tick=on_tick,
                 should_stop=stop_flag.is_set,
                 running=lambda a: procs[a][0].poll() is None,
+                shards=None if k == 1 else k,
             )
         else:
-            run_realtime(station, speed, stop_flag.is_set, on_tick)
+            run_realtime(shard, coordinator, None, speed, stop_flag.is_set, on_tick)
     finally:
         if progress is not None:
             progress.close()
-        # lockstep: a vehicle the clock still paced ends by itself after the last step
-        done = vclock is not None and station.stage is Stage.DONE
-        codes = _stop(procs, [a for a in procs if a not in vclock.dead] if done else ())
-        if station is not None:
-            station.close()
+        # lockstep: a vehicle (and a shard process) the clock still paced ends by itself after
+        # the last step
+        done = lockstep and coordinator is not None and coordinator.stage is Stage.DONE
+        dead = vclock.dead if vclock is not None else set()
+        shard_codes = _stop(shard_procs, list(shard_procs) if coordinator is not None else ())
+        codes = _stop(procs, [a for a in procs if a not in dead] if done else ())
+        if kills is not None:
+            kills.undeclare()
+        if shard is not None:
+            shard.close()
+        if coordinator is not None:
+            coordinator.close()
         session.close()
         with contextlib.suppress(ValueError):
             signal.signal(signal.SIGINT, old)
     extra = {
-        "clock": station_clock(station, clock),
+        "clock": station_clock(coordinator, clock),
         "log_dir": str(log_dir),
-        "vehicle_exit_codes": {str(k): v for k, v in codes.items()},
+        "vehicle_exit_codes": {str(a): v for a, v in codes.items()},
+        "gs_processes": k,
     }
+    if shard_codes:
+        extra["gs_exit_codes"] = shard_codes
     if vclock is not None:
         extra["clock_dead"] = [f"vehicle/{a}" for a in sorted(vclock.dead)]
-    summary = summarize(station, extra)
+    summary = summarize(coordinator, extra)
     echo(table(summary))
     warn = clock_warning(summary["clock"])
     if warn:

@@ -24,7 +24,9 @@ from tiltswarm.clock_rate import RateMeter, clock_summary, clock_warning
 from tiltswarm.flightlog import FlightLogWriter
 
 MISSIONS = Path(__file__).parent / "missions"
-STAGES = ["connect", "configure", "arm", "takeoff", "formation", "land", "done"]
+#: the mission's stages as its coordinator says them (a shard's own, configure to ready, arm
+#: to takeoff, are in its report)
+STAGES = ["connect", "takeoff", "formation", "land", "done"]
 
 
 # ---------------------------------------------------------------- pure parts

@@ -48,7 +48,9 @@ def test_gs_names_an_unreachable_vehicle(tmp_path):
     assert "vehicle 1, 2 unreachable: no HEARTBEAT in 1 s" in r.stderr
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["completed"] is False and "unreachable" in s["failure"]
-    assert [e["kind"] for e in s["events"]] == ["error"]  # nothing was armed or commanded
+    kinds = [e["kind"] for e in s["events"]]
+    assert kinds.count("error") == 1 and "stage" not in kinds  # nothing armed or commanded
+    assert set(kinds) == {"shard", "error"}, kinds  # the shard joined, then its error
 
 
 def test_analyze_prints_the_design(tmp_path):

@@ -95,6 +95,7 @@ def test_channels_are_chosen_by_offboard_and_excitation(logs):
     assert fd.records["x"].excitation.ratio > 30
 
 
+@pytest.mark.slow  # several identifications of a whole log: seconds each
 def test_a_log_that_moves_every_channel_from_the_start_gives_models(logs, tmp_path):
     model, summary = tmp_path / "MODEL.toml", tmp_path / "m.json"
     r = identify_cli(logs["good"], "--out", model, "--json", summary)
@@ -111,6 +112,7 @@ def test_a_log_that_moves_every_channel_from_the_start_gives_models(logs, tmp_pa
     assert set(tomllib.loads(model.read_text())["channels"]) == {"x", "y"}
 
 
+@pytest.mark.slow  # several identifications of a whole log: seconds each
 def test_unexcited_channels_come_from_the_prior_and_are_compared(logs, tmp_path):
     from ground_station.design import builtin_model_path, load_model
 
@@ -129,6 +131,7 @@ def test_unexcited_channels_come_from_the_prior_and_are_compared(logs, tmp_path)
     assert doc["channels"]["phi"]["from_prior"] == str(prior)
 
 
+@pytest.mark.slow  # several identifications of a whole log: seconds each
 def test_a_poor_model_is_not_written_unless_allowed(logs, tmp_path):
     model, summary = tmp_path / "MODEL.toml", tmp_path / "m.json"
     r = identify_cli(logs["poor"], "--out", model, "--json", summary)

@@ -166,7 +166,8 @@ def test_bad_faults_are_named(fault, needle):
 
 # ------------------------------------------------------------------------- zenoh liveliness
 def test_supervisor_sees_a_node_process_go(mission_design, tmp_path):
-    from ground_station.station import GroundStation
+    from ground_station.coordinator import Coordinator
+    from ground_station.shard import Shard
     from sitl.launch import free_tcp_port, free_udp_port
     from tiltswarm.zenoh_util import open_session
 
@@ -177,8 +178,9 @@ def test_supervisor_sees_a_node_process_go(mission_design, tmp_path):
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     s1 = open_session(listen=[ep])
     s2 = open_session(connect=[ep])
-    here = GroundStation(m, d, s1, agents=[1, 2, 3])
-    there = GroundStation(m, d, s2, agents=[4, 5, 6], supervise=False)
+    here = Coordinator(m, d, s1)
+    ours = Shard(m, d, s1, agents=[1, 2, 3])
+    there = Shard(m, d, s2, agents=[4, 5, 6])
     try:
         deadline = time.monotonic() + 10
         while not {1, 4, 5, 6} <= here.tokens_seen:
@@ -191,6 +193,7 @@ def test_supervisor_sees_a_node_process_go(mission_design, tmp_path):
             time.sleep(0.01)
         assert all(here.supervisor.health[a].alive for a in (1, 2, 3))  # ours stay
     finally:
+        ours.close()
         here.close()
         s2.close()
         s1.close()

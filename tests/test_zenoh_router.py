@@ -198,6 +198,7 @@ def test_two_routers_carry_samples_and_liveliness_between_their_clients(
 
 
 # --------------------------------------------------------------------------- authentication
+@pytest.mark.slow  # two routers and a refused client a case: about 4 s each
 @pytest.mark.parametrize("kind", ["no credentials", "wrong password"])
 def test_a_router_with_auth_refuses_a_client_without_the_credentials(
     tmp_path, routers, sessions, kind

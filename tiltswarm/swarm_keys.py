@@ -7,7 +7,22 @@ Under a swarm name ``S`` (default ``tiltswarm``):
                                 y_i and its formation offset h_i, stamped
 ``S/agent/<id>/alive``          liveliness token of the agent's ground-station node
 ``S/supervisor/topology``       :class:`Topology` - graph, pinning gains, sigma_i
-``S/clock``                     lockstep grants (:mod:`tiltswarm.lockstep`)
+=============================== ===================================================
+
+One mission over several ground-station processes (:mod:`ground_station.coordinator`) adds,
+beside the contract keys:
+
+=============================== ===================================================
+``S/gs/coordinator``            liveliness token of the mission's coordinator (one a swarm)
+``S/gs/mission``                :class:`MissionState` - the coordinator's stage, mission
+                                clock and topology; under lockstep each one grants a step
+``S/gs/shard/<name>/report``    :class:`ShardReport` - what a shard's vehicles and nodes
+                                did (health, readiness, the formation record, events);
+                                under lockstep the acknowledgement of a step
+``S/gs/shard/<name>/alive``     liveliness token of a shard
+``S/gs/launcher/kill/<id>``     queryable of ``tiltswarm up``: kills vehicle ``<id>``'s
+                                process (a mission's ``kill`` fault, injected by the shard
+                                that flies the agent) and answers when it is done
 =============================== ===================================================
 
 Payloads are JSON. Vectors of six are ``(x [m], y [m], z [m], roll [rad], pitch [rad],
@@ -37,8 +52,33 @@ def topology_key(swarm: str) -> str:
     return f"{swarm}/supervisor/topology"
 
 
-def clock_key(swarm: str) -> str:
-    return f"{swarm}/clock"
+def coordinator_key(swarm: str) -> str:
+    return f"{swarm}/gs/coordinator"
+
+
+def mission_key(swarm: str) -> str:
+    return f"{swarm}/gs/mission"
+
+
+def shard_report_key(swarm: str, shard: str) -> str:
+    return f"{swarm}/gs/shard/{shard}/report"
+
+
+def shard_alive_key(swarm: str, shard: str) -> str:
+    return f"{swarm}/gs/shard/{shard}/alive"
+
+
+def kill_key(swarm: str, agent: int | str) -> str:
+    return f"{swarm}/gs/launcher/kill/{agent}"
+
+
+def check_name(name: str, what: str) -> str:
+    """A swarm or shard name: one key chunk (no '/', no wildcard)."""
+    if not name or any(c in name for c in "/*$?#"):
+        raise ValueError(
+            f"{what}: a non-empty name without '/', '*', '$', '?' or '#', got {name!r}"
+        )
+    return name
 
 
 def agent_of_key(key: str) -> int:
@@ -175,3 +215,224 @@ class Topology:
             elif j == agent:
                 out[i] = out.get(i, 0.0) + w
         return out
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def _obj_of(data: bytes, what: str) -> dict:
+    try:
+        d = orjson.loads(data)
+    except orjson.JSONDecodeError as exc:
+        raise PayloadError(f"{what} is not JSON: {exc}") from None
+    if not isinstance(d, dict):
+        raise PayloadError(f"{what} must be a JSON object")
+    return d
+
+
+@dataclass
+class MissionState:
+    """The coordinator's word to its shards (``S/gs/mission``), put every control period.
+
+    ``stage``: the mission's stage (``connect`` ... ``done``: ground_station.station.Stage);
+    ``t0_s``: the coordinator time of mission t = 0 (None before the formation flight) and
+    ``t_mission_s`` the mission time when this was put [s]; ``topology``: the supervisor's
+    decision in force; ``failure``: why the mission cannot go on (every shard lands, or stays on
+    the ground). Lockstep: ``step`` is the step this state grants and ``time_ns`` its time,
+    ``senders`` the agents whose outputs of the step every shard waits for, ``last`` the run's
+    last step. ``mission_hash`` (:func:`ground_station.mission.mission_hash`): a shard that
+    flies another mission refuses to start."""
+
+    swarm: str
+    mission: str
+    mission_hash: str
+    coordinator: str
+    seq: int
+    stage: str
+    now_s: float
+    t0_s: float | None = None
+    t_mission_s: float | None = None
+    topology: Topology | None = None
+    failure: str | None = None
+    step: int = -1
+    time_ns: int = 0
+    senders: tuple[int, ...] = ()
+    last: bool = False
+
+    @property
+    def time_s(self) -> float:
+        return self.time_ns * 1e-9
+
+    def encode(self) -> bytes:
+        return orjson.dumps(
+            {
+                "swarm": self.swarm,
+                "mission": self.mission,
+                "mission_hash": self.mission_hash,
+                "coordinator": self.coordinator,
+                "seq": self.seq,
+                "stage": self.stage,
+                "now_s": self.now_s,
+                "t0_s": self.t0_s,
+                "t_mission_s": self.t_mission_s,
+                "topology": None if self.topology is None else self.topology.to_dict(),
+                "failure": self.failure,
+                "step": self.step,
+                "time_ns": self.time_ns,
+                "senders": list(self.senders),
+                "last": self.last,
+            }
+        )
+
+    @classmethod
+    def decode(cls, data: bytes) -> MissionState:
+        d = _obj_of(data, "mission state")
+        try:
+            topo = d.get("topology")
+            out = cls(
+                str(d["swarm"]),
+                str(d["mission"]),
+                str(d["mission_hash"]),
+                str(d["coordinator"]),
+                int(d["seq"]),
+                str(d["stage"]),
+                float(d["now_s"]),
+                None if d.get("t0_s") is None else float(d["t0_s"]),
+                None if d.get("t_mission_s") is None else float(d["t_mission_s"]),
+                None if topo is None else Topology.decode(orjson.dumps(topo)),
+                None if d.get("failure") is None else str(d["failure"]),
+                int(d.get("step", -1)),
+                int(d.get("time_ns", 0)),
+                tuple(int(a) for a in d.get("senders", ())),
+                d.get("last") is True,
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise PayloadError(f"mission state: {type(exc).__name__}: {exc}") from None
+        return out
+
+
+@dataclass
+class AgentHealthReport:
+    """One vehicle as its shard sees it: the ages [s] of its last HEARTBEAT and of its last
+    message of any kind (None: never), the HEARTBEAT's ``system_status`` and ``custom_mode``
+    (-1: none yet) and how many HEARTBEATs have arrived."""
+
+    heartbeat_age_s: float | None
+    heard_age_s: float | None
+    system_status: int
+    mode: int
+    heartbeats: int
+
+    def to_list(self) -> list:
+        return [
+            self.heartbeat_age_s,
+            self.heard_age_s,
+            self.system_status,
+            self.mode,
+            self.heartbeats,
+        ]
+
+    @classmethod
+    def from_list(cls, v) -> AgentHealthReport:
+        hb, heard, status, mode, n = v
+        return cls(
+            None if hb is None else float(hb),
+            None if heard is None else float(heard),
+            int(status),
+            int(mode),
+            int(n),
+        )
+
+
+@dataclass
+class ShardReport:
+    """A shard's word to the coordinator (``S/gs/shard/<name>/report``), put every control
+    period (under lockstep: at the end of each step, acknowledging it).
+
+    ``agents``: the agents whose vehicle links and nodes the shard runs; ``stage``: the shard's
+    own stage; ``configured`` / ``holding`` / ``landed``: all its vehicles connected with their
+    streams set, all holding at the take-off altitude, none flying; ``error``: why it cannot
+    start (a vehicle unreachable, refusing to arm, ...). ``health``: agent ->
+    :class:`AgentHealthReport`. ``records``: the formation record since the last report (each
+    agent's ``/gs/agent<i>`` log record, with ``agent`` and ``t_s``, ground-station time [s]);
+    ``events``: its events since then (``t_s``, ``kind``, ``agent``, ``text``); ``injected``:
+    agent -> mission time of the first fault it injected; ``links`` / ``rejected``: the
+    cumulative link statistics (once a second, else None); ``clock``: agent -> [achieved clock
+    factor, recent factor] of its vehicle (None: not measured yet)."""
+
+    shard: str
+    swarm: str
+    mission: str
+    mission_hash: str
+    agents: tuple[int, ...]
+    seq: int
+    stage: str
+    now_s: float
+    step: int = -1
+    configured: bool = False
+    holding: bool = False
+    landed: bool = False
+    error: str | None = None
+    health: dict[int, AgentHealthReport] | None = None
+    records: list[dict] | None = None
+    events: list[dict] | None = None
+    injected: dict[int, float] | None = None
+    links: dict | None = None
+    rejected: dict | None = None
+    clock: dict[int, list] | None = None
+
+    def encode(self) -> bytes:
+        return orjson.dumps(
+            {
+                "shard": self.shard,
+                "swarm": self.swarm,
+                "mission": self.mission,
+                "mission_hash": self.mission_hash,
+                "agents": list(self.agents),
+                "seq": self.seq,
+                "stage": self.stage,
+                "now_s": self.now_s,
+                "step": self.step,
+                "configured": self.configured,
+                "holding": self.holding,
+                "landed": self.landed,
+                "error": self.error,
+                "health": {str(a): h.to_list() for a, h in (self.health or {}).items()},
+                "records": self.records or [],
+                "events": self.events or [],
+                "injected": {str(a): t for a, t in (self.injected or {}).items()},
+                "links": self.links,
+                "rejected": self.rejected,
+                "clock": {str(a): v for a, v in (self.clock or {}).items()},
+            }
+        )
+
+    @classmethod
+    def decode(cls, data: bytes) -> ShardReport:
+        d = _obj_of(data, "shard report")
+        try:
+            return cls(
+                str(d["shard"]),
+                str(d["swarm"]),
+                str(d["mission"]),
+                str(d["mission_hash"]),
+                tuple(int(a) for a in d["agents"]),
+                int(d["seq"]),
+                str(d["stage"]),
+                float(d["now_s"]),
+                int(d.get("step", -1)),
+                d.get("configured") is True,
+                d.get("holding") is True,
+                d.get("landed") is True,
+                None if d.get("error") is None else str(d["error"]),
+                {int(a): AgentHealthReport.from_list(v) for a, v in d["health"].items()},
+                list(d.get("records", [])),
+                list(d.get("events", [])),
+                {int(a): float(t) for a, t in d.get("injected", {}).items()},
+                d.get("links"),
+                d.get("rejected"),
+                {int(a): v for a, v in d.get("clock", {}).items()},
+            )
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise PayloadError(f"shard report: {type(exc).__name__}: {exc}") from None

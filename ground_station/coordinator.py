@@ -1,0 +1,636 @@
+"""The mission's coordinator: what must be single in a mission flown by several ground-station
+shards - the mission clock and stage, the supervisor (loss detection, reconfiguration, the
+stability re-check), the topology and the mission's log and summary.
+
+Consumes: every shard's :class:`ShardReport` (in-process from a shard of the same process, over
+zenoh on ``S/gs/shard/<name>/report`` from the others): its vehicles' health and readiness,
+the formation record, its events; the liveliness of every node (``S/agent/*/alive``) and shard.
+Publishes: the :class:`MissionState` on ``S/gs/mission`` (stage, mission clock, topology;
+under lockstep each state grants one step), the supervisor's decisions on
+``S/supervisor/topology`` and the mission's MCAP log (``gs.mcap``: every agent's record).
+
+A shard that flies another mission (its hash), an agent claimed by two shards and a second
+coordinator for one swarm are refused before anything takes off. Decisions made at one control
+period reach the shards at the next, in-process as over zenoh: the same mission and seed under
+lockstep give the same formation record with one shard or several.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ground_station.design import Design
+from ground_station.mission import Mission, mission_hash
+from ground_station.station import (
+    CONFIGURE_TIMEOUT_S,
+    LAND_TIMEOUT_S,
+    TAKEOFF_TIMEOUT_S,
+    Sample,
+    Stage,
+    gs_topics,
+)
+from ground_station.supervisor import Supervisor, offsets_for
+from tiltswarm.clock_rate import RateMeter
+from tiltswarm.flightlog import FlightLogWriter
+from tiltswarm.swarm_keys import (
+    MissionState,
+    PayloadError,
+    ShardReport,
+    Topology,
+    agent_of_key,
+    coordinator_key,
+    kill_key,
+    mission_key,
+    topology_key,
+)
+
+#: Realtime: a shard whose reports stop for this long (wall) is said to be silent [s] (its
+#: agents' health then ages in the supervisor, which declares them lost in its window).
+SHARD_SILENT_S = 1.0
+#: How long a coordinator looks for another one of its swarm before it starts [s].
+PEER_LOOKUP_S = 0.5
+
+
+class CoordinatorError(RuntimeError):
+    """The coordinator cannot start (another one runs for the swarm)."""
+
+
+@dataclass
+class ShardInfo:
+    """What the coordinator knows of one shard (its latest report)."""
+
+    name: str
+    agents: tuple[int, ...] = ()
+    stage: str = ""
+    configured: bool = False
+    holding: bool = False
+    landed: bool = False
+    error: str | None = None
+    last_wall: float = -math.inf
+    step: int = -1
+    links: dict = field(default_factory=dict)
+    rejected: dict = field(default_factory=dict)
+    clock: dict = field(default_factory=dict)
+    heartbeats: dict[int, int] = field(default_factory=dict)
+    refused: str | None = None
+    silent: bool = False
+
+
+def apply_health(sup: Supervisor, seen: dict[int, int], agents, health, now_s: float) -> None:
+    """A shard's health report (agent -> :class:`AgentHealthReport`) to the supervisor at
+    ``now_s``: a HEARTBEAT not seen before (``seen``: agent -> HEARTBEATs counted so far) at
+    its arrival time, and the last time the agent was heard from."""
+    for a, h in (health or {}).items():
+        if a not in agents:
+            continue
+        if h.heartbeats != seen.get(a, 0) and h.heartbeat_age_s is not None:
+            seen[a] = h.heartbeats
+            sup.heartbeat(a, now_s - h.heartbeat_age_s, h.system_status, h.mode)
+        if h.heard_age_s is not None:
+            sup.heard(a, now_s - h.heard_age_s)
+
+
+class Coordinator:
+    """The mission's coordinator (module doc). ``session``: its zenoh session; ``log_path``:
+    the mission's ``gs.mcap`` (None: no log); ``lockstep``: the start-up waits count granted
+    time; ``supervise``: False leaves the topology the mission's graph (no loss detection)."""
+
+    def __init__(
+        self,
+        mission: Mission,
+        design: Design,
+        session,
+        name: str = "coordinator",
+        log_path: Path | None = None,
+        lockstep: bool = False,
+        wall=time.monotonic,
+        supervise: bool = True,
+    ) -> None:
+        import zenoh
+
+        from tiltswarm.lockstep import _reliable_publisher
+
+        m = self.mission = mission
+        self.design, self.session, self.name = design, session, name
+        self.lockstep, self.wall = lockstep, wall
+        self.hash = mission_hash(mission)
+        self.now_s = 0.0
+        self.stage = Stage.CONNECT
+        self.t0_s: float | None = None
+        self.samples: list[Sample] = []
+        self.events: list[dict] = []
+        self.injected: dict[int, float] = {}
+        self.failure: str | None = None
+        self.aborted: str | None = None
+        self.completed = False
+        self.t_land_mission_s: float | None = None
+        self.clock = RateMeter()
+        self._ticks = 0
+        self.late_ticks, self.late_max_s = 0, 0.0
+        self.processing_s: list[float] = []
+        self.tokens_seen: set[int] = set()
+        self.supervisor = Supervisor(m, design.sigma, design.check) if supervise else None
+        self._topology = (
+            self.supervisor.topology
+            if self.supervisor is not None
+            else Supervisor(m, design.sigma).topology
+        )
+        self.shards: dict[str, ShardInfo] = {}
+        #: at start-up: a reason the mission cannot start that no report shows (``tiltswarm
+        #: up``: a vehicle or shard process that exited), or None
+        self.start_check = None
+        self._seq = 0
+        self._stage_since = 0.0
+        self._stage_since_wall = self._start_clock()
+        self._sup_seen = 0
+        self._last_topology_put = -math.inf
+        self._inq: deque[ShardReport] = deque()
+        self._cv = threading.Condition()
+        self._reported: dict[str, int] = {}  # lockstep: shard -> latest step reported
+        # one coordinator a swarm: look for another before declaring our token
+        others = self._other_coordinators(m.swarm)
+        if others:
+            raise CoordinatorError(
+                f"a coordinator for swarm {m.swarm!r} already runs ({others[0]}): "
+                "one mission has one coordinator"
+            )
+        remote = zenoh.Locality.REMOTE
+        self._token = session.liveliness().declare_token(coordinator_key(m.swarm))
+        self._state_pub = _reliable_publisher(session, mission_key(m.swarm), remote)
+        self._topo_pub = _reliable_publisher(session, topology_key(m.swarm), remote)
+        self._subs = [
+            session.declare_subscriber(
+                f"{m.swarm}/gs/shard/*/report", self._on_report, allowed_origin=remote
+            ),
+            session.liveliness().declare_subscriber(
+                f"{m.swarm}/agent/*/alive", self._on_alive, history=True
+            ),
+        ]
+        self._log = (
+            FlightLogWriter(
+                log_path,
+                gs_topics(m.sysids),
+                metadata={
+                    "mission": m.name,
+                    # what a report needs to rebuild the phases from this log alone
+                    "formations": json.dumps(m.formation_steps),
+                    "duration_s": str(m.duration_s),
+                    "heartbeat_window_s": str(m.heartbeat_window_s),
+                    "links": json.dumps(m.links.to_dict()),
+                },
+                flush_clock=(lambda: self.now_s) if lockstep else None,
+            )
+            if log_path is not None
+            else None
+        )
+        self._last_links_log = -math.inf
+
+    def _other_coordinators(self, swarm: str) -> list[str]:
+        replies = self.session.liveliness().get(coordinator_key(swarm), timeout=PEER_LOOKUP_S)
+        out = []
+        for r in replies:
+            with contextlib.suppress(Exception):
+                out.append(str(r.ok.key_expr))
+        return out
+
+    # ---------------------------------------------------------------- zenoh callbacks
+    def _on_alive(self, sample) -> None:
+        try:
+            agent = agent_of_key(str(sample.key_expr))
+        except PayloadError:
+            return
+        import zenoh
+
+        alive = sample.kind == zenoh.SampleKind.PUT
+        if alive:
+            self.tokens_seen.add(agent)
+        if self.supervisor is not None:
+            self.supervisor.liveliness(agent, alive)
+
+    def _on_report(self, sample) -> None:
+        try:
+            r = ShardReport.decode(sample.payload.to_bytes())
+        except PayloadError as exc:
+            self._event("refused", f"a shard report that does not decode: {exc}")
+            return
+        with self._cv:
+            self._inq.append(r)
+            self._reported[r.shard] = max(self._reported.get(r.shard, -2), r.step)
+            self._cv.notify_all()
+
+    def take_remote(self) -> list[ShardReport]:
+        """The reports of other processes that arrived since the last call."""
+        out = []
+        while self._inq:
+            out.append(self._inq.popleft())
+        return out
+
+    def wait_reports(self, names, step: int, timeout_s: float) -> list[str]:
+        """Lockstep: wait until every shard in ``names`` reported ``step``; the late ones."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while True:
+                late = [n for n in names if self._reported.get(n, -2) < step]
+                left = deadline - time.monotonic()
+                if not late or left <= 0:
+                    return late
+                self._cv.wait(min(left, 0.05))
+
+    # ---------------------------------------------------------------- reports
+    def absorb(self, reports: list[ShardReport], now_s: float) -> None:
+        """The reports of one round (any order) at ground-station time ``now_s``: health to
+        the supervisor, the formation record and the events to the log, in (time, agent)
+        order."""
+        self.now_s = now_s
+        records, events = [], []
+        for r in sorted(reports, key=lambda r: (r.shard, r.seq)):
+            if not self._admit(r):
+                continue
+            info = self.shards[r.shard]
+            info.last_wall = self.wall()
+            if info.silent:
+                info.silent = False
+                self._event("shard", f"shard {r.shard} reports again")
+            info.stage, info.step = r.stage, r.step
+            info.configured, info.holding, info.landed = r.configured, r.holding, r.landed
+            if r.error and not info.error:
+                info.error = r.error
+            if r.links is not None:
+                info.links, info.rejected = r.links, r.rejected or {}
+            info.clock = r.clock or {}
+            for a, t in (r.injected or {}).items():
+                self.injected.setdefault(a, t)
+            if self.supervisor is not None:
+                apply_health(self.supervisor, info.heartbeats, info.agents, r.health, now_s)
+            records.extend(r.records or ())
+            events.extend(r.events or ())
+        records.sort(key=lambda d: (d["t_s"], d["agent"]))
+        for d in records:
+            self._record(d)
+        for ev in sorted(events, key=lambda e: (e["t_s"], e["agent"] or 0)):
+            self._event(ev["kind"], ev["text"], ev["agent"], ev.get("t_mission_s"), ev["t_s"])
+
+    def _admit(self, r: ShardReport) -> bool:
+        """A report of this mission from a shard whose agents no other shard claims."""
+        info = self.shards.get(r.shard)
+        if info is not None and info.refused:
+            return False
+        why = None
+        if r.swarm != self.mission.swarm:
+            why = f"swarm {r.swarm!r}, the coordinator's is {self.mission.swarm!r}"
+        elif r.mission_hash != self.hash:
+            why = (
+                f"it flies mission {r.mission!r} ({r.mission_hash}), the coordinator "
+                f"{self.mission.name!r} ({self.hash})"
+            )
+        if info is None:
+            info = self.shards[r.shard] = ShardInfo(r.shard, tuple(r.agents))
+            if why is None:
+                self._event("shard", f"shard {r.shard} joined: agents {list(r.agents)}")
+        if why is not None:
+            info.refused = why
+            self._event("refused", f"shard {r.shard} refused: {why}")
+            return False
+        return True
+
+    def _record(self, d: dict) -> None:
+        a, tm = d["agent"], d["t_mission_s"]
+        self.samples.append(Sample(tm, a, d["err_m"], d["flying"]))
+        if self._log is None:
+            return
+        t = self.t0_s + tm if self.t0_s is not None else d["t_s"]
+        rec = {k: v for k, v in d.items() if k not in ("agent", "t_s")}
+        self._log.write(f"/gs/agent{a}", max(0, round(t * 1e9)), rec)
+
+    # ---------------------------------------------------------------- helpers
+    @property
+    def t_mission_s(self) -> float:
+        return -math.inf if self.t0_s is None else self.now_s - self.t0_s
+
+    def _start_clock(self) -> float:
+        return self.now_s if self.lockstep else self.wall()
+
+    def _ns(self) -> int:
+        return max(0, round(self.now_s * 1e9))
+
+    def _event(
+        self,
+        kind: str,
+        text: str,
+        agent: int | None = None,
+        t_mission_s: float | None = None,
+        t_s: float | None = None,
+    ) -> None:
+        if t_s is None:
+            t_s = round(self.now_s, 4)
+            t_mission_s = None if self.t0_s is None else round(self.now_s - self.t0_s, 4)
+        rec = {"t_s": t_s, "t_mission_s": t_mission_s, "kind": kind, "agent": agent, "text": text}
+        self.events.append(rec)
+        if self._log is not None:
+            self._log.write(
+                "/gs/events",
+                max(0, round(t_s * 1e9)),
+                {
+                    "t_mission_s": t_mission_s if t_mission_s is not None else -1.0,
+                    "kind": kind,
+                    "agent": agent,
+                    "text": text,
+                },
+            )
+
+    def _set_stage(self, stage: Stage, why: str = "", quiet: bool = False) -> None:
+        if stage is Stage.LAND and self.t0_s is not None and self.t_land_mission_s is None:
+            self.t_land_mission_s = self.now_s - self.t0_s
+        self.stage = stage
+        self._stage_since = self.now_s
+        self._stage_since_wall = self._start_clock()
+        if not quiet:
+            self._event("stage", f"{stage.value}{': ' + why if why else ''}")
+
+    def _fail(self, why: str) -> None:
+        """The mission cannot go on: before take-off nothing flies (done), else land."""
+        if self.failure is None:
+            self.failure = why
+            if not any(e["kind"] == "error" and e["text"] == why for e in self.events):
+                self._event("error", why)
+        if self.stage in (Stage.CONNECT,):
+            self._set_stage(Stage.DONE, quiet=True)
+        elif self.stage not in (Stage.LAND, Stage.DONE):
+            self._set_stage(Stage.LAND, why)
+
+    def _publish_topology(self, topo: Topology) -> None:
+        self._topology = topo
+        self._topo_pub.put(topo.encode())
+        self._last_topology_put = self.now_s
+        if self._log is not None:
+            self._log.write("/gs/topology", self._ns(), topo.to_dict())
+
+    @property
+    def topology(self) -> Topology:
+        return self._topology
+
+    def topology_now(self) -> Topology:
+        return self._topology
+
+    def offsets_now(self) -> dict[int, tuple[float, ...]]:
+        return offsets_for(self.mission, max(0.0, self.t_mission_s), self._topology)
+
+    def link_stats(self) -> dict[str, dict]:
+        out: dict[str, dict] = {}
+        for info in self.shards.values():
+            out.update(info.links)
+        return dict(sorted(out.items()))
+
+    def rejected(self) -> dict[str, dict[str, int]]:
+        out: dict[str, dict] = {}
+        for info in self.shards.values():
+            out.update(info.rejected)
+        return dict(sorted(out.items(), key=lambda kv: int(kv[0])))
+
+    def vehicle_factors(self) -> dict[int, float | None]:
+        out = {}
+        for info in self.shards.values():
+            for a, (factor, _recent) in info.clock.items():
+                out[int(a)] = factor
+        return dict(sorted(out.items()))
+
+    def vehicle_recent_factors(self) -> list[float]:
+        return [
+            recent
+            for info in self.shards.values()
+            for _factor, recent in info.clock.values()
+            if recent is not None
+        ]
+
+    @property
+    def links(self) -> dict:
+        """The agents' vehicles (the live display counts them)."""
+        return dict.fromkeys(self.mission.sysids)
+
+    def note_lateness(self, late_s: float, period_s: float) -> None:
+        if late_s > period_s:
+            self.late_ticks += 1
+            self.late_max_s = max(self.late_max_s, late_s)
+
+    def _log_links(self) -> None:
+        self._last_links_log = self.now_s
+        self._log.write(
+            "/gs/links", self._ns(), {"links": self.link_stats(), "rejected": self.rejected()}
+        )
+
+    def _live_shards(self) -> list[ShardInfo]:
+        return [s for s in self.shards.values() if not s.refused]
+
+    # ---------------------------------------------------------------- one control period
+    def tick(self, now_s: float) -> bool:
+        """One control period at ``now_s`` (after this period's reports are absorbed); False
+        when the mission is over."""
+        self.now_s = now_s
+        self.clock.add(self._ticks * self.mission.control_period_s, self.wall())
+        self._ticks += 1
+        if not self.lockstep:
+            wall = self.wall()
+            for info in self._live_shards():
+                if not info.silent and wall - info.last_wall > SHARD_SILENT_S:
+                    info.silent = True
+                    self._event(
+                        "shard",
+                        f"shard {info.name} silent for {wall - info.last_wall:.1f} s "
+                        f"(agents {list(info.agents)})",
+                    )
+        if self._log is not None and now_s - self._last_links_log >= 1.0:
+            self._log_links()
+        if self._topology.version == 0 and self._last_topology_put == -math.inf:
+            self._publish_topology(self._topology)
+        elif now_s - self._last_topology_put >= 1.0:  # for nodes that join late
+            self._topo_pub.put(self._topology.encode())
+            self._last_topology_put = now_s
+        work = {
+            Stage.CONNECT: self._connect,
+            Stage.TAKEOFF: self._takeoff,
+            Stage.FORMATION: self._formation,
+            Stage.LAND: self._land,
+        }.get(self.stage)
+        if work is not None:
+            work()
+        return self.stage is not Stage.DONE
+
+    def _claims(self) -> dict[int, list[str]]:
+        claims: dict[int, list[str]] = {}
+        for info in self._live_shards():
+            for a in info.agents:
+                claims.setdefault(a, []).append(info.name)
+        return claims
+
+    def _shard_error(self) -> str | None:
+        return next((s.error for s in self._live_shards() if s.error), None)
+
+    def _connect(self) -> None:
+        why = self.start_check() if self.start_check is not None else None
+        if why:
+            self._fail(why)
+            return
+        claims = self._claims()
+        twice = {a: names for a, names in sorted(claims.items()) if len(names) > 1}
+        if twice:
+            a, names = next(iter(twice.items()))
+            self._fail(f"agent {a} claimed by shards {' and '.join(sorted(names))}: refused")
+            return
+        err = self._shard_error()
+        if err:
+            self._fail(err)
+            return
+        missing = [a for a in self.mission.sysids if a not in claims]
+        shards = self._live_shards()
+        if not missing and shards and all(s.configured for s in shards):
+            self._set_stage(Stage.TAKEOFF, "every vehicle configured: arm and take off")
+            return
+        limit = self.mission.connect_timeout_s + CONFIGURE_TIMEOUT_S
+        if self._start_clock() - self._stage_since_wall > limit:
+            if missing:
+                self._fail(
+                    f"no ground-station shard runs agent {', '.join(map(str, missing))} "
+                    f"after {limit:g} s (tiltswarm gs --agents ...)"
+                )
+            else:
+                late = [s.name for s in shards if not s.configured]
+                self._fail(f"shard {', '.join(late)} not ready after {limit:g} s")
+
+    def _takeoff(self) -> None:
+        err = self._shard_error()
+        if err:
+            self._fail(err)
+            return
+        shards = self._live_shards()
+        if shards and all(s.holding for s in shards):
+            self.t0_s = self.now_s
+            self._set_stage(Stage.FORMATION, "mission clock starts")
+        elif self.now_s - self._stage_since > TAKEOFF_TIMEOUT_S + 5.0:
+            self._fail("take-off did not complete")
+
+    def _formation(self) -> None:
+        m, tm = self.mission, self.t_mission_s
+        if self._log is not None:
+            r = m.reference_at(tm)
+            self._log.write("/gs/reference", self._ns(), {"t_mission_s": tm, "r": list(r)})
+        sup = self.supervisor  # after 2 s: every vehicle has had time to switch to OFFBOARD
+        if sup is not None and tm >= 2.0:
+            for topo in sup.update(self.now_s):
+                self._publish_topology(topo)
+            for ev in sup.events[self._sup_seen :]:
+                self._event(ev.kind, ev.reason, ev.agent)
+            self._sup_seen = len(sup.events)
+        if tm >= m.duration_s:
+            self._set_stage(Stage.LAND, f"mission time {m.duration_s:g} s reached")
+
+    def _land(self) -> None:
+        shards = self._live_shards()
+        silent = [s for s in shards if s.silent]
+        if all(s.landed or s.silent for s in shards):
+            self.completed = self.failure is None and not silent
+            why = "every vehicle on the ground"
+            if silent:
+                why += f" (shard {', '.join(s.name for s in silent)} silent)"
+            self._set_stage(Stage.DONE, why)
+        elif self.now_s - self._stage_since > LAND_TIMEOUT_S:
+            flying = [s.name for s in shards if not s.landed]
+            self._set_stage(Stage.DONE, f"shard {', '.join(flying)}: vehicles still flying")
+
+    # ---------------------------------------------------------------- the state
+    def state(self, step: int = -1, time_ns: int = 0, last: bool = False) -> MissionState:
+        """The coordinator's word now (under lockstep: the grant of ``step`` at ``time_ns``)."""
+        self._seq += 1
+        senders: tuple[int, ...] = ()
+        if self.stage is Stage.FORMATION:  # every live shard's nodes put outputs each step
+            senders = tuple(
+                sorted(a for s in self._live_shards() if not s.silent for a in s.agents)
+            )
+        return MissionState(
+            self.mission.swarm,
+            self.mission.name,
+            self.hash,
+            self.name,
+            self._seq,
+            self.stage.value,
+            self.now_s,
+            self.t0_s,
+            None if self.t0_s is None else self.now_s - self.t0_s,
+            self._topology,
+            self.failure,
+            step,
+            time_ns,
+            senders,
+            last,
+        )
+
+    def publish(self, state: MissionState) -> None:
+        """``state`` to the shards of other processes."""
+        self._state_pub.put(state.encode())
+
+    def abort(self, why: str) -> None:
+        """Ctrl-C: land whatever flies (the caller keeps ticking until DONE)."""
+        if self.stage in (Stage.LAND, Stage.DONE):
+            return
+        self._event("abort", why)
+        self.aborted = why
+        if self.stage is Stage.CONNECT:
+            self._set_stage(Stage.DONE, why)
+        else:
+            self._set_stage(Stage.LAND, why)
+
+    def shard_dead(self, name: str, why: str) -> None:
+        """Lockstep: a shard that did not acknowledge a step: the clock goes on without it."""
+        info = self.shards.get(name)
+        if info is not None and not info.silent:
+            info.silent = True
+            self._event("clock", f"shard {name} (agents {list(info.agents)}): {why}")
+
+    def close(self) -> None:
+        for s in self._subs:
+            with contextlib.suppress(Exception):
+                s.undeclare()
+        for p in (self._state_pub, self._topo_pub, self._token):
+            with contextlib.suppress(Exception):
+                p.undeclare()
+        if self._log is not None:
+            with contextlib.suppress(Exception):
+                self._log_links()
+            self._log.close()
+
+
+# ---------------------------------------------------------------- kill faults across processes
+def serve_kills(session, swarm: str, kill) -> object:
+    """``tiltswarm up``: answer a shard's request to kill vehicle ``<id>``'s process (a mission
+    ``kill`` fault; the shard flying the agent injects it) once it is killed. Returns the
+    queryable (undeclare it to stop)."""
+
+    def on_query(query) -> None:
+        try:
+            agent = int(str(query.key_expr).rsplit("/", 1)[1])
+            kill(agent)
+            query.reply(str(query.key_expr), b"killed")
+        except Exception as exc:
+            with contextlib.suppress(Exception):
+                query.reply_err(str(exc).encode())
+
+    return session.declare_queryable(f"{swarm}/gs/launcher/kill/*", on_query)
+
+
+def remote_kill(session, swarm: str, timeout_s: float = 5.0):
+    """A shard's kill hook in a process that did not start the vehicles: asks the launcher
+    (:func:`serve_kills`) and waits for its answer (under lockstep the step goes on only once
+    the vehicle is dead, as in one process)."""
+
+    def kill(agent: int) -> None:
+        replies = list(session.get(kill_key(swarm, agent), timeout=timeout_s))
+        if not any(getattr(r, "ok", None) is not None for r in replies):
+            raise RuntimeError(f"no launcher killed vehicle {agent} (is tiltswarm up running?)")
+
+    return kill
