@@ -53,6 +53,15 @@ LEASE_MS = 800
 #: default 4: one every 200 ms here; zenoh's note cites ITU-T G.8013/Y.1731, a link failed after
 #: 3.5 missed intervals).
 KEEP_ALIVES_PER_LEASE = 4
+#: Router mode: how long [ms] a router lets a BLOCK message wait for room in the queue of a
+#: link before it closes that link (``transport/link/tx/queue/congestion_control/block/
+#: wait_before_close``, zenoh's default 5 s). The swarm's publishers block (lockstep's clock
+#: traffic must not be dropped), and a router forwarding them into the link of a host that was
+#: cut off waits there with the rest of its traffic behind: measured with three hosts
+#: (tests/test_hosts.py), the cut of one host froze the coordinator's own host for 5 s, and the
+#: coordinator lost every agent. The link is dead once its queue stays full for this long; the
+#: stall stays below the mission's heartbeat window (0.3 s by default).
+ROUTER_BLOCK_CLOSE_MS = 100
 
 
 @dataclass(frozen=True)
@@ -205,6 +214,11 @@ def session_config(
     c.insert_json5("scouting/gossip/enabled", "true")
     c.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
     c.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVES_PER_LEASE))
+    if mode == "router":  # microseconds
+        c.insert_json5(
+            "transport/link/tx/queue/congestion_control/block/wait_before_close",
+            json.dumps(ROUTER_BLOCK_CLOSE_MS * 1000),
+        )
     if auth is not None:
         # zenoh reports a bad dictionary only when the session opens, and less clearly
         _credential_lines(Path(auth.dictionary_file), "zenoh dictionary_file")
