@@ -60,8 +60,11 @@ from tiltswarm.swarm_keys import (
 
 #: Realtime: the coordinator is silent after this much wall time without a mission state [s].
 COORDINATOR_LOST_S = 1.0
-#: ... and the shard's flying vehicles hold where they are this long before they land [s].
-COORDINATOR_HOLD_S = 5.0
+#: ... and the shard's flying vehicles hold where they are this long before they land [s]. Long
+#: enough for a host cut off from the coordinator to come back after the rest of the swarm has
+#: re-formed without it (that takes 6-8 s: 7.5 s for four agents in tests/test_hosts.py, where
+#: 5 s landed the host's vehicles before the other four had settled).
+COORDINATOR_HOLD_S = 15.0
 #: Link statistics go into the report this often [s of ground-station time].
 LINKS_REPORT_S = 1.0
 
