@@ -245,11 +245,12 @@ def test_impaired_lockstep_runs_are_identical(tmp_path):
         )
     out = read_flight_log(log0 / "vehicle1.mcap").topic("/vehicle/output")
     assert len(out) > 1000
-    # the run ends at the station's last step (done), not at a step the master granted while
-    # the station's thread was finishing: the vehicles' last records are of the step before
-    # it (a step integrates from t_k-1 to t_k; the log ticks at t_k-1), none at or after it
+    # the run ends at the step the coordinator decided it is done: its next grant is the last
+    # (the shards see the decision a step later, as every decision), so the vehicles' last
+    # records are of that step (a step integrates from t_k to t_k+1; the log ticks at t_k),
+    # none after it
     done = read_flight_log(log0 / "gs.mcap").topic("/gs/events")[-1]
     assert done.data["text"] == "done: every vehicle on the ground", done
     for a in s0["agents"]:
         last_s = read_flight_log(log0 / f"vehicle{a}.mcap").last_time_s
-        assert done.time_s - 0.02 - 1e-6 <= last_s < done.time_s, (a, last_s, done.time_s)
+        assert done.time_s - 1e-6 <= last_s < done.time_s + 0.02 - 1e-6, (a, last_s, done.time_s)

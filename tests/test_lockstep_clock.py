@@ -8,10 +8,9 @@ import time
 
 import pytest
 
-from tests.sitl_helpers import free_tcp_port, free_udp_port
-from tiltswarm.lockstep import ClockMaster, ClockParticipant, MarkerTracker, greet, marker
+from tests.sitl_helpers import free_udp_port
+from tiltswarm.lockstep import MarkerTracker, greet, marker
 from tiltswarm.mavlink import MavLink, mav
-from tiltswarm.zenoh_util import open_session
 
 
 def _recv_until(link: MavLink, n: int, timeout_s: float = 5.0) -> list:
@@ -55,55 +54,6 @@ def test_greetings_and_markers_teach_the_peer_but_are_not_counted():
     finally:
         vehicle.close()
         gcs.close()
-
-
-def test_a_last_acknowledgement_ends_the_run_at_that_step():
-    """The master grants nothing after a participant acknowledged a step as its last, so the
-    run ends at the same step whatever the wall clock did meanwhile."""
-    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    session = open_session(listen=[ep])
-    swarm = f"ls-last-{free_tcp_port()}"
-    master = ClockMaster(
-        session, swarm, {"vehicle/1": 0, "gcs/255": 1}, {}, ack_timeout_s=10.0, start_timeout_s=10
-    )
-    parts = {n: ClockParticipant(session, swarm, n, ph) for n, ph in master.participants.items()}
-    steps: dict[str, list[int]] = {n: [] for n in parts}
-    errors: list[BaseException] = []
-
-    def serve(name: str, last_step: int | None) -> None:
-        try:
-            p = parts[name]
-            p.hello()
-            g = p.next_grant(10.0)
-            while g is not None:
-                steps[name].append(g.step)
-                p.ack(g, last=g.step == last_step)
-                g = p.next_grant(10.0)
-        except BaseException as exc:
-            errors.append(exc)
-
-    threads = [
-        threading.Thread(target=serve, args=("vehicle/1", None), daemon=True),
-        threading.Thread(target=serve, args=("gcs/255", 7), daemon=True),
-    ]
-    try:
-        for th in threads:
-            th.start()
-        master.wait_ready()
-        master.run(50)
-        assert master.finished_by == ("gcs/255", 7)
-        assert not master.grant()
-        assert master.step == 8 and master.dead == set()
-    finally:
-        master.stop()
-        for th in threads:
-            th.join(10)
-        for p in parts.values():
-            p.close()
-        master.close()
-        session.close()
-    assert not errors, errors
-    assert steps == {"vehicle/1": list(range(8)), "gcs/255": list(range(8))}
 
 
 def test_a_vehicle_that_stops_answering_is_left_out_and_the_run_ends_on_a_marker():

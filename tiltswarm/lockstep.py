@@ -29,23 +29,16 @@ wall-clock deadline is dead: the ground station goes on without it (and logs it)
 heartbeats stop in flight. A vehicle that hears nothing from its ground station for
 ``GRANT_TIMEOUT_S`` stops (simulation time cannot go on).
 
-**Ground-station processes follow a clock master over zenoh** (:class:`ClockMaster`,
-:class:`ClockParticipant`): ``S/clock`` carries grants, ``S/clock/ack/<participant>`` the
-acknowledgements; a participant that acknowledges a step as its last (``ack(grant, last=True)``)
-makes the master grant nothing more, so the run ends at a step the participants choose. A
-participant that has not acknowledged within ``ack_timeout_s`` of wall time is dead. A single
-ground-station process needs no master: :class:`StepClock` grants it every step in-process.
+**Ground-station processes follow the mission's coordinator** (:mod:`ground_station.coordinator`,
+:mod:`ground_station.run`): its mission states on ``S/gs/mission`` grant the steps, the shards'
+reports acknowledge them; a shard of the coordinator's own process is called directly.
 """
 
 from __future__ import annotations
 
-import json
-import queue
 import select
-import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
 
 from tiltswarm.mavlink import CLOCK_MARKER_NAME, is_clock_marker, mav
 
@@ -67,18 +60,6 @@ def _reliable_publisher(session, key: str, destination=None):
     )
 
 
-def grant_key(swarm: str) -> str:
-    return f"{swarm}/clock"
-
-
-def ack_key(swarm: str, participant: str) -> str:
-    return f"{swarm}/clock/ack/{participant}"
-
-
-def sysid_of(participant: str) -> int:
-    return int(participant.rsplit("/", 1)[1])
-
-
 def marker(step: int, time_ms: int):
     """The end-of-step marker message."""
     return mav.MAVLink_named_value_int_message(time_ms & 0xFFFFFFFF, MARKER_NAME, step)
@@ -98,109 +79,6 @@ def greet(links: Iterable) -> None:
     (:meth:`MarkerTracker.complete` of step -1) without being a message of the link."""
     for link in links:
         link.send(marker(GREETING_STEP, 0))
-
-
-@dataclass(frozen=True)
-class Grant:
-    step: int
-    phase: int
-    time_ns: int
-    expect: dict[str, list[int]]
-
-    @property
-    def time_s(self) -> float:
-        return self.time_ns * 1e-9
-
-
-class ClockParticipant:
-    """Receives grants for one participant and sends its acknowledgements."""
-
-    def __init__(self, session, swarm: str, name: str, phase: int) -> None:
-        self.session = session
-        self.swarm = swarm
-        self.name = name
-        self.phase = phase
-        self._q: queue.Queue[Grant | None] = queue.Queue()
-        self._sub = session.declare_subscriber(grant_key(swarm), self._on_grant)
-        self._pub = _reliable_publisher(session, ack_key(swarm, name))
-        self.last_step = -1
-
-    def _on_grant(self, sample) -> None:
-        try:
-            d = json.loads(sample.payload.to_bytes())
-            g = Grant(
-                int(d["step"]),
-                int(d["phase"]),
-                int(d["time_ns"]),
-                {k: list(v) for k, v in d.get("expect", {}).items()},
-            )
-        except (ValueError, KeyError, TypeError):
-            return
-        if d.get("stop"):
-            self._q.put(None)
-        elif g.phase == self.phase and (self.name in d.get("participants", [self.name])):
-            self._q.put(g)
-
-    def hello(self) -> None:
-        """Announce readiness (an ack of step -1); repeat until the first grant arrives."""
-        self._pub.put(json.dumps({"step": -1, "phase": self.phase}))
-
-    def next_grant(
-        self, timeout_s: float, should_stop: Callable[[], bool] | None = None
-    ) -> Grant | None:
-        """The next grant for this participant; None when the master says stop (or
-        ``should_stop()`` holds: a SIGTERM while waiting).
-
-        Raises ``TimeoutError`` if none arrives in ``timeout_s`` of wall time.
-        """
-        deadline = time.monotonic() + timeout_s
-        while True:
-            if should_stop is not None and should_stop():
-                return None
-            left = max(0.0, deadline - time.monotonic())
-            try:
-                g = self._q.get(
-                    timeout=0.1 if self.last_step < 0 or should_stop else min(left, 60.0)
-                )
-            except queue.Empty:
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f"{self.name}: no clock grant in {timeout_s} s") from None
-                if self.last_step < 0:
-                    self.hello()
-                continue
-            if g is None:
-                return None
-            if g.step <= self.last_step:
-                continue
-            self.last_step = g.step
-            return g
-
-    def first_grant(self, timeout_s: float, meanwhile: Callable[[], None]) -> Grant | None:
-        """The first grant, calling ``meanwhile()`` every 0.1 s until it comes (a udpin peer
-        learns our address only from our datagrams: talk to it while the master waits).
-
-        Raises ``TimeoutError`` if none arrives in ``timeout_s`` of wall time.
-        """
-        deadline = time.monotonic() + timeout_s
-        while True:
-            meanwhile()
-            try:
-                return self.next_grant(0.1)
-            except TimeoutError:
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f"{self.name}: no clock grant in {timeout_s} s") from None
-
-    def ack(self, grant: Grant, last: bool = False) -> None:
-        """Acknowledge ``grant``; ``last``: it was this participant's last step, the master
-        grants no further step (the run ends here, whatever the wall clock does)."""
-        d = {"step": grant.step, "phase": grant.phase}
-        if last:
-            d["last"] = True
-        self._pub.put(json.dumps(d))
-
-    def close(self) -> None:
-        self._sub.undeclare()
-        self._pub.undeclare()
 
 
 class MarkerTracker:
@@ -281,154 +159,6 @@ class MarkerTracker:
             out.extend(self.pending[src])
         self.pending.clear()
         return out
-
-
-@dataclass
-class ClockMaster:
-    """Grants steps to a fixed set of participants; runs in its own thread or inline.
-
-    ``participants``: name -> phase. ``expect``: name -> the participants whose markers it
-    waits for before each of its steps.
-    """
-
-    session: object
-    swarm: str
-    participants: dict[str, int]
-    expect: dict[str, list[str]]
-    step_s: float = 0.02
-    ack_timeout_s: float = 5.0
-    start_timeout_s: float = 20.0
-    dead: set[str] = field(default_factory=set)
-    step: int = 0
-
-    def __post_init__(self) -> None:
-        self._acks: dict[str, int] = {}
-        self._cv = threading.Condition()
-        self._sub = self.session.declare_subscriber(f"{self.swarm}/clock/ack/**", self._on_ack)
-        self._pub = _reliable_publisher(self.session, grant_key(self.swarm))
-        self.events: list[tuple[int, str]] = []
-        #: the participant that acknowledged a step as its last, and that step
-        self.finished_by: tuple[str, int] | None = None
-
-    @property
-    def finished(self) -> bool:
-        """A participant acknowledged its last step: :meth:`grant` grants nothing more."""
-        return self.finished_by is not None
-
-    def _on_ack(self, sample) -> None:
-        name = str(sample.key_expr)[len(f"{self.swarm}/clock/ack/") :]
-        try:
-            d = json.loads(sample.payload.to_bytes())
-            step = int(d["step"])
-            last = d.get("last") is True
-        except (ValueError, KeyError, TypeError, AttributeError):
-            return
-        with self._cv:
-            if last and self.finished_by is None:  # before the ack wakes grant()
-                self.finished_by = (name, step)
-            if step > self._acks.get(name, -2):
-                self._acks[name] = step
-            self._cv.notify_all()
-
-    def _wait(self, names, step: int, timeout_s: float) -> list[str]:
-        """Wait until every name acked ``step``; returns those that did not."""
-        deadline = time.monotonic() + timeout_s
-        with self._cv:
-            while True:
-                missing = [n for n in names if self._acks.get(n, -2) < step]
-                left = deadline - time.monotonic()
-                if not missing or left <= 0:
-                    return missing
-                self._cv.wait(min(left, 0.05))
-
-    def wait_ready(self) -> None:
-        """Wait for every participant's hello (participants that never come are dead)."""
-        missing = self._wait(list(self.participants), -1, self.start_timeout_s)
-        for n in missing:
-            self._declare_dead(n, "never started")
-
-    def _declare_dead(self, name: str, why: str) -> None:
-        if name not in self.dead:
-            self.dead.add(name)
-            self.events.append((self.step, f"{name} dead: {why}"))
-
-    def alive(self) -> list[str]:
-        return [n for n in self.participants if n not in self.dead]
-
-    def grant(self) -> bool:
-        """Run one whole step: every phase, in order. Grants nothing and returns False once
-        :attr:`finished` (a participant acknowledged its last step)."""
-        if self.finished:
-            return False
-        k = self.step
-        t_ns = round(k * self.step_s * 1e9)
-        for phase in sorted(set(self.participants.values())):
-            names = [n for n in self.alive() if self.participants[n] == phase]
-            if not names:
-                continue
-            expect = {
-                n: [sysid_of(s) for s in self.expect.get(n, []) if s not in self.dead]
-                for n in names
-            }
-            self._pub.put(
-                json.dumps(
-                    {
-                        "step": k,
-                        "phase": phase,
-                        "time_ns": t_ns,
-                        "expect": expect,
-                        "participants": names,
-                    }
-                )
-            )
-            for n in self._wait(names, k, self.ack_timeout_s):
-                self._declare_dead(n, f"no ack of step {k} in {self.ack_timeout_s} s")
-        self.step += 1
-        return True
-
-    def run(self, steps: int) -> None:
-        """Grant ``steps`` steps, or fewer if a participant acknowledges its last before."""
-        for _ in range(steps):
-            if not self.grant():
-                return
-
-    def stop(self) -> None:
-        self._pub.put(json.dumps({"step": self.step, "phase": 0, "time_ns": 0, "stop": True}))
-
-    def close(self) -> None:
-        self._sub.undeclare()
-        self._pub.undeclare()
-
-
-class StepClock:
-    """The clock of a single ground-station process: it grants itself every step, in-process
-    (the same interface as :class:`ClockParticipant`)."""
-
-    def __init__(self, step_s: float) -> None:
-        self.step_s = step_s
-        self.last_step = -1
-        self.finished = False
-
-    def _grant(self) -> Grant | None:
-        if self.finished:
-            return None
-        self.last_step += 1
-        return Grant(self.last_step, 1, round(self.last_step * self.step_s * 1e9), {})
-
-    def first_grant(self, timeout_s: float, meanwhile: Callable[[], None]) -> Grant | None:
-        return self._grant()
-
-    def next_grant(self, timeout_s: float, should_stop=None) -> Grant | None:
-        return self._grant()
-
-    def ack(self, grant: Grant, last: bool = False) -> None:
-        self.finished = self.finished or last
-
-    def hello(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 def step_time_ms(step: int, step_s: float) -> int:
