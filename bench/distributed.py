@@ -16,9 +16,11 @@ process on the same zenoh session's peers. Figures of each run:
   second) under lockstep; the realtime runs give their achieved factor too.
 
 Before the runs it measures the machine reference of ``bench/_common.py`` (a fixed Python loop,
-a UDP round trip, a zenoh put-get), written beside the figures. The three-host part (a cut-off
-host's detection, re-formation and re-admission times) comes from ``tests/test_hosts.py``'s
-harness when that is present (``--parts hosts``).
+a UDP round trip, a zenoh put-get), written beside the figures. The three-host part
+(``--parts hosts``: a cut-off host's detection, the re-formation without it, its re-admission
+after the restore, the re-formation with it; mission times from the coordinator's summary)
+runs the three-host scenario of ``tests/test_hosts.py`` (network namespaces, root only) and
+reads the figures it prints.
 
 Writes ``bench/results/distributed.json``.
 
@@ -173,15 +175,32 @@ def _line(r: dict) -> str:
 
 
 def part_hosts() -> dict:
-    """The three-host run of ``tests/test_hosts.py``'s harness, if it is there."""
-    try:
-        from tests import test_hosts
-    except ImportError as exc:
-        return {"skipped": f"tests/test_hosts.py not importable: {exc}"}
-    fn = getattr(test_hosts, "measure_cut_and_return", None)
-    if fn is None:
-        return {"skipped": "tests/test_hosts.py has no measure_cut_and_return()"}
-    return fn()
+    """The three-host run of ``tests/test_hosts.py`` (network namespaces, one router, two
+    vehicles and a shard a host, the coordinator on host 1; host 3 cut off mid-formation and
+    restored): its measured line, parsed."""
+    import re
+
+    argv = [sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider"]
+    argv += ["tests/test_hosts.py", "-k", "host_cut_off_is_lost", "-m", "slow"]
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run(argv, capture_output=True, text=True, cwd=root, timeout=900)
+    line = next((ln for ln in r.stdout.splitlines() if "A: detected" in ln), None)
+    if line is None:
+        return {"completed": False, "why": (r.stdout + r.stderr).strip().splitlines()[-3:]}
+    num = r"([\d.]+) s"
+    detect = [float(x) for x in re.findall(r"\d: " + num, line.split(";")[0])]
+    out = {
+        "completed": r.returncode == 0,
+        "detect_latency_s": detect,
+        "reform_without_s": float(re.search(r"without 5, 6 settled " + num, line).group(1)),
+        "cut_s": float(re.search(r"link restored after " + num, line).group(1)),
+        "readmit_after_detection_s": [
+            float(x) for x in re.findall(r"\d: " + num, line.split("rejoined")[1].split(";")[0])
+        ],
+        "reform_with_s": float(re.search(r"the six settled " + num, line).group(1)),
+        "line": line.strip(),
+    }
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
