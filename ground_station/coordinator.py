@@ -154,15 +154,18 @@ class Coordinator:
         self._inq: deque[ShardReport] = deque()
         self._cv = threading.Condition()
         self._reported: dict[str, int] = {}  # lockstep: shard -> latest step reported
-        # one coordinator a swarm: look for another before declaring our token
+        # one coordinator a swarm: look for another before declaring our token; two that
+        # start together see each other's tokens, and the one of the larger zenoh id yields
+        self.zid = str(session.zid())
         others = self._other_coordinators(m.swarm)
         if others:
             raise CoordinatorError(
-                f"a coordinator for swarm {m.swarm!r} already runs ({others[0]}): "
+                f"a coordinator for swarm {m.swarm!r} already runs (zenoh id {others[0]}): "
                 "one mission has one coordinator"
             )
+        self.rivals: set[str] = set()
         remote = zenoh.Locality.REMOTE
-        self._token = session.liveliness().declare_token(coordinator_key(m.swarm))
+        self._token = session.liveliness().declare_token(coordinator_key(m.swarm, self.zid))
         self._state_pub = _reliable_publisher(session, mission_key(m.swarm), remote)
         self._topo_pub = _reliable_publisher(session, topology_key(m.swarm), remote)
         self._subs = [
@@ -171,6 +174,9 @@ class Coordinator:
             ),
             session.liveliness().declare_subscriber(
                 f"{m.swarm}/agent/*/alive", self._on_alive, history=True
+            ),
+            session.liveliness().declare_subscriber(
+                coordinator_key(m.swarm, "*"), self._on_coordinator, history=True
             ),
         ]
         self._log = (
@@ -193,12 +199,26 @@ class Coordinator:
         self._last_links_log = -math.inf
 
     def _other_coordinators(self, swarm: str) -> list[str]:
-        replies = self.session.liveliness().get(coordinator_key(swarm), timeout=PEER_LOOKUP_S)
+        """The zenoh ids of the coordinators of ``swarm`` this session sees now."""
+        replies = self.session.liveliness().get(coordinator_key(swarm, "*"), timeout=PEER_LOOKUP_S)
         out = []
         for r in replies:
             with contextlib.suppress(Exception):
-                out.append(str(r.ok.key_expr))
+                zid = str(r.ok.key_expr).rsplit("/", 1)[1]
+                if zid != self.zid:
+                    out.append(zid)
         return out
+
+    def _on_coordinator(self, sample) -> None:
+        import zenoh
+
+        zid = str(sample.key_expr).rsplit("/", 1)[1]
+        if zid == self.zid:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.rivals.add(zid)
+        else:
+            self.rivals.discard(zid)
 
     # ---------------------------------------------------------------- zenoh callbacks
     def _on_alive(self, sample) -> None:
@@ -476,6 +496,13 @@ class Coordinator:
         why = self.start_check() if self.start_check is not None else None
         if why:
             self._fail(why)
+            return
+        rival = min(self.rivals, default=None)
+        if rival is not None and rival < self.zid:  # started together: the smaller id goes on
+            self._fail(
+                f"a coordinator for swarm {self.mission.swarm!r} already runs (zenoh id "
+                f"{rival}): one mission has one coordinator"
+            )
             return
         claims = self._claims()
         twice = {a: names for a, names in sorted(claims.items()) if len(names) > 1}

@@ -18,6 +18,7 @@ is called directly, with the same result.
 
 from __future__ import annotations
 
+import gc
 import selectors
 import time
 from collections.abc import Callable
@@ -98,6 +99,14 @@ class StationClock:
         return self.wall_s + max(0.0, sim_s - self.sim_s) / self.rate
 
 
+def _freeze_start_up() -> None:
+    """What start-up made (modules, the design, zenoh, ~130 000 objects) is never scanned by
+    the garbage collector again: a full collection over it took 100-185 ms on this machine,
+    longer than the 0.1 s of wall time a 0.3 s heartbeat window lasts at speed-up 3 (every
+    agent was declared lost at once). Only what the flight makes is scanned from here on."""
+    gc.freeze()
+
+
 def _tick(shard, coordinator, link, t: float) -> bool:
     """One period of whatever runs in this process; False once it is over."""
     going = True
@@ -146,6 +155,7 @@ def run_realtime(
     process over ``link``); ``on_tick(coordinator or shard)`` after each tick (the pilot's
     display)."""
     station = coordinator if coordinator is not None else shard
+    _freeze_start_up()
     dt = station.mission.control_period_s
     links = shard.links if shard is not None else {}
     # one registration per socket (epoll where there is one): a wake-up costs the sockets
@@ -253,6 +263,7 @@ def run_lockstep(
     to stop (the mission lands first, as in realtime); ``running(sysid)``: whether that
     vehicle's process still runs, if the caller knows (one that exited is not waited for).
     Returns the shard's vehicle clock (its ``dead`` and ``events``), or None."""
+    _freeze_start_up()
     vclock = by_sysid = None
     if shard is not None:
         vclock, by_sysid = _vehicle_clock(shard, running)

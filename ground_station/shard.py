@@ -615,9 +615,15 @@ class Shard:
     def _inject(self, f: Fault) -> None:
         self.injected.setdefault(f.agent, self.t_mission_s)
         if f.kind == "kill":
-            self._event("fault", f"kill -9 of vehicle {f.agent}", f.agent)
-            if self.kill_hook is not None:
+            if self.kill_hook is None:
+                self._event("warning", f"kill -9 of vehicle {f.agent}: no launcher here", f.agent)
+                return
+            try:
                 self.kill_hook(f.agent)
+            except Exception as exc:  # a fault not injected is said, not a crash
+                self._event("warning", f"kill -9 of vehicle {f.agent} not done: {exc}", f.agent)
+                return
+            self._event("fault", f"kill -9 of vehicle {f.agent}", f.agent)
             self.killed.add(f.agent)  # no lockstep step waits for it
             return
         lk = self.links[f.agent]
@@ -858,7 +864,7 @@ def coordinators_seen(session, timeout_s: float = 0.5) -> list[str]:
     import contextlib
 
     out = []
-    for r in session.liveliness().get("*/gs/coordinator", timeout=timeout_s):
+    for r in session.liveliness().get("*/gs/coordinator/*", timeout=timeout_s):
         with contextlib.suppress(Exception):
             out.append(str(r.ok.key_expr).split("/", 1)[0])
     return sorted(set(out))

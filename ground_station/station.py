@@ -160,5 +160,3 @@ class Sample:
     agent: int
     err_m: float
     flying: bool
-
-

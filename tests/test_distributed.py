@@ -123,7 +123,7 @@ def test_a_shard_of_another_mission_is_refused_with_both_names(tmp_path):
     ports = [free_udp_port(), free_udp_port()]
     ours = _mission(tmp_path / "a.toml", ports, name="ours")
     theirs = _mission(tmp_path / "b.toml", ports, name="theirs")
-    ep, listen, connect = _endpoints()
+    _ep, listen, connect = _endpoints()
     coord = _gs(str(ours), "--coordinator", *listen)
     shard = _gs(str(theirs), "--agents", "1,2", *connect)
     try:
@@ -138,7 +138,7 @@ def test_a_shard_of_another_swarm_names_both_swarms(tmp_path):
     ports = [free_udp_port(), free_udp_port()]
     ours = _mission(tmp_path / "a.toml", ports)
     other = _mission(tmp_path / "b.toml", ports, swarm="elsewhere", connect_s=3.0)
-    ep, listen, connect = _endpoints()
+    _ep, listen, connect = _endpoints()
     coord = _gs(str(ours), "--coordinator", *listen)
     shard = _gs(str(other), "--agents", "1,2", *connect)
     try:
@@ -150,22 +150,31 @@ def test_a_shard_of_another_swarm_names_both_swarms(tmp_path):
         _stop(coord, shard)
 
 
+def _coordinator_visible(ep: str, timeout_s: float = 30.0) -> None:
+    """Wait until a session on ``ep`` sees a coordinator's token of swarm ``tiltswarm``."""
+    from tiltswarm.zenoh_util import open_session
+
+    session = open_session(connect=[ep])
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not list(session.liveliness().get("tiltswarm/gs/coordinator/*", timeout=0.5)):
+            assert time.monotonic() < deadline, "the first coordinator's token never showed"
+    finally:
+        session.close()
+
+
 def test_a_second_coordinator_refuses_to_start(tmp_path):
     m = _mission(tmp_path / "m.toml", [free_udp_port(), free_udp_port()])
     ep, listen, connect = _endpoints()
     first = _gs(str(m), "--coordinator", *listen)
     try:
-        # the first one is up once its session answers: a second coordinator is refused
-        deadline = time.monotonic() + 30
-        while True:
-            second = subprocess.run(
-                [*tiltswarm_cmd(), "gs", str(m), "--coordinator", *connect, "--quiet"],
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
-            if second.returncode == 2 or time.monotonic() > deadline:
-                break
+        _coordinator_visible(ep)
+        second = subprocess.run(
+            [*tiltswarm_cmd(), "gs", str(m), "--coordinator", *connect, "--quiet"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert second.returncode == 2, second.stderr
         assert "a coordinator for swarm 'tiltswarm' already runs" in second.stderr
         assert first.poll() is None  # the first one goes on
@@ -173,9 +182,28 @@ def test_a_second_coordinator_refuses_to_start(tmp_path):
         _stop(first)
 
 
+def test_of_two_coordinators_started_together_one_yields(tmp_path):
+    m = _mission(tmp_path / "m.toml", [free_udp_port(), free_udp_port()])
+    _ep, listen, connect = _endpoints()
+    a = _gs(str(m), "--coordinator", *listen)
+    b = _gs(str(m), "--coordinator", *connect)
+    try:
+        deadline = time.monotonic() + 30
+        while a.poll() is None and b.poll() is None:
+            assert time.monotonic() < deadline, "neither coordinator yielded"
+            time.sleep(0.05)
+        gone, stays = (a, b) if a.poll() is not None else (b, a)
+        code, _, err = _done(gone)
+        assert code in (1, 2) and "a coordinator for swarm 'tiltswarm' already runs" in err, err
+        time.sleep(1.0)  # the other does not yield as well
+        assert stays.poll() is None
+    finally:
+        _stop(a, b)
+
+
 def test_an_agent_claimed_by_two_shards_is_refused_before_take_off(tmp_path):
     m = _mission(tmp_path / "m.toml", [free_udp_port(), free_udp_port()])
-    ep, listen, connect = _endpoints()
+    _ep, listen, connect = _endpoints()
     summary = tmp_path / "coord.json"
     coord = _gs(str(m), "--coordinator", *listen, "--summary-json", str(summary))
     a = _gs(str(m), "--agents", "1,2", "--shard-name", "alpha", *connect)

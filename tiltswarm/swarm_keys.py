@@ -13,7 +13,8 @@ One mission over several ground-station processes (:mod:`ground_station.coordina
 beside the contract keys:
 
 =============================== ===================================================
-``S/gs/coordinator``            liveliness token of the mission's coordinator (one a swarm)
+``S/gs/coordinator/<zid>``      liveliness token of the mission's coordinator (one a swarm;
+                                ``<zid>``: its zenoh session id)
 ``S/gs/mission``                :class:`MissionState` - the coordinator's stage, mission
                                 clock and topology; under lockstep each one grants a step
 ``S/gs/shard/<name>/report``    :class:`ShardReport` - what a shard's vehicles and nodes
@@ -52,8 +53,8 @@ def topology_key(swarm: str) -> str:
     return f"{swarm}/supervisor/topology"
 
 
-def coordinator_key(swarm: str) -> str:
-    return f"{swarm}/gs/coordinator"
+def coordinator_key(swarm: str, zid: str) -> str:
+    return f"{swarm}/gs/coordinator/{zid}"
 
 
 def mission_key(swarm: str) -> str:
