@@ -10,8 +10,9 @@ process on the same zenoh session's peers. Figures of each run:
   answers (``age_ms`` of every vehicle log's ``/vehicle/setpoint_rx``, from 1 s after its first
   setpoint): the median over agents of each agent's p50, the worst agent's p99;
 * ``gs_cpu_pct_per_agent``: CPU of every ground-station process (``up`` itself, its vehicles
-  left out, and the shard processes; /proc, sampled every 0.5 s, all threads) per wall second
-  of the run from its first to its last sample, per agent, % of one core;
+  left out, and the shard processes; /proc, all threads) per wall second of the formation
+  flight (from ``up``'s ``stage: formation`` line to its ``stage: land``), per agent, % of one
+  core;
 * ``lockstep_factor``: the summary's ``clock.achieved_median`` (simulated seconds per wall
   second) under lockstep; the realtime runs give their achieved factor too.
 
@@ -37,7 +38,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -60,48 +60,41 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
+def gs_pids(root: int) -> list[int]:
+    """``up`` itself and its ``tiltswarm gs`` children (its vehicles left out)."""
+    return [p for p in proc_tree(root) if p == root or " gs " in _cmdline(p)]
+
+
 class GsCpu:
-    """CPU seconds of the ground-station processes of an ``up`` (itself and its ``gs``
-    children; its ``sitl`` children left out), sampled every 0.5 s until stopped."""
+    """CPU seconds of the ground-station processes of an ``up`` over its formation flight:
+    a snapshot when its plain progress says ``stage: formation`` and one at ``stage: land``
+    (the processes' CPU from /proc, all threads)."""
 
     def __init__(self, pid: int) -> None:
         self.pid = pid
-        self.first: tuple[float, float] | None = None
-        self.last: tuple[float, float] | None = None
-        self._seen: dict[int, float] = {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        self.marks: dict[str, tuple[float, float]] = {}
 
-    def _sample(self) -> None:
-        for p in proc_tree(self.pid):
-            if p == self.pid or " gs " in _cmdline(p):
-                with contextlib.suppress(OSError):  # exited: its last sample stands
-                    self._seen[p] = cpu_s(p)
-        total = sum(self._seen.values())
-        now = time.monotonic()
-        if self.first is None:
-            self.first = (now, total)
-        self.last = (now, total)
+    def mark(self, name: str) -> None:
+        total = 0.0
+        for p in gs_pids(self.pid):
+            with contextlib.suppress(OSError):
+                total += cpu_s(p)
+        self.marks[name] = (time.monotonic(), total)
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            self._sample()
-            self._stop.wait(0.5)
-
-    def stop(self) -> tuple[float, float] | None:
-        self._stop.set()
-        self._thread.join()
-        if self.first is None or self.last is None or self.last[0] <= self.first[0]:
+    def busy(self) -> tuple[float, float] | None:
+        """(wall seconds, CPU seconds) from the formation's start to the landing."""
+        if "formation" not in self.marks or "land" not in self.marks:
             return None
-        return self.last[0] - self.first[0], self.last[1] - self.first[1]
+        (w0, c0), (w1, c1) = self.marks["formation"], self.marks["land"]
+        return w1 - w0, c1 - c0
 
 
 def run_one(which: str, k: int, clock: str, flight_s: float, tmp: Path) -> dict:
     run = tmp / f"{which}_k{k}_{clock}"
     run.mkdir(parents=True)
     argv = [*tiltswarm_argv(), "up", "--clock", clock, "--gs-processes", str(k)]
-    argv += ["--no-figures", "--quiet", "--summary-json", str(run / "s.json")]
+    # (no --quiet: the plain progress marks the formation flight for the CPU figure)
+    argv += ["--no-figures", "--summary-json", str(run / "s.json")]
     argv += ["--log", str(run / "logs")]
     if which == "builtin":
         sysids = list(default_mission().sysids)
@@ -113,11 +106,16 @@ def run_one(which: str, k: int, clock: str, flight_s: float, tmp: Path) -> dict:
         argv.append(str(run / "m.toml"))
         sysids = list(range(1, n + 1))
     t0 = time.monotonic()
-    with open(run / "up.out", "wb") as out:
-        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
+    with open(run / "up.out", "w") as out:
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         cpu = GsCpu(proc.pid)
+        for line in proc.stdout:  # the plain progress of a pipe: one line an event
+            out.write(line)
+            for stage in ("formation", "land"):
+                if f"] stage: {stage}" in line and stage not in cpu.marks:
+                    cpu.mark(stage)
         proc.wait()
-        busy = cpu.stop()
+        busy = cpu.busy()
     wall = time.monotonic() - t0
     res = {"mission": which, "agents": len(sysids), "k": k, "clock": clock}
     res["wall_s"] = round(wall, 1)

@@ -291,16 +291,22 @@ def test_a_host_cut_off_is_lost_the_rest_reform_and_it_is_readmitted(lan, swarm,
     _formation_flies(s)
     t_cut = time.monotonic()
     h3.cut()
-    for a in (5, 6):
-        c.wait_line(rf"LOST agent {a}: ", 5.0)
+    lost = set()
+    for _ in range(2):  # either may be declared first (they are heard from the same shard)
+        line, _t = c.wait_line(r"LOST agent [56]: ", 5.0)
+        lost.add(int(re.search(r"LOST agent (\d+)", line).group(1)))
+    assert lost == {5, 6}, lost
     # the four re-form without 5 and 6 (the phase of the later loss; in one tick: 'without 6')
     _, t_settled = c.wait_line(r"phase without [56]: every agent within 5 cm", 25.0)
     hold_left = t_cut + COORDINATOR_LOST_S + COORDINATOR_HOLD_S - time.monotonic()
     assert hold_left > 2.0, f"re-formed with {hold_left:.1f} s of the hold left"
     t_restore = time.monotonic()
     h3.restore()
-    for a in (5, 6):
-        c.wait_line(rf"rejoined agent {a}: ", 10.0)
+    back = set()
+    for _ in range(2):  # in either order
+        line, _t = c.wait_line(r"rejoined agent [56]: ", 10.0)
+        back.add(int(re.search(r"rejoined agent (\d+)", line).group(1)))
+    assert back == {5, 6}, back
     c.wait_line(r"phase \d rejoined: every agent within 5 cm", 30.0)
     assert c.wait(60.0) == 0, c.stderr()[-2000:]
     sm = s.summary("coordinator")
