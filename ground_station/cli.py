@@ -518,7 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="K",
         help="ground-station shard processes (default: 1 up to 48 agents, then one more a "
-        "48, at most one a core)",
+        "48, at most one per 2 cores: 1 on a 2-core machine)",
     )
     _quiet_arg(upp)
     _zenoh_auth_arg(upp)

@@ -37,9 +37,12 @@ from tiltswarm.zenoh_util import ZenohAuth, open_session
 
 STOP_TIMEOUT_S = 10.0
 #: One ground-station process carries this many agents before ``up`` splits the station
-#: (issue 13: 0.7-1.2 % of a core an agent at 50 Hz; half a core for the station leaves the
-#: rest to the vehicles).
+#: (issue 13: 0.7-1.2 % of a core an agent at 50 Hz), and a split needs two cores a shard: on
+#: this 2-core machine every split measured slower than one process (``bench/distributed.py``:
+#: lockstep 4.4x -> 3.0x -> 2.5x for K = 1, 2, 3; realtime 24 agents setpoint age p99 up to
+#: 3x), since the shards then compete with their vehicles for the same cores.
 AGENTS_PER_GS_PROCESS = 48
+CORES_PER_GS_PROCESS = 2
 #: ``up(figures=LOG_FIGURES)``: the figures go to the run's own log folder (``LOG/figures``,
 #: whatever name the run's folder gets).
 LOG_FIGURES = "LOG/figures"
@@ -159,11 +162,13 @@ def _stop(procs, ending: Iterable[int] = ()) -> dict[int, int | None]:
 
 def default_gs_processes(n_agents: int, cores: int | None = None) -> int:
     """Ground-station processes for ``n_agents``: one up to :data:`AGENTS_PER_GS_PROCESS`,
-    then one more a block of that many, never more than the cores."""
+    then one more a block of that many, at most one a :data:`CORES_PER_GS_PROCESS` cores (one
+    on a 2-core machine)."""
     from ground_station.capacity import available_cores
 
     cores = available_cores() if cores is None else cores
-    return max(1, min(cores, math.ceil(n_agents / AGENTS_PER_GS_PROCESS)))
+    by_agents = math.ceil(n_agents / AGENTS_PER_GS_PROCESS)
+    return max(1, min(cores // CORES_PER_GS_PROCESS, by_agents))
 
 
 def split_agents(sysids: list[int], k: int) -> list[list[int]]:

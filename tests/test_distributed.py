@@ -240,3 +240,15 @@ def test_a_shard_without_its_coordinator_keeps_its_vehicle_on_the_ground(tmp_pat
         assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
     finally:
         v.stop()
+
+
+def test_the_default_split_fits_the_machine():
+    from ground_station.up import default_gs_processes, split_agents
+
+    assert default_gs_processes(6, cores=2) == 1
+    assert default_gs_processes(100, cores=2) == 1  # two cores: one process is faster
+    assert default_gs_processes(100, cores=8) == 3
+    assert default_gs_processes(30, cores=8) == 1
+    assert split_agents([1, 2, 3, 4, 5, 6, 7], 3) == [[1, 2, 3], [4, 5], [6, 7]]
+    with pytest.raises(ValueError, match=r"1\.\.2 \(one agent"):
+        split_agents([1, 2], 3)
