@@ -167,6 +167,10 @@ class Coordinator:
         remote = zenoh.Locality.REMOTE
         self._token = session.liveliness().declare_token(coordinator_key(m.swarm, self.zid))
         self._state_pub = _reliable_publisher(session, mission_key(m.swarm), remote)
+        #: a shard of another process subscribes to the state (zenoh's matching status): in
+        #: realtime, with none (one process), the state is neither encoded nor put
+        self.state_heard = False
+        self._matching = self._state_pub.declare_matching_listener(self._on_matching)
         self._topo_pub = _reliable_publisher(session, topology_key(m.swarm), remote)
         self._subs = [
             session.declare_subscriber(
@@ -208,6 +212,9 @@ class Coordinator:
                 if zid != self.zid:
                     out.append(zid)
         return out
+
+    def _on_matching(self, status) -> None:
+        self.state_heard = status.matching
 
     def _on_coordinator(self, sample) -> None:
         import zenoh
@@ -598,8 +605,10 @@ class Coordinator:
         )
 
     def publish(self, state: MissionState) -> None:
-        """``state`` to the shards of other processes."""
-        self._state_pub.put(state.encode())
+        """``state`` to the shards of other processes (under lockstep every grant, whatever
+        zenoh's matching status says yet)."""
+        if self.state_heard or self.lockstep:
+            self._state_pub.put(state.encode())
 
     def abort(self, why: str) -> None:
         """Ctrl-C: land whatever flies (the caller keeps ticking until DONE)."""
@@ -623,7 +632,7 @@ class Coordinator:
         for s in self._subs:
             with contextlib.suppress(Exception):
                 s.undeclare()
-        for p in (self._state_pub, self._topo_pub, self._token):
+        for p in (self._matching, self._state_pub, self._topo_pub, self._token):
             with contextlib.suppress(Exception):
                 p.undeclare()
         if self._log is not None:
