@@ -341,6 +341,10 @@ class Coordinator:
     def t_mission_s(self) -> float:
         return -math.inf if self.t0_s is None else self.now_s - self.t0_s
 
+    @property
+    def flying_formation(self) -> bool:
+        return self.stage is Stage.FORMATION
+
     def _start_clock(self) -> float:
         return self.now_s if self.lockstep else self.wall()
 
