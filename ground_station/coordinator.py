@@ -204,14 +204,7 @@ class Coordinator:
 
     def _other_coordinators(self, swarm: str) -> list[str]:
         """The zenoh ids of the coordinators of ``swarm`` this session sees now."""
-        replies = self.session.liveliness().get(coordinator_key(swarm, "*"), timeout=PEER_LOOKUP_S)
-        out = []
-        for r in replies:
-            with contextlib.suppress(Exception):
-                zid = str(r.ok.key_expr).rsplit("/", 1)[1]
-                if zid != self.zid:
-                    out.append(zid)
-        return out
+        return [z for w, z in coordinators_seen(self.session, swarm) if z != self.zid]
 
     def _on_matching(self, status) -> None:
         self.state_heard = status.matching
@@ -643,6 +636,17 @@ class Coordinator:
             with contextlib.suppress(Exception):
                 self._log_links()
             self._log.close()
+
+
+def coordinators_seen(session, swarm: str = "*") -> list[tuple[str, str]]:
+    """``(swarm, zenoh id)`` of every coordinator token (of ``swarm``, or of any) this
+    session sees now."""
+    out = []
+    for r in session.liveliness().get(coordinator_key(swarm, "*"), timeout=PEER_LOOKUP_S):
+        with contextlib.suppress(Exception):  # an error reply: no token
+            key = str(r.ok.key_expr)
+            out.append((key.split("/", 1)[0], key.rsplit("/", 1)[1]))
+    return sorted(out)
 
 
 # ---------------------------------------------------------------- kill faults across processes

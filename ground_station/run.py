@@ -335,9 +335,10 @@ def _follow_lockstep(shard, link, vclock, by_sysid, on_tick, should_stop) -> Non
     state = None
     while state is None:
         if time.monotonic() > deadline or should_stop():
-            from ground_station.shard import coordinators_seen
+            from ground_station.coordinator import coordinators_seen
 
-            seen = [s for s in coordinators_seen(shard.session) if s != shard.mission.swarm]
+            swarms = {w for w, _ in coordinators_seen(shard.session)}
+            seen = sorted(swarms - {shard.mission.swarm})
             shard.failure = f"no coordinator for swarm {shard.mission.swarm!r} in " + (
                 f"{FIRST_GRANT_WAIT_S:g} s"
                 + (f" (coordinators seen: swarm {', '.join(seen)})" if seen else "")

@@ -278,7 +278,10 @@ class Shard:
                     "on the ground (tiltswarm gs --coordinator, or tiltswarm up)",
                 )
             if waited > self.mission.connect_timeout_s:
-                seen = [w for w in coordinators_seen(self.session) if w != self.mission.swarm]
+                from ground_station.coordinator import coordinators_seen
+
+                swarms = {w for w, _ in coordinators_seen(self.session)}
+                seen = sorted(swarms - {self.mission.swarm})
                 raise StartError(
                     f"no coordinator for swarm {self.mission.swarm!r} in "
                     f"{self.mission.connect_timeout_s:g} s"
@@ -339,7 +342,9 @@ class Shard:
             now,
             step,
             configured=self.stage not in (Stage.CONNECT, Stage.CONFIGURE),
-            holding=self.stage in (Stage.TAKEOFF, Stage.FORMATION) and self._holding(),
+            # (read in the take-off only: the formation has begun once every shard held)
+            holding=self.stage is Stage.FORMATION
+            or (self.stage is Stage.TAKEOFF and self._holding()),
             landed=self.stage is Stage.DONE or (self.stage is Stage.LAND and not self._flying()),
             error=self.failure,
             health=health,
@@ -856,15 +861,3 @@ class ShardLink:
         for x in (self._sub, self._pub, self._token):
             with contextlib.suppress(Exception):
                 x.undeclare()
-
-
-def coordinators_seen(session, timeout_s: float = 0.5) -> list[str]:
-    """The swarms whose coordinator's token this session sees (a shard that finds none of its
-    own swarm names what it does find)."""
-    import contextlib
-
-    out = []
-    for r in session.liveliness().get("*/gs/coordinator/*", timeout=timeout_s):
-        with contextlib.suppress(Exception):
-            out.append(str(r.ok.key_expr).split("/", 1)[0])
-    return sorted(set(out))

@@ -126,14 +126,15 @@ def fresh_log_dir(log_dir: Path, echo=print) -> Path:
     return target
 
 
-def _exited(procs, log_dir: Path) -> str | None:
-    """Why the mission cannot start if a vehicle process has already exited (its last line)."""
-    for sysid, (p, _) in procs.items():
+def _first_exit(procs, what: str = "vehicle {}") -> str | None:
+    """Why the mission cannot start if one of ``procs`` (key -> (process, output file
+    ``LOG/<name>.out``)) has already exited: ``what`` names it, with its last output line."""
+    for key, (p, out) in procs.items():
         if p.poll() is not None:
-            out = log_dir / f"vehicle{sysid}.out"
-            lines = out.read_text(errors="replace").strip().splitlines() if out.exists() else []
+            path = Path(out.name)
+            lines = path.read_text(errors="replace").strip().splitlines() if path.exists() else []
             last = lines[-1] if lines else "no output"
-            return f"vehicle {sysid} exited at start (exit code {p.returncode}): {last}"
+            return f"{what.format(key)} exited at start (exit code {p.returncode}): {last}"
     return None
 
 
@@ -232,16 +233,6 @@ def _start_shards(
     return procs
 
 
-def _shard_exited(procs, log_dir: Path) -> str | None:
-    for name, (p, _) in procs.items():
-        if p.poll() is not None:
-            out = log_dir / f"{name}.out"
-            lines = out.read_text(errors="replace").strip().splitlines() if out.exists() else []
-            last = lines[-1] if lines else "no output"
-            return f"ground-station shard {name} exited (exit code {p.returncode}): {last}"
-    return None
-
-
 def up(
     mission: Mission,
     clock: str = "realtime",
@@ -304,7 +295,7 @@ def up(
                 name="gs-1",
                 lockstep=lockstep,
                 kill_hook=kill,
-                start_check=lambda: _exited(procs, log_dir),
+                start_check=lambda: _first_exit(procs),
                 signing_key=signing_key,
             )
         else:
@@ -313,7 +304,7 @@ def up(
                 flown, groups, clock, log_dir, endpoint, signing_key, zenoh_auth
             )
             coordinator.start_check = lambda: (
-                _exited(procs, log_dir) or _shard_exited(shard_procs, log_dir)
+                _first_exit(procs) or _first_exit(shard_procs, "ground-station shard {}")
             )
         if lockstep:
             vclock = run_lockstep(
