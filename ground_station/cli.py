@@ -19,6 +19,12 @@ from tiltswarm import __version__
 from tiltswarm.usage import CliError, usage
 
 
+def _cmd_robustness(args: argparse.Namespace) -> int:
+    from ground_station.robustness import main_cli
+
+    return main_cli(_load_mission(args.mission), args.out, args.cases, not args.no_figures)
+
+
 def _cmd_paper(args: argparse.Namespace) -> int:
     import json
 
@@ -497,6 +503,23 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--out", type=Path, default=Path("out/paper"), help="output folder")
     pp.add_argument("--json", type=Path, help="also write the summary JSON (no time series) here")
     pp.set_defaults(func=_cmd_paper)
+    rb = sub.add_parser(
+        "robustness",
+        help="fly the paper's robustness claims on the SITL (lockstep) beside the design",
+        description="Fly the cases of docs/robustness.md - the paper's uncertainty with the "
+        "incremental and the setpoint law, unlike vehicles in wind and turbulence, and sigma "
+        "sweeps across sigma* - each as 'tiltswarm up --clock lockstep', and write a table "
+        "(robustness.json) and figures.",
+    )
+    rb.add_argument("mission", nargs="?", help="mission file (default: the built-in mission)")
+    rb.add_argument("--out", type=Path, default=Path("out/robustness"), help="output folder")
+    rb.add_argument(
+        "--cases",
+        help="comma-separated cases to fly (default all): nominal, delta-incremental, "
+        "delta-setpoint, unlike, turbulence, sweep-nominal, sweep-delta, or one sweep point",
+    )
+    rb.add_argument("--no-figures", action="store_true", help="write no PNG figures")
+    rb.set_defaults(func=_cmd_robustness)
     add_sitl_parser(sub)
 
     upp = sub.add_parser(
