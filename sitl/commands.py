@@ -86,6 +86,12 @@ def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
 
 
 def _sitl_config(args: argparse.Namespace):
+    from sitl.uncertainty import parse_specs
+
+    try:  # before the vehicle's modules load: a bad delta costs nothing
+        uncertainty = parse_specs(args.uncertainty)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     from sitl.process import FaultSpec, VehicleConfig, parse_clock
 
     if not 1 <= args.sysid <= 255:
@@ -122,6 +128,7 @@ def _sitl_config(args: argparse.Namespace):
         params=params,
         faults=[FaultSpec.parse(f) for f in args.fault],
         duration_s=args.duration if args.duration is not None else math.inf,
+        uncertainty=uncertainty,
     )
 
 
@@ -205,6 +212,16 @@ def add_sitl_parser(sub: argparse._SubParsersAction) -> None:
         default=[],
         metavar="SPEC",
         help="schedule a fault, e.g. rotor:2@10 (repeatable)",
+    )
+    st.add_argument(
+        "--uncertainty",
+        action="append",
+        default=[],
+        metavar="CHANNEL:KIND:NUM:DEN",
+        help="a stable, proper delta(s) on one channel (x y z phi theta psi), applied on board "
+        "in OFFBOARD: KIND input (the tracked setpoint becomes u + delta u), output (the "
+        "reported output becomes y + delta y) or additive (y + delta u); NUM, DEN in descending "
+        "powers of s, e.g. x:input:1:1,1,1 for 1/(s^2+s+1) (repeatable, one per channel)",
     )
     st.add_argument("--duration", type=float, help="stop after this much simulation time [s]")
     st.set_defaults(func=_cmd_sitl)

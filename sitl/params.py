@@ -10,7 +10,7 @@ from __future__ import annotations
 from tiltswarm.airframe import GRAVITY_M_S2
 from tiltswarm.params import Ordering, ParamSpec, ParamTable
 
-__all__ = ["GRAVITY_M_S2", "noiseless_sensor_params", "sensor_params", "sim_params"]
+__all__ = ["GRAVITY_M_S2", "SIM_ALIASES", "noiseless_sensor_params", "sensor_params", "sim_params"]
 
 SIM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_MASS", 1.5, 0.05, 100.0, "kg", "vehicle mass m"),
@@ -30,6 +30,18 @@ SIM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_WIND_N", 0.0, -30.0, 30.0, "m/s", "steady wind, north"),
     ParamSpec("SIM_WIND_E", 0.0, -30.0, 30.0, "m/s", "steady wind, east"),
     ParamSpec("SIM_WIND_D", 0.0, -10.0, 10.0, "m/s", "steady wind, down"),
+    ParamSpec(
+        "SIM_WIND_GUST", 0.0, 0.0, 30.0, "m/s", "1-cosine gust amplitude along the wind (0: none)"
+    ),
+    ParamSpec("SIM_WIND_GUST_T", 10.0, 0.1, 3600.0, "s", "mean quiet time between gusts"),
+    ParamSpec("SIM_WIND_GUSTDUR", 2.0, 0.05, 60.0, "s", "duration of one gust"),
+    ParamSpec(
+        "SIM_WIND_TURB", 0.0, 0.0, 10.0, "m/s", "Dryden turbulence intensity, 1 sigma (0: off)"
+    ),
+    ParamSpec("SIM_WIND_TURB_L", 20.0, 1.0, 1000.0, "m", "Dryden turbulence length scale"),
+    ParamSpec(
+        "SIM_WIND_SEED", 0, 0, 2**31 - 1, "", "gust and turbulence seed (0: none)", integer=True
+    ),
     ParamSpec("SIM_RATE_HZ", 400, 400, 10000, "Hz", "physics integration rate (RK4)", integer=True),
     ParamSpec("SIM_GROUND", 1, 0, 1, "", "1: ground plane at z = 0 (NED), 0: none", integer=True),
     ParamSpec("SIM_BAT_CAP", 3300.0, 1.0, 1e5, "mAh", "battery capacity"),
@@ -52,10 +64,16 @@ SENS_SPECS: tuple[ParamSpec, ...] = (
 
 SIM_ORDERINGS = (Ordering("SIM_W_MIN", "SIM_W_MAX"),)
 
+#: Longer names accepted for a declared parameter (a declared name has at most 16 characters,
+#: MAVLink's ``param_id``): ``--param SIM_WIND_GUST_DUR=2`` sets ``SIM_WIND_GUSTDUR``.
+SIM_ALIASES: dict[str, str] = {"SIM_WIND_GUST_DUR": "SIM_WIND_GUSTDUR"}
+
 
 def sim_params(**overrides: float) -> ParamTable:
-    """The simulated airframe's parameter table, with optional overrides by name."""
-    return ParamTable(SIM_SPECS, overrides, SIM_ORDERINGS)
+    """The simulated airframe's parameter table, with optional overrides by name (or by an
+    alias of :data:`SIM_ALIASES`)."""
+    named = {SIM_ALIASES.get(k, k): v for k, v in overrides.items()}
+    return ParamTable(SIM_SPECS, named, SIM_ORDERINGS)
 
 
 def sensor_params(**overrides: float) -> ParamTable:

@@ -10,7 +10,8 @@ Pieces:
   (rotor speeds, tilt angles); eq. (7) for translation, the quaternion form of eq. (8), and
   eq. (9) for rotation.
 * :class:`TricopterPhysics` - a fixed-step simulator: rotor-speed lag with speed limits,
-  rate- and angle-limited tilt servos, gravity, linear drag with steady wind, an optional
+  rate- and angle-limited tilt servos, gravity, linear drag on the velocity relative to the
+  air (steady wind, plus gusts and Dryden turbulence from :mod:`sitl.wind`), an optional
   ground plane, and classic RK4 for the rigid body.
 
 The rotor wrench is computed from the geometry (per-rotor force ``k_t w^2`` along the tilted
@@ -28,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sitl.params import GRAVITY_M_S2, sim_params
+from sitl.wind import WindModel, needs_seed
 from tiltswarm.airframe import THRUST_AXIS_UNTILTED, TricopterGeometry, cross
 from tiltswarm.params import ParamTable
 from tiltswarm.rotation import Vec3, body_to_ned, euler_from_quat, quat_from_euler
@@ -306,6 +308,12 @@ class TricopterPhysics:
         self.tilt_stuck = [False, False, False]
         self.on_ground = self._ground and self._s[2] >= 0.0
         self.last_touchdown_speed_m_s: float | None = None
+        #: gusts and turbulence (:mod:`sitl.wind`), None for steady wind; with them
+        #: :meth:`step` is :meth:`_step_in_wind` (without, a step pays nothing for them)
+        self.wind: WindModel | None = None
+        if needs_seed(p):
+            self.wind = WindModel(p, self.dt)
+            self.step = self._step_in_wind  # type: ignore[method-assign]
 
     # ------------------------------------------------------------------------------------
     @property
@@ -363,6 +371,15 @@ class TricopterPhysics:
         self.time_s = self.steps * self.dt
         if self._ground and (self.on_ground or self._s[2] >= 0.0):
             self._ground_contact(wr)
+
+    def _step_in_wind(
+        self, rotor_cmd_rad_s: Sequence[float], tilt_cmd_rad: Sequence[float]
+    ) -> None:
+        """:meth:`step` with the wind of :attr:`wind` at this step held over it."""
+        wn, we, wd = self.wind.step()
+        k = self._k
+        self._k = (k[0], k[1], wn, we, wd, k[5], k[6], k[7])
+        TricopterPhysics.step(self, rotor_cmd_rad_s, tilt_cmd_rad)
 
     def _rk4(self, wr: tuple[float, ...]) -> None:
         """Classic RK4 over the rigid body with the wrench held; ``_derivative`` inlined as

@@ -23,18 +23,21 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from onboard.commander import SEV_WARNING, Commander, Reply, Result
+from onboard.commander import SEV_WARNING, Commander, FlightMode, Reply, Result
 from onboard.flight_controller import ActuatorCommand, FlightController
 from onboard.mavlink_server import MavlinkServer, Telemetry
 from onboard.params import vehicle_params
+from onboard.setpoint import Setpoint6
 from sitl.battery import Battery
-from sitl.params import SENS_SPECS, SIM_SPECS, sensor_params, sim_params
+from sitl.params import SENS_SPECS, SIM_ALIASES, SIM_SPECS, sensor_params, sim_params
 from sitl.physics import RigidBodyState, TricopterPhysics
 from sitl.sensors import SensorModel
+from sitl.uncertainty import DeltaSpec, OnboardUncertainty
+from sitl.wind import needs_seed
 from tiltswarm.flightlog import VEHICLE_TOPICS, FlightLogWriter
 from tiltswarm.mavlink import MavLink, batched, mav
 from tiltswarm.params import ParamError, ParamTable
-from tiltswarm.rotation import euler_from_quat
+from tiltswarm.rotation import euler_from_quat, quat_from_euler
 
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 
@@ -56,6 +59,75 @@ HOLD_S = 2 * WAKE_PERIOD_S
 #: wake-up period of a flood fills the socket's buffer with (it must not lose what a
 #: vehicle woken by every message would have read)
 MAX_DATAGRAMS = 8192
+#: The vehicle's log topics: :data:`tiltswarm.flightlog.VEHICLE_TOPICS` and the channels of
+#: the simulated world's options (written only when the option is on).
+SITL_TOPICS: dict[str, tuple[str, dict]] = {
+    **VEHICLE_TOPICS,
+    "/vehicle/uncertainty": (
+        "tiltswarm.Uncertainty",
+        {
+            "title": "delta(s) perturbations applied on board (--uncertainty)",
+            "type": "object",
+            "properties": {
+                "active": {
+                    "type": "boolean",
+                    "description": "in OFFBOARD: the filters run (else reset, perturbation 0)",
+                },
+                "input": {
+                    "type": "array",
+                    "items": {"type": "number"},
+                    "minItems": 6,
+                    "maxItems": 6,
+                    "unit": "m|rad",
+                    "description": "added to the setpoint the inner loop tracks, x y z phi "
+                    "theta psi [m|rad]",
+                },
+                "output": {
+                    "type": "array",
+                    "items": {"type": "number"},
+                    "minItems": 6,
+                    "maxItems": 6,
+                    "unit": "m|rad",
+                    "description": "added to the output reported over MAVLink, x y z phi "
+                    "theta psi [m|rad]",
+                },
+            },
+            "required": ["active", "input", "output"],
+        },
+    ),
+    "/vehicle/wind": (
+        "tiltswarm.Wind",
+        {
+            "title": "air velocity the airframe flies in (steady + gust + turbulence)",
+            "type": "object",
+            "properties": {
+                "wind_ned_m_s": {
+                    "type": "array",
+                    "items": {"type": "number"},
+                    "minItems": 3,
+                    "maxItems": 3,
+                    "unit": "m/s",
+                    "description": "air velocity, NED [m/s]",
+                },
+                "gust_m_s": {
+                    "type": "number",
+                    "unit": "m/s",
+                    "description": "1-cosine gust speed along the gust direction [m/s]",
+                },
+                "turbulence_ned_m_s": {
+                    "type": "array",
+                    "items": {"type": "number"},
+                    "minItems": 3,
+                    "maxItems": 3,
+                    "unit": "m/s",
+                    "description": "Dryden turbulence, NED [m/s]",
+                },
+            },
+            "required": ["wind_ned_m_s", "gust_m_s", "turbulence_ned_m_s"],
+        },
+    ),
+}
+
 #: ``SO_TIMESTAMPNS`` (Linux; the socket module does not name it).
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
@@ -111,6 +183,8 @@ class VehicleConfig:
     params: dict[str, float] = field(default_factory=dict)
     faults: list[FaultSpec] = field(default_factory=list)
     duration_s: float = math.inf
+    #: ``--uncertainty`` deltas (:func:`sitl.uncertainty.parse_specs`), at most one a channel
+    uncertainty: tuple[DeltaSpec, ...] = ()
 
 
 def parse_clock(text: str) -> tuple[str, float]:
@@ -134,7 +208,7 @@ def split_params(
     overrides: dict[str, float],
 ) -> tuple[ParamTable, ParamTable, ParamTable]:
     """Route ``--param NAME=VALUE`` overrides to the simulator, sensor and vehicle tables."""
-    sim_names = {s.name for s in SIM_SPECS}
+    sim_names = {s.name for s in SIM_SPECS} | set(SIM_ALIASES)
     sens_names = {s.name for s in SENS_SPECS}
     veh = vehicle_params()
     sim_o = {k: v for k, v in overrides.items() if k in sim_names}
@@ -150,6 +224,11 @@ class SitlVehicle:
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
         sim_p, sens_p, veh_p = split_params(cfg.params)
+        if cfg.clock == "lockstep" and needs_seed(sim_p) and sim_p["SIM_WIND_SEED"] == 0:
+            raise ParamError(
+                "SIM_WIND_SEED = 0 (none): gusts or turbulence under --clock lockstep need a "
+                "seed in [1, 2147483647] (a lockstep run must repeat)"
+            )
         n, e, d = cfg.start_ned
         self.physics = TricopterPhysics(
             sim_p, RigidBodyState.at(n, e, d, yaw_rad=cfg.start_yaw_rad)
@@ -164,6 +243,10 @@ class SitlVehicle:
             )
         self.divisor = self.physics.rate_hz // self.fc.rate_hz
         self._rate_hz = self.fc.rate_hz  # SMC_RATE_HZ is fixed at start
+        #: the --uncertainty deltas, stepped at the control tick in OFFBOARD; None without
+        self.delta: OnboardUncertainty | None = None
+        if cfg.uncertainty:
+            self.delta = OnboardUncertainty(cfg.uncertainty, self.divisor * self.physics.dt)
         self.commander = Commander(veh_p)
         self.server = MavlinkServer(
             cfg.sysid,
@@ -193,18 +276,23 @@ class SitlVehicle:
         self._ticks = 0
         self.log: FlightLogWriter | None = None
         if cfg.log_dir is not None:
+            meta = {
+                "sysid": cfg.sysid,
+                "seed": cfg.seed,
+                "clock": cfg.clock,
+                "home": ",".join(map(str, cfg.home)),
+                "sim_rate_hz": self.physics.rate_hz,
+                "smc_rate_hz": self.fc.rate_hz,
+                "signing": "on" if cfg.signing_key is not None else "off",
+            }
+            if self.delta is not None:
+                meta["uncertainty"] = self.delta.text
+            if self.physics.wind is not None:
+                meta["wind_seed"] = self.physics.wind.seed
             self.log = FlightLogWriter(
                 _unique(Path(cfg.log_dir) / f"vehicle{cfg.sysid}.mcap"),
-                VEHICLE_TOPICS,
-                metadata={
-                    "sysid": cfg.sysid,
-                    "seed": cfg.seed,
-                    "clock": cfg.clock,
-                    "home": ",".join(map(str, cfg.home)),
-                    "sim_rate_hz": self.physics.rate_hz,
-                    "smc_rate_hz": self.fc.rate_hz,
-                    "signing": "on" if cfg.signing_key is not None else "off",
-                },
+                SITL_TOPICS,
+                metadata=meta,
                 flush_clock=(lambda: self.physics.time_s) if cfg.clock == "lockstep" else None,
             )
         self.running = True
@@ -396,9 +484,15 @@ class SitlVehicle:
         sp = self._sp
         if c.blind_descent:
             self.command = self.fc.blind_descent()
+            if self.delta is not None:
+                self.delta.idle()
         elif sp is None:
             self.command = None
+            if self.delta is not None:
+                self.delta.idle()
         else:
+            if self.delta is not None:
+                sp = self._perturb(sp, est)
             self.fc.setpoint = sp
             self.command = self.fc.update(est)
         if self.command is None:
@@ -428,21 +522,54 @@ class SitlVehicle:
             with batched(self.links):  # what falls due together leaves in one datagram a link
                 self.server.send_due(self._telemetry(est), self._broadcast)
 
+    def _perturb(self, sp: Setpoint6, est) -> Setpoint6:
+        """Step the deltas in OFFBOARD (reset them elsewhere); the setpoint the inner loop
+        tracks: ``sp`` plus the input perturbation."""
+        d = self.delta
+        if self.commander.mode != FlightMode.OFFBOARD:
+            d.idle()
+            return sp
+        d.tick(sp.values6, est.outputs6)
+        if not d.has_input:
+            return sp
+        di = d.input
+        return Setpoint6(
+            sp.north_m + di[0],
+            sp.east_m + di[1],
+            sp.down_m + di[2],
+            sp.roll_rad + di[3],
+            sp.pitch_rad + di[4],
+            sp.yaw_rad + di[5],
+            sp.vel_ned_m_s,
+            sp.acc_ned_m_s2,
+            sp.euler_rate_rad_s,
+            sp.euler_acc_rad_s2,
+        )
+
     def _telemetry(self, est) -> Telemetry:
         s = self.physics._s
         bad = sum(link.stats.bad_frames for link in self.links)
+        q = (s[6], s[7], s[8], s[9])
+        n, e, d, roll, pitch, yaw = est.outputs6
+        dl = self.delta
+        if dl is not None and dl.active and dl.has_output:  # the output the vehicle reports
+            do = dl.output
+            n, e, d = n + do[0], e + do[1], d + do[2]
+            if do[3] or do[4] or do[5]:
+                roll, pitch, yaw = roll + do[3], pitch + do[4], yaw + do[5]
+                q = quat_from_euler(roll, pitch, yaw)
         return Telemetry(
             self.physics.time_s,
-            est.north_m,
-            est.east_m,
-            est.down_m,
+            n,
+            e,
+            d,
             est.vn_m_s,
             est.ve_m_s,
             est.vd_m_s,
-            (s[6], s[7], s[8], s[9]),
-            est.roll_rad,
-            est.pitch_rad,
-            est.yaw_rad,
+            q,
+            roll,
+            pitch,
+            yaw,
             est.p_rad_s,
             est.q_rad_s,
             est.r_rad_s,
@@ -506,6 +633,13 @@ class SitlVehicle:
         )
         if self._ticks % (5 * self._log_every) == 0:  # the full state at a fifth of the rate
             self._log_state(t)
+        if self.delta is not None:
+            dl = self.delta
+            log.write(
+                "/vehicle/uncertainty",
+                t,
+                {"active": dl.active, "input": dl.input, "output": dl.output},
+            )
         cmd = self.command
         log.write(
             "/vehicle/actuators",
@@ -535,6 +669,17 @@ class SitlVehicle:
                 "on_ground": ph.on_ground,
             },
         )
+        w = ph.wind
+        if w is not None:
+            self.log.write(
+                "/vehicle/wind",
+                t,
+                {
+                    "wind_ned_m_s": list(w.ned),
+                    "gust_m_s": w.gust_m_s,
+                    "turbulence_ned_m_s": list(w.turbulence_ned),
+                },
+            )
 
     def _log_slow(self) -> None:
         log = self.log
