@@ -84,6 +84,10 @@ def test_wind_model_directions_and_seeds():
     assert [a.step() for _ in range(10)] != [c.step() for _ in range(10)]
     free = WindModel(sim_params(SIM_WIND_TURB=1.0), dt)  # seed 0: one drawn, and reported
     assert free.seed > 0
+    # the 17-character name of the gust duration is an alias of the declared 16-character one
+    from sitl.process import split_params
+
+    assert split_params({"SIM_WIND_GUST_DUR": 3.0})[0]["SIM_WIND_GUSTDUR"] == 3.0
 
 
 def test_physics_flies_in_the_wind_through_drag():
