@@ -365,6 +365,7 @@ def _cmd_router(args: argparse.Namespace) -> int:
 
 def _cmd_analyze(args: argparse.Namespace) -> int:
     import json
+    import math
     from dataclasses import replace
 
     from ground_station.design import design
@@ -374,20 +375,35 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     mission = replace(load_mission(args.mission), model=str(Path(args.model).resolve()))
     d = design(mission)
     doc = clean(d.to_dict())
+    print(f"law {d.law}, loop delay {d.delay_steps} periods ({d.delay_steps * d.dt_s:g} s)")
+    for k, u in enumerate(doc["uncertainty"]):
+        cu = u["class_u"]
+        print(
+            f"uncertainty[{k}]: {u['kind']} delta = {u['num']} / {u['den']} on agents "
+            f"{u['agents']}, channels {u['channels']}: delta(0) = {cu['delta_0']:.4g}, phase "
+            f"{cu['phase_min_deg']:.1f}..{cu['phase_max_deg']:.1f} deg -> "
+            f"{'in' if cu['in_u'] else 'NOT in'} the class U of eq. 36"
+        )
     for ch, c in doc["channels"].items():
-        ct = (
-            "unbounded"
-            if c["sigma_star_continuous"] is None
-            else f"{c['sigma_star_continuous']:.4g}"
+        raw = d.channels[ch].sigma_star_continuous
+        ct = "none" if raw is None else ("unbounded" if math.isinf(raw) else f"{raw:.4g}")
+        dc = (
+            ""
+            if c["dc_gain_min"] == c["dc_gain_max"] == 1.0
+            else f", DC gain {c['dc_gain_min']:.3g}..{c['dc_gain_max']:.3g}"
         )
         print(
-            f"{ch:>5}: K {c['k_class']:<4} sigma* (sampled, +{d.delay_steps} step delay) "
-            f"{c['sigma_star']:.4g}, continuous loci {ct}"
+            f"{ch:>5}: K {c['k_class']:<4} sigma* (sampled, +{d.delay_steps} step delay, "
+            f"{c['method']}) {c['sigma_star']:.4g}, continuous loci {ct}{dc}"
+            + (f" [{c['note']}]" if c.get("note") else "")
         )
     print(
-        f"sigma {d.sigma:.4g} (sigma* {d.sigma_star:.4g} / margin {d.gain_margin:g}); "
-        f"slowest mode |z| {d.slowest_radius:.4f} -> 2 % in {d.settle_estimate_s:.2f} s"
+        f"sigma {d.sigma:.4g} (sigma* {d.sigma_star:.4g}, limiting channel "
+        f"{d.limiting_channel}, margin {d.gain_margin:g}); slowest mode |z| "
+        f"{d.slowest_radius:.4f} -> 2 % in {d.settle_estimate_s:.2f} s"
     )
+    for w in d.warnings:
+        print(f"warning: {w}")
     if args.json:
         Path(args.json).write_text(json.dumps(doc, indent=1))
     return 0

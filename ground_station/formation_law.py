@@ -8,12 +8,22 @@ Publishes: the 6-DOF setpoint ``u_i`` for its vehicle.
     e_i = sum_j a_ij ((y_j - h_j) - (y_i - h_i)) + g_i (r + h_i - y_i)
     printed law (eq. 37):      u_i = sigma_i K(s) e_i
     incremental law:           u_i = y_i + sigma_i K(s) e_i
+    setpoint law:              u_i[k] = u_i[k-1] + sigma_i dt K e_i[k]
+    predictor law:             u_i = y_hat_i + sigma_i K e_i,  y_hat_i = z^-d M_d(z) u_i
 
 ``K(s)`` is diagonal (one SISO controller per channel) and realized by the exact zero-order-
 hold discretization of its state-space form at the control period; ``sigma_i = 0`` opens the
 loop (Proposition 1). Why the incremental form: ``docs/formation.md`` (to come with the ground
 station); on a vehicle whose closed loop has unit DC gain the printed law leaves a steady
 formation error, while the incremental one sees the integrator-like plant ``M / (1 - M)``.
+
+The two setpoint forms integrate on the setpoint path instead of on the measured output, so a
+vehicle whose DC gain is not 1 (an uncertainty ``delta(0) != 0``) still ends with zero error:
+the setpoint law on the setpoint it last sent, the predictor law on the nominal model's
+response ``y_hat`` to the setpoints it sent, delayed by the design delay (with the nominal model
+it is the incremental law's loop exactly, ``docs/formation.md``). Their state (the last
+setpoint, the predictor) starts from the measured output on the first period and after
+:meth:`FormationNode.reset` (bumpless), and is kept through topology changes.
 """
 
 from __future__ import annotations
@@ -24,7 +34,8 @@ import numpy as np
 
 from tiltswarm.lti import discretize, elements
 
-LAWS = ("printed", "incremental")
+LAWS = ("printed", "incremental", "setpoint", "predictor")
+SETPOINT_FORMS = ("setpoint", "predictor")
 
 
 class DiscreteController:
@@ -82,18 +93,79 @@ class DiscreteController:
         return out
 
 
+class _Predictor:
+    """``y_hat = P_hat(z) u`` per channel: discrete SISO ``(num, den)`` in z, strictly proper."""
+
+    def __init__(self, tfs) -> None:
+        from scipy.signal import tf2ss
+
+        self._parts = []
+        for num, den in tfs:
+            A, B, C, D = tf2ss(np.asarray(num, float), np.asarray(den, float))
+            if np.any(D != 0):
+                raise ValueError("the predictor must be strictly proper")
+            # the state a constant input u0 holds at rest: x = (I - A)^-1 B u0
+            x1 = np.linalg.solve(np.eye(A.shape[0]) - A, B[:, 0])
+            self._parts.append((A, B[:, 0], C[0], x1))
+        self._x = None
+
+    def start(self, u0) -> None:
+        self._x = [x1 * float(u) for (_, _, _, x1), u in zip(self._parts, u0, strict=True)]
+
+    @property
+    def started(self) -> bool:
+        return self._x is not None
+
+    def output(self) -> np.ndarray:
+        return np.array([c @ x for (_, _, c, _), x in zip(self._parts, self._x, strict=True)])
+
+    def advance(self, u) -> None:
+        self._x = [
+            A @ x + b * float(v) for (A, b, _, _), x, v in zip(self._parts, self._x, u, strict=True)
+        ]
+
+    def reset(self) -> None:
+        self._x = None
+
+
 class FormationNode:
     """The law of agent ``agent``: :meth:`setpoint` once per control period."""
 
-    def __init__(self, agent: int, K, dt_s: float, law: str = "incremental", limit=None) -> None:
-        """``limit`` (m,) the largest increment ``|u_i - y_i|`` per channel of the incremental
-        law (None: no limit); see :meth:`setpoint`."""
+    def __init__(
+        self,
+        agent: int,
+        K,
+        dt_s: float,
+        law: str = "incremental",
+        limit=None,
+        predictor=None,
+    ) -> None:
+        """``limit`` (m,) per channel: the largest ``|u_i - y_i|`` of the incremental law, the
+        largest ``|u_i - y_hat_i|`` of the predictor law, the largest step ``|u_i[k] -
+        u_i[k-1]|`` of the setpoint law (None: no limit); see :meth:`setpoint`. ``predictor``
+        (predictor law): per channel the discrete ``(num, den)`` in z of ``z^-d M_d``
+        (:attr:`ground_station.design.Design.predictors`)."""
         if law not in LAWS:
             raise ValueError(f"law {law!r}: one of {', '.join(LAWS)}")
         self.agent = agent
         self.law = law
+        self.dt_s = dt_s
         self.controller = DiscreteController(K, dt_s)
         self.limit = None if limit is None else np.asarray(limit, float)
+        self._predictor = None
+        if law == "setpoint":
+            self._predictor = _Predictor([((1.0,), (1.0, 0.0))] * self.controller.channels)
+        elif law == "predictor":
+            if predictor is None or len(predictor) != self.controller.channels:
+                raise ValueError("the predictor law needs P_hat for every channel")
+            self._predictor = _Predictor(predictor)
+
+    def reset(self) -> None:
+        """Forget the controller's state and (setpoint forms) the setpoint history: the next
+        period starts again from the measured output."""
+        self.controller.reset()
+        if self._predictor is not None:
+            self._predictor.reset()
 
     @staticmethod
     def error(
@@ -132,8 +204,18 @@ class FormationNode:
     def setpoint_from_error(self, y_i, e, sigma: float) -> np.ndarray:
         """:meth:`setpoint` from an ``e_i`` already computed (:meth:`error`)."""
         v = sigma * self.controller.step(e)
-        if self.law != "incremental":
+        if self.law == "printed":
             return v
+        if self.law == "setpoint":
+            v = self.dt_s * v
         if self.limit is not None:
             v = np.clip(v, -self.limit, self.limit)
-        return np.asarray(y_i, float) + v
+        y = np.asarray(y_i, float)[: v.size]
+        if self.law == "incremental":
+            return y + v
+        p = self._predictor
+        if not p.started:
+            p.start(y)
+        u = p.output() + v
+        p.advance(u)
+        return u

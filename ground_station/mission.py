@@ -11,12 +11,18 @@ Layout::
     swarm = "tiltswarm"     # zenoh key prefix
     control_rate_hz = 50
     duration_s = 40.0       # formation flight after the mission clock starts, then land
-    [law]        form = "incremental" | "printed";  sigma = number | "auto";  gain_margin = 2.0
-                 max_increment = [0.4, 0.4, 0.4, 0.2, 0.2, 0.2]   # clip of u_i - y_i
+    [law]        form = "incremental" | "printed" | "setpoint" | "predictor"
+                 sigma = number | "auto";  gain_margin = 2.0
+                 max_increment = [0.4, 0.4, 0.4, 0.2, 0.2, 0.2]   # incremental: clip of u_i - y_i
+                              # predictor: of u_i - y_hat_i; setpoint: of the step u_k - u_(k-1)
+                              # per control period (default 1 m/s, 0.5 rad/s times the period)
                  delay_s = 0.06   # loop delay the design allows for beyond the model
                  model = "MODEL.toml"   # for sigma = "auto" (default: the built-in SITL model)
+                 force = false    # fly a sigma the design gate refuses (loud warning)
     [controller] x = { num = [...], den = [...] }   # one per channel: x y z phi theta psi
     [[agents]]   sysid = 1;  mavlink = "udpout:127.0.0.1:14541";  start = [north, east]
+                 params = { SIM_MASS = 1.2, SENS_POS_NSE = 0.01 }   # this vehicle's airframe
+                 # and sensors: any SIM_ / SENS_ parameter of sitl/params.py, in its range
     [graph]      edges = [[1, 2, 1.0], ...];  pinning = { "1" = 1.0 }
     [[reference]]  t = 0.0;  r = [x, y, z, phi, theta, psi]          # leader r_0(t), steps
     [[formation]]  t = 0.0;  name = "diamond";  offsets = { "1" = [six numbers], ... }
@@ -28,6 +34,14 @@ Layout::
     [links]      seed = 7;  mavlink = { loss_pct = 20 };  zenoh = { latency_ms = 50 }
                  # simulated impairment of every link (tiltswarm.impair: loss, burst,
                  # latency, jitter, reorder, blackouts; [links.agent.N]; [[links.partition]])
+    [[uncertainty]]  agents = [1, 2] | "all";  channels = ["x", ...] | "all"
+                 kind = "input" | "output" | "additive";  num = [1.0];  den = [1.0, 1.0, 1.0]
+                 # delta(s) applied on board (ground_station/uncertainty.py); the design
+                 # checks the perturbed loop
+    [wind]       steady_ned_m_s = [n, e, d];  gust_m_s = 0;  gust_interval_s = 10
+                 gust_duration_s = 2;  turbulence = "none" | "dryden";  turbulence_m_s = 0
+                 turbulence_length_m = 20;  seed = 1   # every vehicle; seed required for
+                 # gusts or turbulence under --clock lockstep (check_clock)
 
 Times are mission time: simulation seconds since the formation flight started (after every
 vehicle has taken off).
@@ -43,6 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from ground_station.loci import GraphError, laplacian_from_adjacency, pinned_laplacian
+from ground_station.uncertainty import Uncertainty, UncertaintyError, parse_uncertainty
 from tiltswarm.impair import LinkPlan, LinkSpecError
 
 NO_IMPAIRMENT = LinkPlan()
@@ -62,7 +77,10 @@ TOP_KEYS = {
     "faults",
     "duration_s",
     "links",
+    "uncertainty",
+    "wind",
 }
+LAW_FORMS = ("incremental", "printed", "setpoint", "predictor")
 FAULT_KINDS = ("kill", "link", "rotor", "tilt", "sensor")
 MIN_SEPARATION_M = 0.5
 #: Largest step of the incremental law ahead of the measurement (m, m, m, rad, rad, rad):
@@ -72,6 +90,22 @@ DEFAULT_MAX_INCREMENT = (0.4, 0.4, 0.4, 0.2, 0.2, 0.2)
 #: telemetry / link latency plus the lag the second-order model leaves out (rotor and servo
 #: lag, estimator); measured on the SITL in docs/formation.md.
 DEFAULT_DESIGN_DELAY_S = 0.06
+#: The setpoint law's default step clip, as a rate (m/s, m/s, m/s, rad/s, rad/s, rad/s): above
+#: the SMC's terminal speed (0.71 m/s), so the clip binds only where the vehicle cannot follow.
+DEFAULT_SETPOINT_RATE = (1.0, 1.0, 1.0, 0.5, 0.5, 0.5)
+#: ``[wind]``: the vehicle parameter each key goes to, and its range when sitl/params.py does
+#: not declare one (``(min, max, unit)``).
+WIND_PARAMS = {
+    "gust_m_s": ("SIM_WIND_GUST", 0.0, 20.0, "m/s"),
+    "gust_interval_s": ("SIM_WIND_GUST_T", 0.5, 3600.0, "s"),
+    "gust_duration_s": ("SIM_WIND_GUST_DUR", 0.1, 60.0, "s"),
+    "turbulence_m_s": ("SIM_WIND_TURB", 0.0, 10.0, "m/s"),
+    "turbulence_length_m": ("SIM_WIND_TURB_L", 1.0, 1000.0, "m"),
+}
+WIND_STEADY = ("SIM_WIND_N", "SIM_WIND_E", "SIM_WIND_D")
+TURBULENCE_MODELS = ("none", "dryden")
+#: ``wind.seed`` range: agent i gets ``seed * 1000 + sysid`` (a 32-bit signed integer)
+WIND_SEED_MAX = 2_000_000
 
 
 class MissionError(ValueError):
@@ -83,6 +117,59 @@ class Agent:
     sysid: int
     mavlink: str
     start: tuple[float, float]
+    #: this vehicle's ``SIM_`` / ``SENS_`` parameters, ``(name, value)`` in the file's order
+    params: tuple[tuple[str, float], ...] = ()
+
+
+@dataclass(frozen=True)
+class Wind:
+    """``[wind]``: steady wind, 1-cosine gusts along it, Dryden turbulence (every vehicle)."""
+
+    steady_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_m_s: float = 0.0
+    gust_interval_s: float = 10.0
+    gust_duration_s: float = 2.0
+    turbulence: str = "none"
+    turbulence_m_s: float = 0.0
+    turbulence_length_m: float = 20.0
+    seed: int | None = None
+
+    @property
+    def random(self) -> bool:
+        """Gusts or turbulence: a random process (needs a seed to repeat)."""
+        return self.gust_m_s > 0 or self.turbulence != "none"
+
+    def vehicle_params(self, sysid: int) -> list[tuple[str, float]]:
+        """``(name, value)`` of the vehicle parameters for agent ``sysid``."""
+        out = list(zip(WIND_STEADY, self.steady_ned_m_s, strict=True))
+        if self.gust_m_s > 0:
+            out += [
+                ("SIM_WIND_GUST", self.gust_m_s),
+                ("SIM_WIND_GUST_T", self.gust_interval_s),
+                ("SIM_WIND_GUST_DUR", self.gust_duration_s),
+            ]
+        if self.turbulence != "none":
+            out += [
+                ("SIM_WIND_TURB", self.turbulence_m_s),
+                ("SIM_WIND_TURB_L", self.turbulence_length_m),
+            ]
+        if self.seed is not None and self.random:
+            out.append(("SIM_WIND_SEED", self.seed * 1000 + sysid))
+        return out
+
+    def to_doc(self) -> dict:
+        d = {
+            "steady_ned_m_s": list(self.steady_ned_m_s),
+            "gust_m_s": self.gust_m_s,
+            "gust_interval_s": self.gust_interval_s,
+            "gust_duration_s": self.gust_duration_s,
+            "turbulence": self.turbulence,
+            "turbulence_m_s": self.turbulence_m_s,
+            "turbulence_length_m": self.turbulence_length_m,
+        }
+        if self.seed is not None:
+            d["seed"] = self.seed
+        return d
 
 
 @dataclass(frozen=True)
@@ -118,6 +205,9 @@ class Mission:
     connect_timeout_s: float = 20.0
     formation_names: tuple[str, ...] = ()
     links: LinkPlan = NO_IMPAIRMENT
+    uncertainty: tuple[Uncertainty, ...] = ()
+    wind: Wind | None = None
+    force: bool = False  # fly a sigma the design gate refuses (design.py warns)
 
     @property
     def heartbeat_window_s(self) -> float:
@@ -198,26 +288,139 @@ def _table(d, where: str, allowed: set[str]) -> dict:
     return d
 
 
+def _param_specs() -> dict:
+    from sitl.params import SENS_SPECS, SIM_SPECS
+
+    return {s.name: s for s in (*SIM_SPECS, *SENS_SPECS)}
+
+
+def _aliases() -> dict[str, str]:
+    """Long parameter names the vehicle accepts for its 16-character ones."""
+    import sitl.params
+
+    return getattr(sitl.params, "SIM_ALIASES", {})
+
+
+def _range_text(lo: float, hi: float, unit: str) -> str:
+    return f"{lo:g}..{hi:g}" + (f" {unit}" if unit else "")
+
+
+def _agent_params(raw, where: str, specs: dict) -> tuple[tuple[str, float], ...]:
+    """An agent's ``params`` table checked against sitl/params.py (names, ranges, integers)."""
+    if not isinstance(raw, dict):
+        raise MissionError(f"{where}: expected a table of SIM_ / SENS_ parameters")
+    out = []
+    for name, v in raw.items():
+        spec = specs.get(name)
+        if spec is None:
+            raise MissionError(
+                f"{where}.{name}: not a SIM_ / SENS_ parameter of the vehicle (sitl/params.py)"
+            )
+        rng = _range_text(spec.minimum, spec.maximum, spec.unit)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise MissionError(f"{where}.{name}: {rng}, got {v!r}")
+        if not spec.minimum <= v <= spec.maximum:
+            raise MissionError(f"{where}.{name}: {rng}, got {v:g}")
+        if spec.integer and v != int(v):
+            raise MissionError(f"{where}.{name}: an integer {rng}, got {v!r}")
+        out.append((name, int(v) if spec.integer else float(v)))
+    return tuple(out)
+
+
+def _wind(raw, specs: dict) -> Wind:
+    allowed = {"steady_ned_m_s", "seed", "turbulence", *WIND_PARAMS}
+    w = _table(raw, "wind", allowed)
+
+    def ranged(key: str, name: str, lo: float, hi: float, unit: str, default: float) -> float:
+        spec = specs.get(name) or specs.get(_aliases().get(name, ""))
+        if spec is not None:
+            lo, hi, unit = spec.minimum, spec.maximum, spec.unit
+        v = w.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise MissionError(f"wind.{key}: {_range_text(lo, hi, unit)}, got {v!r}")
+        if not lo <= v <= hi:
+            raise MissionError(f"wind.{key}: {_range_text(lo, hi, unit)}, got {v:g}")
+        return float(v)
+
+    steady = w.get("steady_ned_m_s", [0.0, 0.0, 0.0])
+    if not isinstance(steady, list) or len(steady) != 3:
+        raise MissionError(
+            f"wind.steady_ned_m_s: expected [north, east, down] in m/s, got {steady!r}"
+        )
+    ned = []
+    for k, (name, v) in enumerate(zip(WIND_STEADY, steady, strict=True)):
+        spec = specs[name]
+        rng = _range_text(spec.minimum, spec.maximum, spec.unit)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise MissionError(f"wind.steady_ned_m_s[{k}]: {rng}, got {v!r}")
+        if not spec.minimum <= v <= spec.maximum:
+            raise MissionError(f"wind.steady_ned_m_s[{k}]: {rng}, got {v:g}")
+        ned.append(float(v))
+    dflt = Wind()
+    vals = {
+        key: ranged(key, name, lo, hi, unit, getattr(dflt, key))
+        for key, (name, lo, hi, unit) in WIND_PARAMS.items()
+    }
+    turb = w.get("turbulence", "none")
+    if turb not in TURBULENCE_MODELS:
+        raise MissionError(f"wind.turbulence: one of {', '.join(TURBULENCE_MODELS)}, got {turb!r}")
+    if turb == "none" and vals["turbulence_m_s"] > 0:
+        raise MissionError('wind.turbulence_m_s: 0 with turbulence = "none" (name the model)')
+    if turb != "none" and not vals["turbulence_m_s"] > 0:
+        raise MissionError(
+            "wind.turbulence_m_s: the intensity (1 sigma), "
+            f">0..{WIND_PARAMS['turbulence_m_s'][2]:g} m/s with turbulence = {turb!r}, "
+            f"got {vals['turbulence_m_s']:g}"
+        )
+    seed = w.get("seed")
+    if seed is not None and (
+        isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= WIND_SEED_MAX
+    ):
+        raise MissionError(f"wind.seed: an integer 0..{WIND_SEED_MAX}, got {seed!r}")
+    return Wind(steady_ned_m_s=tuple(ned), turbulence=turb, seed=seed, **vals)
+
+
+def check_clock(mission: Mission, clock: str) -> None:
+    """What only the clock decides, before anything starts: under ``lockstep`` a flight must
+    repeat, so gusts or turbulence need ``wind.seed``."""
+    w = mission.wind
+    if clock.split(":")[0] == "lockstep" and w is not None and w.random and w.seed is None:
+        what = "gusts" if w.gust_m_s > 0 else f"{w.turbulence} turbulence"
+        raise MissionError(
+            f"wind.seed: an integer 0..{WIND_SEED_MAX} is required for {what} under "
+            "--clock lockstep (the same seed gives the same flight)"
+        )
+
+
 def parse_mission(doc: dict, source: str = "mission") -> Mission:
     """Validate a decoded TOML document (see the module docstring)."""
     _table(doc, source, TOP_KEYS)
     law_t = _table(
         doc.get("law", {}),
         "law",
-        {"form", "sigma", "gain_margin", "model", "max_increment", "delay_s"},
+        {"form", "sigma", "gain_margin", "model", "max_increment", "delay_s", "force"},
     )
     delay_s = _num(law_t.get("delay_s", DEFAULT_DESIGN_DELAY_S), "law.delay_s")
     if not 0.0 <= delay_s <= 1.0:
         raise MissionError(f"law.delay_s: 0..1 s, got {delay_s}")
-    max_inc = _vec(law_t.get("max_increment", list(DEFAULT_MAX_INCREMENT)), 6, "law.max_increment")
+    form = law_t.get("form", "incremental")
+    if form not in LAW_FORMS:
+        raise MissionError(f"law.form: one of {', '.join(LAW_FORMS)}, got {form!r}")
+    rate = _num(doc.get("control_rate_hz", 50.0), "control_rate_hz", positive=True)
+    default_inc = (
+        [v / rate for v in DEFAULT_SETPOINT_RATE]
+        if form == "setpoint"
+        else list(DEFAULT_MAX_INCREMENT)
+    )
+    max_inc = _vec(law_t.get("max_increment", default_inc), 6, "law.max_increment")
     if not all(v > 0 for v in max_inc):
         raise MissionError("law.max_increment: every entry must be positive")
+    force = law_t.get("force", False)
+    if not isinstance(force, bool):
+        raise MissionError(f"law.force: true or false, got {force!r}")
     model = law_t.get("model")
     if model is not None and (not isinstance(model, str) or not model):
         raise MissionError(f"law.model: expected a MODEL.toml path, got {model!r}")
-    form = law_t.get("form", "incremental")
-    if form not in ("incremental", "printed"):
-        raise MissionError(f"law.form: 'incremental' or 'printed', got {form!r}")
     sigma = law_t.get("sigma", "auto")
     if sigma != "auto":
         sigma = _num(sigma, "law.sigma", positive=True)
@@ -242,15 +445,24 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
     if not isinstance(agents_raw, list) or not agents_raw:
         raise MissionError("agents: expected at least one [[agents]] entry")
     agents = []
+    specs = _param_specs()
     for k, a in enumerate(agents_raw):
-        a = _table(a, f"agents[{k}]", {"sysid", "mavlink", "start"})
+        a = _table(a, f"agents[{k}]", {"sysid", "mavlink", "start", "params"})
         sid = a.get("sysid")
         if isinstance(sid, bool) or not isinstance(sid, int) or not 1 <= sid <= 254:
             raise MissionError(f"agents[{k}].sysid: an integer 1..254, got {sid!r}")
         url = a.get("mavlink", f"udpout:127.0.0.1:{14540 + sid}")
         if not isinstance(url, str):
             raise MissionError(f"agents[{k}].mavlink: expected a string")
-        agents.append(Agent(sid, url, _vec(a.get("start", [0.0, 0.0]), 2, f"agents[{k}].start")))
+        params = _agent_params(a.get("params", {}), f"agents[{k}] (sysid {sid}).params", specs)
+        if "wind" in doc:
+            taken = [n for n, _ in params if n.startswith("SIM_WIND")]
+            if taken:
+                raise MissionError(
+                    f"agents[{k}] (sysid {sid}).params.{taken[0]}: set by [wind] for every agent"
+                )
+        start = _vec(a.get("start", [0.0, 0.0]), 2, f"agents[{k}].start")
+        agents.append(Agent(sid, url, start, params))
     ids = [a.sysid for a in agents]
     if len(set(ids)) != len(ids):
         raise MissionError("agents: two agents share a sysid")
@@ -327,7 +539,6 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
         faults.append(Fault(t_f, int(f["agent"]), f["kind"], int(inst), dur))
     last = max([forms[-1][0], *(t for t, _ in ref), *(f.t_s for f in faults)])
     duration = _num(doc.get("duration_s", last + 20.0), "duration_s", positive=True)
-    rate = _num(doc.get("control_rate_hz", 50.0), "control_rate_hz", positive=True)
     swarm = doc.get("swarm", "tiltswarm")
     if not isinstance(swarm, str) or not swarm or "/" in swarm:
         raise MissionError(f"swarm: a non-empty name without '/', got {swarm!r}")
@@ -338,6 +549,11 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
         plan = LinkPlan.from_mapping(links, ids)
     except LinkSpecError as exc:
         raise MissionError(str(exc)) from None
+    try:
+        unc = parse_uncertainty(doc.get("uncertainty", []), ids)
+    except UncertaintyError as exc:
+        raise MissionError(str(exc)) from None
+    wind = _wind(doc["wind"], specs) if "wind" in doc else None
     m = Mission(
         name=str(doc.get("name", source)),
         swarm=swarm,
@@ -361,6 +577,9 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
         connect_timeout_s=connect_s,
         formation_names=tuple(n for _, _, n in forms),
         links=plan,
+        uncertainty=unc,
+        wind=wind,
+        force=force,
     )
     try:
         m.pinned_laplacian()
@@ -393,16 +612,20 @@ def load_mission(path: Path | str) -> Mission:
 def default_mission_doc() -> dict:
     """The paper's case study adapted to the SITL: six agents, the graph of eq. (38) with agent
     1 pinned, the diamond then the triangle of Section 7.1 at 10 s with the leader switch
-    (x-y offsets; the paper's attitude offsets of gamma = 2 rad are infeasible on an airframe
-    and are left out), then, as in Section 7.3, a hardware fault on agent 4 at 25 s (its state
-    estimate freezes: the vehicle detects it in 0.2 s and descends blind) and the other five
-    re-form; 45 s in all. (A stuck tilt servo, the first choice, is benign at the hover tilt
-    and was noticed onboard after 1.5 s in one run, 7 s in another and not at all in a third.)
-    The vehicles take off from a
-    3 m circle around the diamond, so the formation law brings them in. Controller: the SPR
-    lag k(s) = (s + 3) / (s + 1) on every channel, sigma from the SITL model (docs/formation.md).
+    (x-y offsets first), then, as in Section 7.3, a hardware fault on agent 4 at 25 s (its
+    state estimate freezes: the vehicle detects it in 0.2 s and descends blind) and the other
+    five re-form; at 36 s the same triangle with attitude offsets, the "tilted triangle": the
+    paper's pattern of the diamond (phi_i = gamma sin a_i, theta_i = gamma cos a_i) scaled from
+    gamma = 2 rad, infeasible on an airframe, to 0.15 rad - each agent holds its slot rolled and
+    pitched by up to 0.15 rad, what the tilting rotors allow and a quadrotor cannot (the
+    allocator holds 0.3 rad of roll or pitch before a tilt servo reaches its limit:
+    docs/formation.md); 52 s in all. (A stuck tilt servo, the first choice of fault, is benign
+    at the hover tilt and was noticed onboard after 1.5 s in one run, 7 s in another and not at
+    all in a third.) The vehicles take off from a 3 m circle around the diamond, so the
+    formation law brings them in. Controller: the SPR lag k(s) = (s + 3) / (s + 1) on every
+    channel, sigma from the SITL model (docs/formation.md).
     """
-    from ground_station.paper_case import L_PAPER, offsets
+    from ground_station.paper_case import GAMMA_M, L_PAPER, offsets
 
     n = L_PAPER.shape[0]
     edges = [[i + 1, j + 1, 1.0] for i in range(n) for j in range(i + 1, n) if L_PAPER[i, j] < 0]
@@ -411,6 +634,11 @@ def default_mission_doc() -> dict:
         return {str(i + 1): [float(h[i, 0]), float(h[i, 1]), 0.0, 0.0, 0.0, 0.0] for i in range(n)}
 
     diamond, triangle = xy_only(offsets(0)), xy_only(offsets(1))
+    att = offsets(0)[:, 3:5] * (TILTED_ATTITUDE_RAD / GAMMA_M)  # the diamond's roll, pitch
+    tilted = {
+        a: [*h[:3], *(round(float(v), 6) for v in att[int(a) - 1]), 0.0]
+        for a, h in triangle.items()
+    }
     k = {"num": [1.0, 3.0], "den": [1.0, 1.0]}
     starts = []
     for i in range(n):
@@ -418,7 +646,7 @@ def default_mission_doc() -> dict:
         starts.append([round(3.0 * math.cos(a), 3), round(3.0 * math.sin(a), 3)])
     return {
         "name": "paper case study on the SITL",
-        "duration_s": 45.0,
+        "duration_s": 52.0,
         "law": {"form": "incremental", "sigma": "auto", "gain_margin": 2.0},
         "controller": dict.fromkeys(CHANNELS, k),
         "agents": [{"sysid": i + 1, "start": starts[i]} for i in range(n)],
@@ -430,10 +658,16 @@ def default_mission_doc() -> dict:
         "formation": [
             {"t": 0.0, "name": "diamond", "offsets": diamond},
             {"t": 10.0, "name": "triangle", "offsets": triangle},
+            {"t": 36.0, "name": "tilted triangle", "offsets": tilted},
         ],
         "health": {"heartbeat_rate_hz": 10.0, "missed_heartbeats": 3},
         "faults": [{"t": 25.0, "agent": 4, "kind": "sensor"}],
     }
+
+
+#: The built-in mission's attitude offsets: the largest roll / pitch of its tilted triangle
+#: [rad] (half of the 0.3 rad the allocator holds without saturating, docs/formation.md).
+TILTED_ATTITUDE_RAD = 0.15
 
 
 def default_mission() -> Mission:
@@ -461,11 +695,18 @@ def mission_doc(m: Mission) -> dict:
             "gain_margin": m.gain_margin,
             "max_increment": list(m.max_increment),
             "delay_s": m.delay_s,
+            "force": m.force,
             **({"model": m.model} if m.model is not None else {}),
         },
         "controller": {c: {"num": list(n), "den": list(d)} for c, (n, d) in m.controller.items()},
         "agents": [
-            {"sysid": a.sysid, "mavlink": a.mavlink, "start": list(a.start)} for a in m.agents
+            {
+                "sysid": a.sysid,
+                "mavlink": a.mavlink,
+                "start": list(a.start),
+                **({"params": dict(a.params)} if a.params else {}),
+            }
+            for a in m.agents
         ],
         "graph": {
             "edges": [[i, j, w] for i, j, w in m.edges],
@@ -502,6 +743,10 @@ def mission_doc(m: Mission) -> dict:
             ],
         },
     }
+    if m.uncertainty:
+        doc["uncertainty"] = [u.to_doc() for u in m.uncertainty]
+    if m.wind is not None:
+        doc["wind"] = m.wind.to_doc()
     return doc
 
 

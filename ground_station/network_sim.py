@@ -155,3 +155,172 @@ def settling(
         "final_err": np.abs(e[-1]).max(axis=0),
         "peak_err": np.abs(e).max(axis=(0, 1)),
     }
+
+
+# ------------------------------------------------------------------ the sampled loop that flies
+@dataclass(frozen=True)
+class SampledResponse:
+    """``t_s`` (T,) mission time; ``y``, ``u``, ``target`` (T, N, 6): outputs, setpoints and
+    ``r + h_i`` in force; ``flying`` (T, N): the agent is in the formation (not lost)."""
+
+    t_s: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    target: np.ndarray
+    flying: np.ndarray
+    agents: tuple[int, ...]
+    sigma: float
+
+    @property
+    def error(self) -> np.ndarray:
+        return self.y - self.target
+
+
+def _plant_block(tfs, delay_steps: int):
+    """Block-diagonal discrete state space of SISO ``(num, den)`` plants in z, each with
+    ``delay_steps`` samples of delay; also each block's rest state per unit input."""
+    from scipy.linalg import block_diag
+    from scipy.signal import tf2ss
+
+    zd = np.r_[1.0, np.zeros(delay_steps)]
+    parts = [tf2ss(n, np.polymul(d, zd)) for n, d in tfs]
+    A = block_diag(*[p[0] for p in parts])
+    B = block_diag(*[p[1] for p in parts])
+    C = block_diag(*[p[2] for p in parts])
+    if any(np.any(p[3] != 0) for p in parts):
+        raise ValueError("the sampled plants must be strictly proper")
+    return A, B, C
+
+
+def simulate_sampled(mission, sigma: float | None = None, the_design=None) -> SampledResponse:
+    """The mission's loop as it flies, linear: every agent's plant is the design's model
+    perturbed by the mission's ``[[uncertainty]]`` (ZOH at the control period, the design delay
+    in series), the law is :class:`ground_station.formation_law.FormationNode` (its form,
+    clips and state), the graph, pinning, reference and formation schedule are the mission's,
+    and a fault (kill, sensor, rotor, tilt) removes its agent after one heartbeat window
+    (sigma_i = 0, the supervisor's re-formation: :func:`ground_station.reconfigure.reconfigure`).
+    The agents start at rest at their ``start`` positions and the take-off altitude.
+    ``sigma``: the gain (default the design's)."""
+    from ground_station.design import _zoh, design, load_model
+    from ground_station.formation_law import FormationNode
+    from ground_station.mission import CHANNELS
+    from ground_station.reconfigure import reconfigure, respaced_offsets
+    from ground_station.uncertainty import perturbed_models
+
+    d = the_design or design(mission)
+    sig = d.sigma if sigma is None else float(sigma)
+    dt = mission.control_period_s
+    ids = list(mission.sysids)
+    N, m = len(ids), len(CHANNELS)
+    model = load_model(d.model_source)
+    per = perturbed_models(model, mission.uncertainty, ids)
+    tfs = [_zoh(*per[c][a], dt) for a in ids for c in CHANNELS]  # (agent, channel) order
+    A, B, C = _plant_block(tfs, d.delay_steps)
+    dcs = np.array([float(np.sum(n) / np.sum(den)) for n, den in tfs])
+    # rest state of each block for its input u0: solve (I - A) x = B u0
+    y0 = np.array(
+        [
+            [a.start[0], a.start[1], -mission.takeoff_altitude_m, 0.0, 0.0, 0.0]
+            for a in mission.agents
+        ]
+    ).reshape(-1)
+    x = np.linalg.solve(np.eye(A.shape[0]) - A, B @ (y0 / dcs))
+    import control
+
+    from tiltswarm.lti import diagonal_tf
+
+    K = diagonal_tf([control.tf(*map(list, mission.controller[c])) for c in CHANNELS])
+    preds = [d.predictors[c] for c in CHANNELS] if mission.law == "predictor" else None
+    nodes = [FormationNode(a, K, dt, mission.law, mission.max_increment, preds) for a in ids]
+    idx = {a: k for k, a in enumerate(ids)}
+    losses = sorted(
+        (f.t_s + mission.heartbeat_window_s, f.agent)
+        for f in mission.faults
+        if f.kind in ("kill", "sensor", "rotor", "tilt")
+    )
+    steps = round(mission.duration_s / dt)
+    T = np.arange(steps + 1) * dt
+    Y, U, TGT = (np.zeros((steps + 1, N, m)) for _ in range(3))
+    FLY = np.ones((steps + 1, N), bool)
+    topo_key = None
+    u_hold = y0.reshape(N, m).copy()
+    for k, t in enumerate(T):
+        now_lost = [a for tl, a in losses if t >= tl - 1e-9]
+        if topo_key != tuple(now_lost):
+            topo_key = tuple(now_lost)
+            healthy = [a for a in ids if a not in now_lost]
+            if now_lost:
+                rc = reconfigure(
+                    0, ids, mission.edges, mission.pinning, sig, healthy, mission.offsets_at(t)
+                )
+                edges, pins = rc.topology.edges, rc.topology.pinning
+            else:
+                edges, pins = mission.edges, mission.pinning
+            Adj = np.zeros((N, N))
+            for i, j, w in edges:
+                Adj[idx[i], idx[j]] = Adj[idx[j], idx[i]] = w
+            g = np.array([pins.get(a, 0.0) for a in ids])
+            L_G = np.diag(Adj.sum(axis=1)) - Adj + np.diag(g)
+        offs = mission.offsets_at(t)
+        if now_lost:
+            offs = {**offs, **respaced_offsets(healthy, offs)}
+        H = np.array([offs[a] for a in ids])
+        r = np.asarray(mission.reference_at(t))
+        y = (C @ x).reshape(N, m)
+        E = -L_G @ (y - H) + g[:, None] * r[None, :]
+        u = u_hold.copy()
+        for i, a in enumerate(ids):
+            if a in now_lost:
+                FLY[k, i] = False
+                continue  # sigma_i = 0: its last setpoint holds
+            u[i] = nodes[i].setpoint_from_error(y[i], E[i], sig)
+        u_hold = u
+        Y[k], U[k], TGT[k] = y, u, r[None, :] + H
+        x = A @ x + B @ u.reshape(-1)
+    return SampledResponse(T, Y, U, TGT, FLY, tuple(ids), sig)
+
+
+def predict(mission, sigma: float | None = None, the_design=None) -> dict:
+    """The flight the design predicts (:func:`simulate_sampled`), in the summary's terms:
+    ``phases`` as :func:`ground_station.summary.phase_table` (5 cm band on the position error,
+    each loss detection a phase ``without N``), and per phase and channel the RMS and peak
+    |error| of the flying agents over the phase (``channels``). ``sigma`` default: the
+    design's."""
+    from ground_station.mission import CHANNELS
+    from ground_station.summary import formation_summary
+
+    resp = simulate_sampled(mission, sigma, the_design)
+    err = resp.error
+    pos = np.linalg.norm(err[:, :, :3], axis=2)
+    samples = [
+        (float(t), float(pos[k, i]), bool(resp.flying[k, i]), a)
+        for k, t in enumerate(resp.t_s)
+        for i, a in enumerate(resp.agents)
+    ]
+    losses = [
+        {
+            "agent": f.agent,
+            "t_detected_s": f.t_s + mission.heartbeat_window_s,
+            "t_rejoined_s": None,
+            "t_last_heard_s": f.t_s,
+            "reason": f"{f.kind} fault (predicted: detected one heartbeat window later)",
+        }
+        for f in mission.faults
+        if f.kind in ("kill", "sensor", "rotor", "tilt")
+    ]
+    faults = [(f.t_s, f.agent) for f in mission.faults]
+    fs = formation_summary(
+        samples, mission.formation_steps, mission.duration_s, mission.duration_s, losses, faults
+    )
+    for ph in fs["phases"]:
+        sel = (resp.t_s >= ph["t_start_s"] - 1e-9) & (resp.t_s < ph["t_end_s"] - 1e-9)
+        e = err[sel]
+        fly = resp.flying[sel]
+        ph["channels"] = {}
+        for j, c in enumerate(CHANNELS):
+            v = np.abs(e[:, :, j])[fly]
+            ph["channels"][c] = {
+                "err_rms": float(np.sqrt(np.mean(v**2))) if v.size else None,
+                "err_peak": float(v.max()) if v.size else None,
+            }
+    return {"sigma": resp.sigma, **fs}

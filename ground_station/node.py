@@ -126,6 +126,9 @@ class AgentNode:
             design.dt_s,
             mission.law,
             mission.max_increment,
+            predictor=[design.predictors[c] for c in CHANNELS]
+            if mission.law == "predictor"
+            else None,
         )
         self._offset_key: tuple[int, int] | None = None
         self._offset: tuple[float, ...] = ()
@@ -330,7 +333,7 @@ class AgentNode:
         return NodeStep(y, h, tuple(u.tolist()), sigma, tuple(e.tolist()))
 
     def reset(self) -> None:
-        self.law.controller.reset()
+        self.law.reset()
 
     def close(self) -> None:
         self._matching.undeclare()

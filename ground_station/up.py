@@ -24,7 +24,7 @@ from pathlib import Path
 
 from ground_station.coordinator import Coordinator, serve_kills
 from ground_station.design import Design, design
-from ground_station.mission import Mission, write_mission
+from ground_station.mission import Mission, check_clock, write_mission
 from ground_station.progress import Progress
 from ground_station.run import run_lockstep, run_realtime
 from ground_station.shard import Shard
@@ -75,6 +75,22 @@ def preflight(mission: Mission, d: Design, echo=print, clock: str | None = None)
         check(len(mission.agents), clock, echo)
 
 
+def vehicle_args(mission: Mission, sysid: int) -> list[str]:
+    """The mission's part of agent ``sysid``'s ``tiltswarm sitl`` command line: ``--param
+    NAME=VALUE`` for its airframe / sensor parameters and the wind, ``--uncertainty
+    CHANNEL:KIND:NUM:DEN`` for its deltas (``ground_station/uncertainty.py``)."""
+    from ground_station.uncertainty import sitl_args
+
+    agent = next(a for a in mission.agents if a.sysid == sysid)
+    params = list(agent.params)
+    if mission.wind is not None:
+        params += mission.wind.vehicle_params(sysid)
+    out = []
+    for name, v in params:
+        out += ["--param", f"{name}={v!r}"]
+    return out + sitl_args(mission.uncertainty, sysid, mission.sysids)
+
+
 def _start_vehicles(
     mission: Mission, clock: str, log_dir: Path, seed: int, signing_key: bytes | None = None
 ):
@@ -88,6 +104,7 @@ def _start_vehicles(
         port = free_udp_port(exclude=ports)
         ports.add(port)
         extra = [f"--start={a.start[0]},{a.start[1]}", "--seed", str(seed + a.sysid)]
+        extra += vehicle_args(mission, a.sysid)
         out = open(log_dir / f"vehicle{a.sysid}.out", "wb")  # noqa: SIM115 (closed in _stop)
         procs[a.sysid] = (
             subprocess.Popen(
@@ -252,6 +269,7 @@ def up(
     ``figures``: a folder, :data:`LOG_FIGURES` (the run's log folder's ``figures/``) or None.
     ``gs_processes``: ground-station shard processes (None: :func:`default_gs_processes`)."""
     kind, speed = parse_clock(clock)
+    check_clock(mission, kind)
     k = default_gs_processes(len(mission.agents)) if gs_processes is None else gs_processes
     groups = split_agents(list(mission.sysids), k)
     say = progress.say if progress is not None else echo
