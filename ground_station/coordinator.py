@@ -36,7 +36,8 @@ from ground_station.station import (
     Stage,
     gs_topics,
 )
-from ground_station.supervisor import Supervisor, offsets_for
+from ground_station.summary import attitude_error
+from ground_station.supervisor import DivergenceDetector, Supervisor, offsets_for
 from tiltswarm.clock_rate import RateMeter
 from tiltswarm.flightlog import FlightLogWriter
 from tiltswarm.swarm_keys import (
@@ -56,6 +57,16 @@ from tiltswarm.swarm_keys import (
 SHARD_SILENT_S = 1.0
 #: How long a coordinator looks for another one of its swarm before it starts [s].
 PEER_LOOKUP_S = 0.5
+#: A diverged formation: every vehicle holds where it is this long, then the swarm lands (a
+#: failsafe's hold-then-land; PX4's COM_FAIL_ACT_T is the same idea) [s of mission time].
+DIVERGED_HOLD_S = 3.0
+
+
+@dataclass
+class FormationSample(Sample):
+    """A :class:`Sample` with the attitude error to the slot (roll, pitch, yaw) [rad]."""
+
+    att_err_rad: tuple[float, float, float] | None = None
 
 
 class CoordinatorError(RuntimeError):
@@ -136,7 +147,14 @@ class Coordinator:
         self.late_ticks, self.late_max_s = 0, 0.0
         self.processing_s: list[float] = []
         self.tokens_seen: set[int] = set()
-        self.supervisor = Supervisor(m, design.sigma, design.check) if supervise else None
+        steps = [t for t, _ in m.formation] + [t for t, _ in m.reference]
+        self.supervisor = (
+            Supervisor(m, design.sigma, design.check, detector=DivergenceDetector(steps))
+            if supervise
+            else None
+        )
+        #: the supervisor found the formation diverging: mission time it holds until
+        self._hold_until: float | None = None
         self._topology = (
             self.supervisor.topology
             if self.supervisor is not None
@@ -322,7 +340,13 @@ class Coordinator:
 
     def _record(self, d: dict) -> None:
         a, tm = d["agent"], d["t_mission_s"]
-        self.samples.append(Sample(tm, a, d["err_m"], d["flying"]))
+        y, slot = d.get("y"), d.get("slot")
+        att = attitude_error(y, slot) if y is not None and slot is not None else None
+        self.samples.append(FormationSample(tm, a, d["err_m"], d["flying"], att))
+        if self.supervisor is not None and y is not None and slot is not None:
+            self.supervisor.formation_error(
+                a, tm, [y[k] - slot[k] for k in range(3)], d["flying"], -y[2]
+            )
         if self._log is None:
             return
         t = self.t0_s + tm if self.t0_s is not None else d["t_s"]
@@ -558,7 +582,16 @@ class Coordinator:
             for ev in sup.events[self._sup_seen :]:
                 self._event(ev.kind, ev.reason, ev.agent)
             self._sup_seen = len(sup.events)
-        if tm >= m.duration_s:
+            if sup.diverged is not None and self._hold_until is None:
+                self._hold_until = tm + DIVERGED_HOLD_S
+                self.failure = sup.diverged.text
+                self._event(
+                    "failsafe",
+                    f"every vehicle holds where it is for {DIVERGED_HOLD_S:g} s, then lands",
+                )
+        if self._hold_until is not None and tm >= self._hold_until - 1e-9:
+            self._set_stage(Stage.LAND, f"failsafe: held {DIVERGED_HOLD_S:g} s after divergence")
+        elif tm >= m.duration_s:
             self._set_stage(Stage.LAND, f"mission time {m.duration_s:g} s reached")
 
     def _land(self) -> None:

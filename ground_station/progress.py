@@ -26,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TextIO
 
-from ground_station.summary import SETTLE_TOLERANCE_M
+from ground_station.summary import HELD_PHASE, SETTLE_TOLERANCE_M
 from tiltswarm.clock_rate import SHORTFALL, requested_factor
 
 #: Live panel redraws per second of wall time.
@@ -229,13 +229,15 @@ class Progress:
             return
         tm = ev.get("t_mission_s")
         when = f"t {tm:7.2f} s" if tm is not None else f"gs {ev['t_s']:7.2f} s"
-        label = {"lost": "LOST", "error": "ERROR"}.get(kind, kind)
+        label = {"lost": "LOST", "error": "ERROR", "diverged": "DIVERGED"}.get(kind, kind)
         if kind in ("lost", "rejoined") and ev.get("agent") is not None:
             label += f" agent {ev['agent']}"
         self.say(f"[{when}] {label}: {ev['text']}")
         if kind in ("lost", "rejoined") and tm is not None:
             name = f"without {ev['agent']}" if kind == "lost" else f"{ev['agent']} rejoined"
             self._start_phase(name, tm)
+        if kind == "diverged" and tm is not None:
+            self._start_phase(HELD_PHASE, tm)
 
     def _start_phase(self, name: str, t0: float) -> None:
         self._phase, self._phase_t0 = name, t0

@@ -727,9 +727,10 @@ class Shard:
             if lk.mode != MODE_OFFBOARD and lk.armed and self._due(a):
                 lk.set_mode_async(MODE_OFFBOARD)
         elif not flying and lk.armed and not emergency and lk.mode != MODE_LAND and hb:
-            # excluded but reachable: hold where it is and ask to fly the law again
+            # excluded but reachable (or the whole formation held by the supervisor): hold
+            # where it is, level, and ask to fly the law again
             if s.hold_setpoint is None:
-                s.hold_setpoint = res.y
+                s.hold_setpoint = (*res.y[:3], 0.0, 0.0, res.y[5])
             lk.setpoint(*s.hold_setpoint, time_boot_ms=stamp)
             if lk.mode != MODE_OFFBOARD and self._due(a):
                 lk.set_mode_async(MODE_OFFBOARD)

@@ -5,8 +5,11 @@ Phases start at each formation step of the mission and at each supervisor decisi
 re-admitted agent; a phase lasts until the next one or the end of the formation flight.
 ``settle_s`` counts from the phase start until every agent flying the formation stays within
 :data:`SETTLE_TOLERANCE_M` of its slot ``r + h_i`` to the end of the phase; ``err_rms_m`` and
-``err_max_m`` cover the rest of the phase after settling. Times are mission time (simulation
-seconds since the formation flight began).
+``err_max_m`` cover the rest of the phase after settling. The attitude beside it:
+``att_settle_s`` until every agent's roll, pitch and yaw stay within
+:data:`ATT_SETTLE_TOLERANCE_RAD` of the slot's, then ``att_err_rms_rad`` and ``att_err_max_rad``
+(each ``[roll, pitch, yaw]``, over every agent) for the rest of the phase. Times are mission
+time (simulation seconds since the formation flight began).
 
 A loss was *lost* at the first fault injected on that agent since its previous loss (if one was
 injected before the detection), else when the agent was last heard; ``detect_latency_s`` runs
@@ -26,6 +29,17 @@ from pathlib import Path
 import numpy as np
 
 SETTLE_TOLERANCE_M = 0.05
+#: An attitude within this of the slot's on roll, pitch and yaw is settled [rad] (1.1 deg).
+ATT_SETTLE_TOLERANCE_RAD = 0.02
+
+
+def attitude_error(y, slot) -> tuple[float, float, float]:
+    """Roll, pitch and yaw of ``y`` minus those of the slot (six-number outputs), each wrapped
+    to [-pi, pi]."""
+    return tuple(
+        math.remainder(float(a) - float(b), math.tau)
+        for a, b in zip(y[3:6], slot[3:6], strict=True)
+    )
 
 
 # ---------------------------------------------------------------- the one implementation
@@ -88,14 +102,21 @@ def phase_table(
     windows: list[tuple[int, float, float]] = (),
 ) -> list[dict]:
     """The phases (module doc) from every agent's ``(t_s, err_m, flying, agent)`` per control
-    period, the phase starts (:func:`phase_starts`) and the end of the formation flight,
-    leaving out each agent's samples inside its fault windows (:func:`fault_windows`)."""
+    period - or ``(t_s, err_m, flying, agent, (roll, pitch, yaw) error)`` with the attitude
+    (:func:`attitude_error`; None: not known) - the phase starts (:func:`phase_starts`) and the
+    end of the formation flight, leaving out each agent's samples inside its fault windows
+    (:func:`fault_windows`)."""
     by_t: dict[float, list] = defaultdict(list)
-    for t_s, err_m, flying, agent in samples:
+    by_t_att: dict[float, list] = defaultdict(list)
+    for t_s, err_m, flying, agent, *att in samples:
         if flying and not (windows and _in_window(agent, t_s, windows)):
             by_t[round(t_s, 6)].append(err_m)
+            if att and att[0] is not None:
+                by_t_att[round(t_s, 6)].append(att[0])
     times = np.array(sorted(by_t))
     worst = np.array([max(by_t[t]) for t in times]) if times.size else np.zeros(0)
+    att_times = np.array(sorted(by_t_att))
+    att_worst = np.array([np.abs(by_t_att[t]).max() for t in att_times])
     starts = [(t, n) for t, n in starts if t < end_s]
     out = []
     for k, (t_start, name) in enumerate(starts):
@@ -119,8 +140,27 @@ def phase_table(
                 rec["err_rms_m"] = float(np.sqrt(np.mean(errs**2)))
                 rec["err_max_m"] = float(errs.max())
             rec["err_max_during_m"] = float(ws.max())
+        rec.update(_attitude_figures(by_t_att, att_times, att_worst, t_start, t_end))
         out.append(rec)
     return out
+
+
+def _attitude_figures(by_t_att, times, worst, t_start: float, t_end: float) -> dict:
+    """A phase's attitude figures (module doc); None where no attitude was recorded."""
+    rec = {"att_settle_s": None, "att_err_rms_rad": None, "att_err_max_rad": None}
+    sel = (times >= t_start - 1e-9) & (times < t_end - 1e-9)
+    ts, ws = times[sel], worst[sel]
+    if not ts.size:
+        return rec
+    bad = np.nonzero(ws > ATT_SETTLE_TOLERANCE_RAD)[0]
+    first_ok = 0 if bad.size == 0 else bad[-1] + 1
+    if first_ok < ts.size:
+        rec["att_settle_s"] = round(max(0.0, float(ts[first_ok] - t_start)), 4)
+        errs = np.abs(np.concatenate([by_t_att[t] for t in ts[first_ok:]]))
+        rec["att_err_rms_rad"] = [float(v) for v in np.sqrt(np.mean(errs**2, axis=0))]
+        rec["att_err_max_rad"] = [float(v) for v in errs.max(axis=0)]
+    rec["att_err_max_during_rad"] = float(ws.max())
+    return rec
 
 
 def loss_table(
@@ -144,7 +184,7 @@ def loss_table(
         a, t_det, t_heard = loss["agent"], loss["t_detected_s"], loss["t_last_heard_s"]
         in_window = [
             e
-            for t, e, fl, ag in samples
+            for t, e, fl, ag, *_ in samples
             if ag == a and fl and t_lost - 1e-9 <= t < t_det - 1e-9 and math.isfinite(e)
         ]
         ph = next(
@@ -240,11 +280,42 @@ def _station_end_s(station) -> float:
     return end
 
 
+def station_diverged(station) -> dict | None:
+    """The summary's ``diverged``: when and why the supervisor held a diverging formation
+    (None: it did not)."""
+    sup = station.supervisor
+    d = getattr(sup, "diverged", None) if sup is not None else None
+    if d is None:
+        return None
+    t0 = station.t0_s or 0.0
+    return {
+        "t_mission_s": round(d.t_s - t0, 4),
+        "agents": list(d.agents),
+        "rule": d.rule,
+        "figure": d.figure,
+        "text": d.text,
+        "t_land_s": None
+        if station.t_land_mission_s is None
+        else round(station.t_land_mission_s, 4),
+    }
+
+
+#: The phase that starts when the supervisor holds a diverged formation.
+HELD_PHASE = "held (diverged)"
+
+
 def station_formation(station) -> dict:
     """:func:`formation_summary` of a live ground station."""
+    steps = list(station.mission.formation_steps)
+    div = station_diverged(station)
+    if div is not None:
+        steps.append((div["t_mission_s"], HELD_PHASE))
     return formation_summary(
-        ((s.t_s, s.err_m, s.flying, s.agent) for s in station.samples),
-        station.mission.formation_steps,
+        (
+            (s.t_s, s.err_m, s.flying, s.agent, getattr(s, "att_err_rad", None))
+            for s in station.samples
+        ),
+        steps,
         station.mission.duration_s,
         _station_end_s(station),
         _station_losses(station),
@@ -273,6 +344,7 @@ def summarize(station, extra: dict | None = None) -> dict:
         **fs,
         "completed": bool(station.completed and station.failure is None and not station.aborted),
         "failure": station.failure or station.aborted,
+        "diverged": station_diverged(station),
         "design": station.design.to_dict(),
         "events": station.events,
         "links": station.mission.links.to_dict(),  # the simulated impairment flown
@@ -287,14 +359,22 @@ def _f(x, fmt: str) -> str:
 
 
 def formation_lines(phase_list: list[dict], loss_list: list[dict]) -> list[str]:
-    """The phase table and, if any agent was lost, the loss table (text lines)."""
-    lines = [f"{'phase':<16}{'start s':>9}{'settle s':>10}{'err rms cm':>12}{'err max cm':>12}"]
+    """The phase table and, if any agent was lost, the loss table (text lines). The attitude
+    columns give the worst of roll, pitch and yaw."""
+    lines = [
+        f"{'phase':<16}{'start s':>9}{'settle s':>10}{'err rms cm':>12}{'err max cm':>12}"
+        f"{'att settle s':>14}{'att rms deg':>13}{'att max deg':>13}"
+    ]
     for p in phase_list:
         rms = None if p["err_rms_m"] is None else 100 * p["err_rms_m"]
         mx = None if p["err_max_m"] is None else 100 * p["err_max_m"]
+        a_rms, a_max = p.get("att_err_rms_rad"), p.get("att_err_max_rad")
+        a_rms = None if a_rms is None else math.degrees(max(a_rms))
+        a_max = None if a_max is None else math.degrees(max(a_max))
         lines.append(
             f"{p['name']:<16}{p['t_start_s']:>9.2f}{_f(p['settle_s'], '.2f'):>10}"
-            f"{_f(rms, '.2f'):>12}{_f(mx, '.2f'):>12}"
+            f"{_f(rms, '.2f'):>12}{_f(mx, '.2f'):>12}{_f(p.get('att_settle_s'), '.2f'):>14}"
+            f"{_f(a_rms, '.2f'):>13}{_f(a_max, '.2f'):>13}"
         )
     if loss_list:
         lines.append(
@@ -325,6 +405,12 @@ def table(summary: dict) -> str:
         f"{d['limiting_channel']}); slowest linear mode settles in "
         f"{d['settle_estimate_s']:.2f} s"
     )
+    div = summary.get("diverged")
+    if div:
+        lines.append(
+            f"DIVERGED at t {div['t_mission_s']:.2f} s: {div['text']}; held, landing from "
+            f"t {_f(div['t_land_s'], '.2f')} s"
+        )
     ck = summary.get("clock")
     if isinstance(ck, dict) and ck.get("achieved_min") is not None:
         lines.append(

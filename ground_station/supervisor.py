@@ -23,13 +23,22 @@ refuses, every healthy agent is pinned and the gate asked again; if it still ref
 sigma_i = 0 topology stays and the refusal is logged. An agent whose vehicle again beats,
 reports ACTIVE, flies OFFBOARD and whose node is alive, for one whole heartbeat window,
 rejoins; its edges and pinning come back from the mission graph.
+
+The supervisor also watches the formation itself (:class:`DivergenceDetector`, fed each agent's
+error to its slot every control period): a formation that diverges - an oscillation that grows
+or does not decay, an error that grows window after window, a vehicle below the altitude floor
+- is *diverged*. Then every sigma_i goes to 0 at once (each vehicle holds where it is), no
+topology is decided any more, and the ground station holds the swarm, then lands it
+(``docs/formation.md``).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from itertools import pairwise
 
 from ground_station.mission import Mission
 from ground_station.reconfigure import reconfigure, respaced_offsets
@@ -58,7 +67,7 @@ class AgentHealth:
 @dataclass(frozen=True)
 class Event:
     t_s: float
-    kind: str  # "lost" | "rejoined" | "topology" | "refused"
+    kind: str  # "lost" | "rejoined" | "topology" | "refused" | "diverged"
     agent: int | None
     reason: str
 
@@ -70,6 +79,217 @@ class Loss:
     t_detected_s: float
     reason: str
     t_rejoined_s: float | None = None
+
+
+#: The divergence rule (:class:`DivergenceDetector`). An oscillation: a swing is a move of one
+#: position channel of an agent's slot error from one extremum to the next of at least
+#: SWING_M (peak to peak, with that much hysteresis); SWINGS of them within SWING_WINDOW_S
+#: whose last is at least SWING_DECAY of the largest (growing, or not decaying) trip.
+SWING_M = 0.2
+SWINGS = 5
+SWING_WINDOW_S = 8.0
+SWING_DECAY = 0.8
+#: Growth: the largest error in each of GROWTH_WINDOWS consecutive windows of GROWTH_WINDOW_S
+#: at least GROWTH times the one before, the last at least GROWTH_FLOOR_M.
+GROWTH_WINDOW_S = 1.0
+GROWTH_WINDOWS = 3
+GROWTH = 1.25
+GROWTH_FLOOR_M = 0.3
+#: A vehicle flying the formation lower than this above its take-off point [m].
+ALTITUDE_FLOOR_M = 0.5
+#: A slot error that changes faster than this between two samples [m/s] is a jump of the slot
+#: (a formation step, re-spaced offsets), not a flight: that agent's history starts again.
+JUMP_SPEED_M_S = 5.0
+
+
+@dataclass(frozen=True)
+class Trip:
+    """One agent's divergence as the detector saw it: ``rule`` is ``oscillation``, ``growth``
+    or ``altitude``; ``figure`` the growth factor (oscillation: last swing / first swing;
+    growth: last window / first) or the altitude [m]."""
+
+    t_s: float
+    agent: int
+    rule: str
+    figure: float
+    text: str
+
+
+class _Swings:
+    """The confirmed extrema of one channel (peak detection with hysteresis ``swing_m``)."""
+
+    def __init__(self, swing_m: float, keep: int) -> None:
+        self.swing_m = swing_m
+        self.lo = self.hi = self.ext = None  # (t, value)
+        self.dir = 0
+        self.extrema: deque[tuple[float, float]] = deque(maxlen=keep)
+
+    def add(self, t: float, v: float) -> bool:
+        """One sample; True when it confirms an extremum."""
+        if self.dir == 0:
+            if self.lo is None:
+                self.lo = self.hi = (t, v)
+                return False
+            self.lo = min(self.lo, (t, v), key=lambda p: p[1])
+            self.hi = max(self.hi, (t, v), key=lambda p: p[1])
+            if self.hi[1] - self.lo[1] < self.swing_m:
+                return False
+            first, last = sorted((self.lo, self.hi))
+            self.extrema.append(first)
+            self.dir, self.ext = (1 if last is self.hi else -1), last
+            return True
+        if (v - self.ext[1]) * self.dir > 0:
+            self.ext = (t, v)
+        elif (self.ext[1] - v) * self.dir >= self.swing_m:
+            self.extrema.append(self.ext)
+            self.dir, self.ext = -self.dir, (t, v)
+            return True
+        return False
+
+
+class _Track:
+    def __init__(self, d: DivergenceDetector) -> None:
+        self.window = None
+        self.last: tuple[float, tuple[float, ...]] | None = None
+        self.wmax = 0.0
+        self.envelopes: deque[float] = deque(maxlen=d.growth_windows + 1)
+        self.channels = [_Swings(d.swing_m, d.swings + 1) for _ in range(3)]
+
+
+@dataclass
+class DivergenceDetector:
+    """Is the formation diverging? Fed each agent's slot error ``y - (r + h_i)`` (x, y, z) and
+    altitude every control period while it flies the formation; :meth:`add` returns a
+    :class:`Trip` (None: nothing seen). Three rules (constants above):
+
+    - *oscillation*: ``swings`` swings of one channel, each at least ``swing_m`` peak to peak,
+      within ``swing_window_s``, the last at least ``swing_decay`` times the largest: a
+      stable loop's overshoot decays faster than that, a loop past sigma* oscillates on or grows
+      (the SITL's speed limits and the law's clip turn the linear growth into a limit cycle);
+    - *growth*: the error's envelope (its largest value per window of ``growth_window_s``)
+      grows by ``growth`` or more ``growth_windows`` windows in a row, to ``growth_floor_m`` or
+      more: a divergence without oscillation (a DC loop gain above 1);
+    - *altitude*: below ``altitude_floor_m`` above the take-off point.
+
+    A formation step is a commanded jump of every slot: the history starts again at each of
+    ``steps`` (mission times) and at :meth:`restart` (a new topology re-spaces the slots).
+    An agent that does not fly the formation is forgotten until it flies again.
+    """
+
+    steps: Iterable[float] = ()
+    swing_m: float = SWING_M
+    swings: int = SWINGS
+    swing_window_s: float = SWING_WINDOW_S
+    swing_decay: float = SWING_DECAY
+    growth_window_s: float = GROWTH_WINDOW_S
+    growth_windows: int = GROWTH_WINDOWS
+    growth: float = GROWTH
+    growth_floor_m: float = GROWTH_FLOOR_M
+    altitude_floor_m: float = ALTITUDE_FLOOR_M
+    jump_speed_m_s: float = JUMP_SPEED_M_S
+
+    def __post_init__(self) -> None:
+        self.steps = sorted(float(t) for t in self.steps)
+        self._next_step = 0
+        self._tracks: dict[int, _Track] = {}
+
+    def restart(self) -> None:
+        """Forget every agent's history (the slots jumped)."""
+        self._tracks.clear()
+
+    def add(
+        self, agent: int, t_s: float, d_xyz, flying: bool = True, altitude_m: float = math.inf
+    ) -> Trip | None:
+        while self._next_step < len(self.steps) and t_s >= self.steps[self._next_step] - 1e-9:
+            self._next_step += 1
+            self.restart()
+        if not flying:
+            self._tracks.pop(agent, None)
+            return None
+        if altitude_m < self.altitude_floor_m:
+            return Trip(
+                t_s,
+                agent,
+                "altitude",
+                altitude_m,
+                f"agent {agent} at {altitude_m:.2f} m, below the floor of "
+                f"{self.altitude_floor_m:g} m",
+            )
+        tr = self._tracks.get(agent)
+        if tr is not None and tr.last is not None:
+            dt = t_s - tr.last[0]
+            jump = max(abs(float(v) - w) for v, w in zip(d_xyz, tr.last[1], strict=True))
+            if dt <= 0 or jump > self.jump_speed_m_s * dt:
+                tr = None  # faster than a vehicle flies: the slot jumped, start again
+        if tr is None:
+            tr = self._tracks[agent] = _Track(self)
+        tr.last = (t_s, tuple(float(v) for v in d_xyz))
+        err = math.sqrt(sum(v * v for v in d_xyz))
+        w = math.floor(t_s / self.growth_window_s + 1e-9)
+        if tr.window is None:
+            tr.window, tr.wmax = w, err
+        elif w != tr.window:
+            tr.envelopes.append(tr.wmax)
+            tr.window, tr.wmax = w, err
+            trip = self._growth(agent, t_s, tr.envelopes)
+            if trip is not None:
+                return trip
+        else:
+            tr.wmax = max(tr.wmax, err)
+        for k, sw in enumerate(tr.channels):
+            if sw.add(t_s, float(d_xyz[k])):
+                trip = self._oscillation(agent, t_s, "xyz"[k], sw.extrema)
+                if trip is not None:
+                    return trip
+        return None
+
+    def _growth(self, agent: int, t_s: float, env) -> Trip | None:
+        n = self.growth_windows
+        if len(env) < n + 1 or env[-1] < self.growth_floor_m:
+            return None
+        e = list(env)
+        if not all(e[k + 1] >= self.growth * e[k] for k in range(n)):
+            return None
+        fig = e[-1] / max(e[0], 1e-9)
+        return Trip(
+            t_s,
+            agent,
+            "growth",
+            fig,
+            f"agent {agent}: error x{fig:.2f} in {n} windows of {self.growth_window_s:g} s "
+            f"({e[0]:.2f} -> {e[-1]:.2f} m)",
+        )
+
+    def _oscillation(self, agent: int, t_s: float, ch: str, ext) -> Trip | None:
+        if len(ext) < self.swings + 1:
+            return None
+        pts = list(ext)
+        span = pts[-1][0] - pts[0][0]
+        if span > self.swing_window_s:
+            return None
+        sw = [abs(b[1] - a[1]) for a, b in pairwise(pts)]
+        if sw[-1] < self.swing_decay * max(sw):
+            return None
+        fig = sw[-1] / sw[0]
+        return Trip(
+            t_s,
+            agent,
+            "oscillation",
+            fig,
+            f"agent {agent}: {len(sw)} swings of {min(sw):.2f}-{max(sw):.2f} m in {ch} within "
+            f"{span:.1f} s, last / first x{fig:.2f}",
+        )
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """The supervisor's finding that the formation diverged (the summary's ``diverged``)."""
+
+    t_s: float  # ground-station time of the decision
+    agents: tuple[int, ...]
+    rule: str
+    figure: float
+    text: str
 
 
 @dataclass
@@ -85,9 +305,13 @@ class Supervisor:
     health: dict[int, AgentHealth] = field(default_factory=dict)
     events: list[Event] = field(default_factory=list)
     losses: list[Loss] = field(default_factory=list)
+    #: the formation's divergence watch (None: not watched)
+    detector: DivergenceDetector | None = None
+    diverged: Divergence | None = None
 
     def __post_init__(self) -> None:
         m = self.mission
+        self._trips: list[Trip] = []
         for a in m.sysids:
             self.health.setdefault(a, AgentHealth(a))
         self.topology = Topology(
@@ -116,6 +340,17 @@ class Supervisor:
         h = self.health.get(agent)
         if h is not None:
             h.alive = alive
+
+    def formation_error(
+        self, agent: int, t_s: float, d_xyz, flying: bool, altitude_m: float = math.inf
+    ) -> None:
+        """One agent's slot error ``y - (r + h_i)`` (x, y, z) and altitude at mission time
+        ``t_s`` (every control period while the formation flies) to the divergence watch."""
+        if self.detector is None or self.diverged is not None:
+            return
+        trip = self.detector.add(agent, t_s, d_xyz, flying, altitude_m)
+        if trip is not None:
+            self._trips.append(trip)
 
     # ---------------------------------------------------------------- decisions
     @property
@@ -165,6 +400,12 @@ class Supervisor:
             elif h.lost:
                 h.ok_since_s = None
         out: list[Topology] = []
+        if self._trips and self.diverged is None:
+            return [self._diverge(now_s)]
+        if self.diverged is not None:
+            return out  # held: no topology is decided any more
+        if (lost_now or back_now) and self.detector is not None:
+            self.detector.restart()  # the slots are re-spaced
         if lost_now:
             t = self.topology
             sig = {a: (0.0 if a in lost_now else s) for a, s in t.sigma.items()}
@@ -190,6 +431,31 @@ class Supervisor:
             if new is not None:
                 out.append(new)
         return out
+
+    def _diverge(self, now_s: float) -> Topology:
+        """The formation diverged: sigma = 0 for every agent, in one decision."""
+        trips, self._trips = self._trips, []
+        agents = tuple(sorted({tr.agent for tr in trips}))
+        worst = max(trips, key=lambda tr: (tr.rule != "altitude", tr.figure))
+        low = [tr for tr in trips if tr.rule == "altitude"]
+        if low:
+            worst = min(low, key=lambda tr: tr.figure)
+        names = ", ".join(map(str, agents))
+        text = f"formation diverged ({worst.rule}; agent {names}): {worst.text}"
+        self.diverged = Divergence(now_s, agents, worst.rule, worst.figure, text)
+        self.events.append(Event(now_s, "diverged", agents[0] if len(agents) == 1 else None, text))
+        t = self.topology
+        return self._decide(
+            Topology(
+                t.version + 1,
+                t.agents,
+                t.edges,
+                t.pinning,
+                dict.fromkeys(t.agents, 0.0),
+                f"formation diverged (agent {names}): sigma = 0, every vehicle holds",
+            ),
+            now_s,
+        )
 
     def _decide(self, topo: Topology, now_s: float) -> Topology:
         self.topology = topo
