@@ -181,7 +181,7 @@ def test_synthetic_run_phases_losses_links_vehicles(synthetic, tmp_path):
     doc = report(synthetic, tmp_path / "r.json", tmp_path / "fig", echo=lambda s: None)
     # the same numbers as the summary's code on the true (unrounded) records
     truth = formation_summary(
-        [(t, e, f, a) for t, a, e, f in _truth()],
+        [(t, e, f, a, (0.0, 0.0, 0.0)) for t, a, e, f in _truth()],  # y = slot: no att error
         [(0.0, "formation 1"), (STEP_S, "formation 2")],
         END_S,
         END_S,

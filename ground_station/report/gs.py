@@ -10,7 +10,7 @@ import re
 
 import numpy as np
 
-from ground_station.summary import formation_summary
+from ground_station.summary import HELD_PHASE, attitude_error, formation_summary
 from tiltswarm.flightlog import FlightLog
 
 #: Logged event times are rounded to this [s]: a phase start within it of a sample is that sample.
@@ -226,6 +226,14 @@ def _known_mission(name: str | None, mission):
     return None, ""
 
 
+def _attitude_error(d: dict):
+    """A record's roll, pitch and yaw error to its slot (None: a log without them)."""
+    y, slot = d.get("y"), d.get("slot")
+    if y is None or slot is None or len(y) < 6 or len(slot) < 6:
+        return None
+    return attitude_error(y, slot)
+
+
 def formation_report(gs: FlightLog, events: list[dict], mission=None) -> dict:
     """Phases and losses (the summary's definitions and code) from the ground-station log."""
     agents = agent_records(gs)
@@ -235,6 +243,7 @@ def formation_report(gs: FlightLog, events: list[dict], mission=None) -> dict:
             math.nan if d.get("err_m") is None else d["err_m"],
             bool(d["flying"]),
             agent,
+            _attitude_error(d),
         )
         for agent, recs in agents.items()
         for d in recs
@@ -269,6 +278,11 @@ def formation_report(gs: FlightLog, events: list[dict], mission=None) -> dict:
         for e in events
         if e["kind"] == "fault" and e["agent"] is not None and e["t_mission_s"] is not None
     ]
+    held = next(
+        (e for e in events if e["kind"] == "diverged" and e["t_mission_s"] is not None), None
+    )
+    if held is not None:  # the supervisor held a diverging formation: the summary's phase
+        steps = [*steps, (held["t_mission_s"], HELD_PHASE)]
     fs = formation_summary(
         samples, steps, duration if duration is not None else end, end, losses, faults
     )
