@@ -136,6 +136,7 @@ def test_the_supervisor_holds_every_agent_once_and_decides_nothing_after():
     assert sup.losses and sup.topology is topo
 
 
+@pytest.mark.slow
 def test_the_nominal_replay_margin(default_up_run):
     """The built-in mission's flight (the session's shared run) replayed through the detector:
     it does not trip with the rule as it is, nor with its swing size halved (0.1 m), nor with
