@@ -6,7 +6,7 @@ Consumes: a run folder's ``gs.mcap`` (the setpoint ``u`` each node sent and the 
 read, every control period, per agent) and a prior MODEL.toml (its attitude channels are kept,
 its position channels start the fit).
 Publishes: :func:`fit_pooled` (the output-error fit), :func:`formation_records` and
-:func:`lag_model_toml`; ``python3 -m identification.pooled RUN --out MODEL.toml``.
+:func:`lag_model_toml`; ``python3 -m ground_station.pooled_fit RUN --out MODEL.toml``.
 
 The model per channel is
 
@@ -176,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
 
     ap = argparse.ArgumentParser(
-        prog="python3 -m identification.pooled",
+        prog="python3 -m ground_station.pooled_fit",
         description="a third-order NI lag model from a formation flight's gs.mcap",
     )
     ap.add_argument("run", help="run folder (tiltswarm up --log RUN)")
@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     header = (
         "# The SITL vehicle's closed loop u -> y with the loop's lag (third order, NI):\n"
         "#   tiltswarm up --clock lockstep --log RUN\n"
-        f"#   python3 -m identification.pooled RUN --prior {a.prior} --out {a.out}\n"
+        f"#   python3 -m ground_station.pooled_fit RUN --prior {a.prior} --out {a.out}\n"
         "# (docs/identification.md, 'A model that predicts the flight')\n"
     )
     Path(a.out).write_text(header + text)

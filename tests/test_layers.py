@@ -27,7 +27,7 @@ FORBIDDEN = {
 ENTRY_POINTS = {"tiltswarm/__main__.py", "ground_station/cli.py"}
 #: What the ground station may import from identification (None: any public name).
 FOR_GROUND_STATION = {
-    "identification.ni_properties": {"classify"},
+    "identification.ni_properties": {"classify", "ni_lemma"},
     "identification.from_log": None,
     "identification.excite": None,
 }
