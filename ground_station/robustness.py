@@ -23,13 +23,15 @@ The cases:
 ``nominal``             the mission as it is (the reference for the others)
 ``delta-incremental``   the paper's delta = 1/(s^2+s+1), input-multiplicative on every channel
                         of every agent, with the incremental law: the gate must refuse it
-``delta-setpoint``      the same delta with the law that integrates on the setpoint it sent:
-                        certified, must complete and settle
+``delta-predictor``     the same delta with the law that adds ``sigma K e`` to the nominal
+                        model's prediction of its own setpoints (``law.form = "predictor"``):
+                        certified, must complete and settle (its phases stretched to the
+                        slower loop's settling, ``PHASE_OVER_SETTLE``)
 ``unlike``              masses 0.7x ... 1.3x across the agents, 3 m/s wind with gusts
 ``turbulence``          ``unlike`` with Dryden turbulence (seeded)
 ``sweep-nominal-*``     sigma from well below to above the design's sigma* (and around the
                         continuous one), the nominal model, ``law.force`` above sigma*
-``sweep-delta-*``       the same with the paper's delta and the setpoint law
+``sweep-delta-*``       the same with the paper's delta and the predictor law (stretched)
 ======================  =====================================================================
 
 A sweep flies a short mission made from the given one: its first two formations, no faults.
@@ -45,14 +47,20 @@ import sys
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from itertools import pairwise
 from pathlib import Path
 
 from ground_station.mission import Mission, MissionError, mission_doc, parse_mission, write_mission
 
 #: The paper's Section 7.2 uncertainty: delta(s) = 1 / (s^2 + s + 1) on every axis.
 PAPER_DELTA = {"num": [1.0], "den": [1.0, 1.0, 1.0]}
-#: The law form that tolerates a DC-gain error (``docs/formation.md``).
-TOLERANT_LAW = "setpoint"
+#: The law form that tolerates a DC-gain error (``docs/formation.md``): u = y_hat + sigma K e,
+#: y_hat the nominal model's response to the setpoints sent.
+TOLERANT_LAW = "predictor"
+#: A case's phases are stretched (every time of the mission scaled) until the shortest phase
+#: lasts this many times the design's settling estimate of its slowest mode: a phase shorter
+#: than the loop's settling cannot show that it settles.
+PHASE_OVER_SETTLE = 2.0
 #: Sweep points, as multiples of the design's sigma*.
 SWEEP_FACTORS = (0.25, 0.5, 0.8, 1.25, 2.0, 3.0)
 #: Sweep points around the continuous-time sigma* (when the loci give a finite one).
@@ -73,7 +81,7 @@ TURBULENCE = {"turbulence": "dryden", "turbulence_m_s": 0.5, "turbulence_length_
 CASE_TIMEOUT_S = 600.0
 #: A sweep flight: this long after its second formation starts.
 SWEEP_TAIL_S = 15.0
-CASE_NAMES = ("nominal", "delta-incremental", "delta-setpoint", "unlike", "turbulence")
+CASE_NAMES = ("nominal", "delta-incremental", "delta-predictor", "unlike", "turbulence")
 
 
 @dataclass
@@ -88,6 +96,9 @@ class Case:
     sigma_factor: float | None = None  # of the design's sigma* (sweeps)
     sigma_basis: str = ""  # "discrete" or "continuous" (sweeps)
     row: dict = field(default_factory=dict)
+    #: Phases from this one on must settle (``delta-predictor``: the first phase also carries
+    #: the swing from the nominal setpoints to the perturbed loop's, see :func:`build_cases`).
+    settle_from: int = 0
 
 
 # ------------------------------------------------------------------ building the cases
@@ -132,6 +143,36 @@ def sweep_doc(doc: dict) -> dict:
     return out
 
 
+def stretch(doc: dict, factor: float) -> dict:
+    """The mission with every time (formation and reference steps, faults, its length) scaled
+    by ``factor``: the same formations, each held ``factor`` times longer."""
+    out = copy.deepcopy(doc)
+    for key in ("formation", "reference", "faults"):
+        for item in out.get(key, []):
+            item["t"] = round(item["t"] * factor, 6)
+    out["duration_s"] = round(out.get("duration_s", 40.0) * factor, 6)
+    return out
+
+
+def _shortest_phase_s(doc: dict) -> float:
+    times = sorted({f["t"] for f in doc.get("formation", [])} | {r["t"] for r in doc["reference"]})
+    times += [f["t"] for f in doc.get("faults", [])]
+    times = sorted(set(times) | {doc.get("duration_s", 40.0)})
+    gaps = [b - a for a, b in pairwise(times) if b > a]
+    return min(gaps) if gaps else doc.get("duration_s", 40.0)
+
+
+def stretched(doc: dict) -> dict:
+    """:func:`stretch` by the factor that makes the shortest phase ``PHASE_OVER_SETTLE`` times
+    the design's settling estimate (1 when it already is; the doc unchanged when the design
+    refuses it: the case then says why)."""
+    d, _ = _design_of(doc)
+    if d is None or not math.isfinite(d.settle_estimate_s):
+        return doc
+    factor = PHASE_OVER_SETTLE * d.settle_estimate_s / _shortest_phase_s(doc)
+    return doc if factor <= 1.0 else stretch(doc, math.ceil(factor * 4) / 4)
+
+
 def _design_of(doc: dict):
     """(Design or None, the gate's reason when it refuses)."""
     from ground_station.design import DesignError, design
@@ -151,7 +192,7 @@ def _continuous_star(d) -> float | None:
     return min(vals) if vals else None
 
 
-def _sweep(doc: dict, group: str, claim: str) -> list[Case]:
+def _sweep(doc: dict, group: str, claim: str, settle_from: int = 0) -> list[Case]:
     base = sweep_doc(doc)
     d, why = _design_of(_with_law(base, sigma="auto", force=True))
     if d is None:
@@ -172,6 +213,7 @@ def _sweep(doc: dict, group: str, claim: str) -> list[Case]:
                 group,
                 f,
                 basis,
+                settle_from=settle_from,
             )
         )
     return cases
@@ -179,46 +221,64 @@ def _sweep(doc: dict, group: str, claim: str) -> list[Case]:
 
 def build_cases(doc: dict, only: Iterable[str] | None = None) -> list[Case]:
     """The cases of the module doc from a mission document (:func:`mission_doc`); ``only``
-    keeps the named ones (``sweep-nominal`` / ``sweep-delta`` name a whole sweep)."""
+    keeps the named ones (``sweep-nominal`` / ``sweep-delta`` name a whole sweep). A case is
+    built only when kept (each needs a design: about half a second)."""
+    keep = None if only is None else set(only)
+
+    def wanted(name: str) -> bool:
+        return keep is None or name in keep
+
     law = doc.get("law", {})
-    cases = [
-        Case("nominal", "the design flies (the reference)", doc, "completes"),
-        Case(
+    build = {
+        "nominal": lambda: Case("nominal", "the design flies (the reference)", doc, "completes"),
+        "delta-incremental": lambda: Case(
             "delta-incremental",
             "Theorem 3: IM delta = 1/(s^2+s+1) - the incremental law's y->u->y loop has DC gain "
             "1 + delta(0) = 2",
             _with_delta(_with_law(doc, form="incremental")),
             "refused",
         ),
-        Case(
-            "delta-setpoint",
-            "Theorem 3: IM delta = 1/(s^2+s+1) with the law integrating on its setpoint",
-            _with_delta(_with_law(doc, form=TOLERANT_LAW, sigma="auto")),
+        "delta-predictor": lambda: Case(
+            "delta-predictor",
+            "Theorem 3: IM delta = 1/(s^2+s+1) with the predictor law (zero steady error "
+            "whatever the DC gain)",
+            stretched(_with_delta(_with_law(doc, form=TOLERANT_LAW, sigma="auto"))),
             "completes",
+            # delta(0) = 1 doubles the vehicle's DC gain on the absolute position: in the first
+            # phase the law also walks each setpoint from the take-off position y to y / 2
+            # (metres, on a slow mode); from the second phase on a step is only the formation's
+            settle_from=1,
         ),
-        Case(
+        "unlike": lambda: Case(
             "unlike",
             "unlike vehicles: masses 0.7-1.3x, 3 m/s gusting wind",
             _unlike(doc),
             "completes",
         ),
-        Case(
+        "turbulence": lambda: Case(
             "turbulence",
             "unlike vehicles in Dryden turbulence",
             _unlike(doc, turbulence=True),
             "completes",
         ),
-    ]
-    nominal_law = law.get("form", "incremental")
-    cases += _sweep(doc, "sweep-nominal", f"sigma sweep, nominal model, {nominal_law} law")
-    cases += _sweep(
-        _with_delta(_with_law(doc, form=TOLERANT_LAW)),
-        "sweep-delta",
-        f"sigma sweep, paper's delta, {TOLERANT_LAW} law",
-    )
-    if only is not None:
-        keep = set(only)
-        cases = [c for c in cases if c.name in keep or c.group in keep]
+    }
+    cases = [make() for name, make in build.items() if wanted(name)]
+    sweeps = {
+        "sweep-nominal": lambda: _sweep(
+            doc,
+            "sweep-nominal",
+            f"sigma sweep, nominal model, {law.get('form', 'incremental')} law",
+        ),
+        "sweep-delta": lambda: _sweep(
+            stretched(_with_delta(_with_law(doc, form=TOLERANT_LAW))),
+            "sweep-delta",
+            f"sigma sweep, paper's delta, {TOLERANT_LAW} law",
+            settle_from=1,
+        ),
+    }
+    for group, make in sweeps.items():
+        if keep is None or group in keep or any(k.startswith(group + "-") for k in keep):
+            cases += [c for c in make() if keep is None or group in keep or c.name in keep]
     return cases
 
 
@@ -277,6 +337,7 @@ def fly(case: Case, out: Path, timeout_s: float = CASE_TIMEOUT_S) -> dict:
         "expect": case.expect,
         "sigma_factor": case.sigma_factor,
         "sigma_basis": case.sigma_basis or None,
+        "settle_from_phase": case.settle_from,
         "law": case.doc.get("law", {}).get("form", "incremental"),
         "uncertainty": case.doc.get("uncertainty", []),
         "wind": case.doc.get("wind"),
@@ -319,7 +380,9 @@ def fly(case: Case, out: Path, timeout_s: float = CASE_TIMEOUT_S) -> dict:
         return row
     s = json.loads(summary_path.read_text())
     phases = _phases(s)
-    settled = bool(phases) and all(p["settle_s"] is not None for p in phases)
+    settled = len(phases) > case.settle_from and all(
+        p["settle_s"] is not None for p in phases[case.settle_from :]
+    )
     diverged = s.get("diverged")
     row.update(
         flown=True,
