@@ -53,6 +53,11 @@ class FlightController:
         self.allocator = Allocator.from_params(self.params)
         return v
 
+    def set_airborne(self, airborne: bool) -> None:
+        """Whether the vehicle is taking off or flying: the SMC's integral action runs only
+        then and is reset on the ground (see :meth:`SlidingModeController.set_airborne`)."""
+        self.smc.set_airborne(airborne)
+
     def set_setpoint(self, sp: Setpoint6) -> str | None:
         """Take a new setpoint. A setpoint with a NaN or infinite field is refused: the last
         valid one stays, the refusal is counted, and the reason is returned."""

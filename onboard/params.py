@@ -2,13 +2,19 @@
 
 ``SMC_`` - sliding-mode controller (eq. 15-17, 21-23): one sliding-surface slope ``LAM``
 (lambda), one reaching gain ``K`` and one boundary-layer width ``BL`` per channel, the
-airframe model the controller assumes, and the loop rate. The paper's gains are the defaults:
-lambda = 1.4 (position), 1.3 (attitude); k = 1 (x, y), 1.5 (z), 2.5 (attitude).
+airframe model the controller assumes, and the loop rate. The paper's gains are the defaults
+except z's reaching gain: lambda = 1.4 (position), 1.3 (attitude); k = 1 (x, y), 2.5 (attitude);
+z's k = 3.5 instead of the paper's 1.5, so that the switching gain alone lifts (and holds down) a
+vehicle whose weight differs from ``SMC_MASS`` by up to 3.5 / 9.81 = 35 % (the paper's 1.5 covers
+15 %; ``docs/smc.md``). The translational channels carry an integral term ``b' = I s`` on the
+sliding variable (``SMC_<X|Y|Z>_I``, clamped to ``SMC_<X|Y|Z>_IMAX``), on in z by default: it
+removes the steady offset that a wrong mass or a steady force leaves.
 
 ``MIX_`` - control allocation: the airframe geometry the allocator assumes and its limits.
 
 The boundary-layer widths make every channel's reaching law linear inside the layer with a
-corner at k / BL = 20 rad/s (``docs/smc.md``); ``BL = 0`` gives the pure ``sgn`` law.
+corner at k / BL = 20 rad/s (``docs/smc.md``; z's BL = 0.175 keeps 3.5 / 0.175 = 20);
+``BL = 0`` gives the pure ``sgn`` law.
 """
 
 from __future__ import annotations
@@ -19,14 +25,17 @@ from tiltswarm.params import Ordering, ParamSpec, ParamTable
 CHANNELS: tuple[str, ...] = ("X", "Y", "Z", "ROLL", "PITCH", "YAW")
 _CHANNEL_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 _PAPER_LAMBDA = (1.4, 1.4, 1.4, 1.3, 1.3, 1.3)
-_PAPER_K = (1.0, 1.0, 1.5, 2.5, 2.5, 2.5)
-_DEFAULT_BL = (0.05, 0.05, 0.075, 0.125, 0.125, 0.125)
+_DEFAULT_K = (1.0, 1.0, 3.5, 2.5, 2.5, 2.5)
+_DEFAULT_BL = (0.05, 0.05, 0.175, 0.125, 0.125, 0.125)
+#: Integral gains and clamps of the translational channels (x, y, z): ``b' = I s``, |b| <= IMAX.
+_DEFAULT_I = (0.0, 0.0, 8.0)
+_DEFAULT_IMAX = (1.0, 1.0, 4.0)
 
 
 def _channel_specs() -> list[ParamSpec]:
     specs: list[ParamSpec] = []
     for ch, unit, lam, k, bl in zip(
-        CHANNELS, _CHANNEL_UNITS, _PAPER_LAMBDA, _PAPER_K, _DEFAULT_BL, strict=True
+        CHANNELS, _CHANNEL_UNITS, _PAPER_LAMBDA, _DEFAULT_K, _DEFAULT_BL, strict=True
     ):
         name = ch.lower()
         specs += [
@@ -34,6 +43,26 @@ def _channel_specs() -> list[ParamSpec]:
             ParamSpec(f"SMC_{ch}_K", k, 0.0, 1000.0, f"{unit}/s^2", f"{name} reaching gain"),
             ParamSpec(
                 f"SMC_{ch}_BL", bl, 0.0, 100.0, f"{unit}/s", f"{name} boundary-layer width (0: sgn)"
+            ),
+        ]
+    for ch, ki, imax in zip(CHANNELS[:3], _DEFAULT_I, _DEFAULT_IMAX, strict=True):
+        name = ch.lower()
+        specs += [
+            ParamSpec(
+                f"SMC_{ch}_I",
+                ki,
+                0.0,
+                100.0,
+                "1/s^2",
+                f"{name} integral gain on the sliding variable (0: no integral action)",
+            ),
+            ParamSpec(
+                f"SMC_{ch}_IMAX",
+                imax,
+                0.0,
+                20.0,
+                "m/s^2",
+                f"{name} integral clamp (largest acceleration bias it makes up)",
             ),
         ]
     return specs

@@ -43,19 +43,36 @@ class SmcOutput(NamedTuple):
 
     ``wrench`` - ``(F_x, F_y, F_z, tau_phi, tau_theta, tau_psi)`` in the body frame [N, N m].
     ``sliding`` - the six sliding variables ``s`` (m/s or rad/s).
-    ``accel_cmd`` - the six commanded channel accelerations ``v_c`` (m/s^2 or rad/s^2).
+    ``accel_cmd`` - the six commanded channel accelerations ``v_c`` (m/s^2 or rad/s^2), the
+    integral terms included.
+    ``integral`` - the integral terms ``b`` of x, y, z (NED, m/s^2) after this update.
     """
 
     wrench: tuple[float, ...]
     sliding: tuple[float, ...]
     accel_cmd: tuple[float, ...]
+    integral: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class SlidingModeController:
     """The inner loop of Fig. 3, pure: no I/O, no clock of its own."""
 
     def __init__(self, params: ParamTable | None = None) -> None:
+        #: integral terms ``b`` of the x, y, z channels (NED acceleration bias, m/s^2)
+        self.integral = [0.0, 0.0, 0.0]
+        #: integrate only while True (the commander clears it on the ground: armed but not
+        #: taking off or flying, and disarmed); clearing it resets the integrals
+        self.airborne = True
         self.configure(params if params is not None else onboard_params())
+
+    def set_airborne(self, airborne: bool) -> None:
+        """Gate the integral action; on the ground (False) the integrals are reset to zero."""
+        self.airborne = airborne
+        if not airborne:
+            self.reset_integrators()
+
+    def reset_integrators(self) -> None:
+        self.integral = [0.0, 0.0, 0.0]
 
     def configure(self, p: ParamTable) -> None:
         """Take gains and the airframe model from a parameter table (``SMC_`` names)."""
@@ -67,6 +84,13 @@ class SlidingModeController:
         self._j = (p["SMC_JXX"], p["SMC_JYY"], p["SMC_JZZ"])
         self._att_max = p["SMC_ATT_MAX"]
         self._paper_force_law = int(p["SMC_FORCE_LAW"]) == 1
+        self._ki = tuple(p[f"SMC_{c}_I"] for c in CHANNELS[:3])
+        self._imax = tuple(p[f"SMC_{c}_IMAX"] for c in CHANNELS[:3])
+        self._dt = 1.0 / p["SMC_RATE_HZ"]
+        self.integral = [
+            max(-m, min(m, b)) if ki > 0.0 else 0.0
+            for b, ki, m in zip(self.integral, self._ki, self._imax, strict=True)
+        ]
 
     def update(self, est: StateEstimate, sp: Setpoint6) -> SmcOutput:
         """Body wrench for the estimate and setpoint (both validated by the caller)."""
@@ -103,6 +127,11 @@ class SlidingModeController:
             else:
                 sw = (si > 0.0) - (si < 0.0)
             v.append(-k * sw + ffi - lam * edi)
+        self._integrate(s)
+        b = self.integral
+        v[0] -= b[0]
+        v[1] -= b[1]
+        v[2] -= b[2]
         m = self._mass
         fn, fe, fd = m * v[0], m * v[1], m * (v[2] - GRAVITY_M_S2)
         phi, theta, psi = est.roll_rad, est.pitch_rad, est.yaw_rad
@@ -118,7 +147,26 @@ class SlidingModeController:
         tx = jx * v[3] - (jy - jz) * q * r
         ty = jy * v[4] - (jz - jx) * p * r
         tz = jz * v[5] - (jx - jy) * p * q
-        return SmcOutput((fx, fy, fz, tx, ty, tz), tuple(s), tuple(v))
+        return SmcOutput((fx, fy, fz, tx, ty, tz), tuple(s), tuple(v), (b[0], b[1], b[2]))
+
+    def _integrate(self, s: list[float]) -> None:
+        """Conditional integration of the translational sliding variables: ``b' = I s`` only
+        while airborne and inside the boundary layer (``|s| <= BL``; with ``BL = 0``, always),
+        clamped to ``+-IMAX``. Outside the layer the reaching law is saturated and the
+        integral holds, so a large step (the reaching phase) winds nothing up."""
+        if not self.airborne:
+            return
+        b, dt = self.integral, self._dt
+        for c in range(3):
+            ki = self._ki[c]
+            if ki <= 0.0:
+                continue
+            si, bl = s[c], self._bl[c]
+            if bl > 0.0 and abs(si) > bl:
+                continue
+            m = self._imax[c]
+            bc = b[c] + ki * si * dt
+            b[c] = -m if bc < -m else (m if bc > m else bc)
 
 
 def _paper_force_law(

@@ -481,6 +481,7 @@ class SitlVehicle:
                 self.battery.remaining_pct,
             )
             ph.armed = c.armed
+            self.fc.set_airborne(c.armed and not c.landed)  # the SMC's integral gate
         sp = self._sp
         if c.blind_descent:
             self.command = self.fc.blind_descent()

@@ -28,10 +28,14 @@ def test_every_name_fits_mavlink_and_is_prefixed():
 
 
 def test_paper_gains_are_the_defaults():
+    """The paper's gains, except z's reaching gain: 3.5 (not 1.5) with the boundary layer
+    widened with it (k / BL = 20 / s), so that a vehicle 0.7-1.3 x the believed mass lifts
+    off and holds (docs/smc.md, tests/test_smc_integral.py)."""
     p = onboard_params()
     assert [p[f"SMC_{c}_LAM"] for c in ("X", "Y", "Z")] == [1.4, 1.4, 1.4]
     assert [p[f"SMC_{c}_LAM"] for c in ("ROLL", "PITCH", "YAW")] == [1.3, 1.3, 1.3]
-    assert [p[f"SMC_{c}_K"] for c in ("X", "Y", "Z")] == [1.0, 1.0, 1.5]
+    assert [p[f"SMC_{c}_K"] for c in ("X", "Y", "Z")] == [1.0, 1.0, 3.5]
+    assert p["SMC_Z_K"] / p["SMC_Z_BL"] == pytest.approx(20.0)
     assert [p[f"SMC_{c}_K"] for c in ("ROLL", "PITCH", "YAW")] == [2.5, 2.5, 2.5]
 
 

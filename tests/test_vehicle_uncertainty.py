@@ -257,13 +257,12 @@ def test_lockstep_nominal_vehicle_settles_at_the_setpoint(tmp_path):
 @pytest.mark.slow
 def test_heavier_vehicle_flies_on_the_nominal_belief(tmp_path):
     """SIM_MASS 1.65 kg (1.1 x) with the SMC believing 1.5 kg: it hovers within 5 cm of the
-    setpoint, its rotors spinning for the true weight. (The z reaching gain SMC_Z_K = 1.5 m/s^2
-    covers a weight error up to 1.5 / 9.81 = 15 %: at 1.3 x the vehicle does not lift off, at
-    0.7 x it climbs away - docs/airframe.md.)"""
+    setpoint, its rotors spinning for the true weight. (The SMC's z integral removes the steady
+    offset the boundary layer alone would leave; 0.7 x and 1.3 x: tests/test_smc_integral.py.)"""
     log, _ = _fly_hover_offboard(tmp_path, ["--param", "SIM_MASS=1.65"], steps=900)
     pos = _settled_true_position(log, 2.0)
     assert np.all(np.abs(pos - [1.0, 1.0, -2.0]) < 0.05), pos[[0, -1]]
-    assert abs(np.mean(pos[:, 2]) + 2.0) > 0.01  # the mismatch shows as a steady offset
+    assert abs(np.mean(pos[:, 2]) + 2.0) < 0.01  # the z integral takes up the mismatch
     rotors = log.topic("/vehicle/actuators")[-1].data["rotor_speed_rad_s"]
     # hover needs sqrt(1.1) x the nominal rotor speed (639.7 rad/s)
     assert np.mean(rotors) == pytest.approx(639.7 * math.sqrt(1.1), rel=0.02)
