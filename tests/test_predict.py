@@ -7,9 +7,11 @@ comparison. The slow test flies the built-in mission once under lockstep (the sh
 import math
 
 import control
+import numpy as np
 import pytest
 
-from ground_station.mission import CHANNELS, default_mission
+from ground_station.mission import CHANNELS, default_mission, default_mission_doc, parse_mission
+from ground_station.network_sim import simulate_sampled
 from ground_station.predict import (
     TOLERANCE,
     compare,
@@ -42,6 +44,49 @@ def test_the_clip_slows_the_large_step():
     clipped = {p["name"]: p for p in predict_phases(m, lag_model_path(), FLOWN_SIGMA)}
     free = {p["name"]: p for p in predict_phases(m, lag_model_path(), FLOWN_SIGMA, clip=False)}
     assert free["triangle"]["settle_s"] < 0.8 * clipped["triangle"]["settle_s"]
+
+
+def test_the_model_file_sets_the_loop_delay():
+    """The lag model's ``delay_s = 0`` (its lag is in the model) replaces the design's loop
+    delay; the design's model, which carries none, keeps the design's ``delay_steps``."""
+    from ground_station.design import design
+
+    m = default_mission()
+    assert simulate_sampled(m, FLOWN_SIGMA, model=lag_model_path(), end_s=0.1).delay_steps == 0
+    assert simulate_sampled(m, FLOWN_SIGMA, end_s=0.1).delay_steps == design(m).delay_steps
+
+
+def test_a_decision_takes_effect_on_the_next_period_as_flown():
+    """The flown run: agent 4 detected at 25.30 s still flies the sample of 25.30 s; from
+    25.32 s it is out and the others have their re-spaced slots."""
+    m = default_mission()
+    r = simulate_sampled(m, FLOWN_SIGMA, model=lag_model_path(), end_s=25.4)
+    i4 = r.agents.index(4)
+    k = round(25.30 / m.control_period_s)
+    assert r.flying[k, i4] and not r.flying[k + 1, i4]
+    assert not np.array_equal(r.target[k, 0], r.target[k + 1, 0])
+    assert (r.losses[0]["agent"], r.losses[0]["t_detected_s"]) == (4, 25.3)
+
+
+def test_a_cut_link_rejoins_and_its_law_restarts_from_where_it_holds():
+    """A link cut (detected one window after, back two windows after the link): a phase
+    ``N rejoined``; excluded, the agent holds where it was (level), and on rejoining its law
+    starts again from its measured output: no jump of its setpoint."""
+    doc = default_mission_doc()
+    doc["faults"] = [{"t": 12.0, "agent": 3, "kind": "link", "duration_s": 3.0}]
+    m = parse_mission(doc)
+    names = [p["name"] for p in predict_phases(m, lag_model_path(), FLOWN_SIGMA)]
+    assert "without 3" in names and "3 rejoined" in names
+    r = simulate_sampled(m, FLOWN_SIGMA, model=lag_model_path(), end_s=20.0)
+    i3 = r.agents.index(3)
+    out = np.nonzero(~r.flying[:, i3])[0]
+    k0, k1 = out[0], out[-1] + 1  # first period excluded, first period back
+    assert r.t_s[k0] == pytest.approx(12.32) and r.t_s[k1] == pytest.approx(15.62)
+    held = r.u[k0:k1, i3]
+    assert np.allclose(held, held[0]) and np.allclose(held[0, 3:5], 0.0)
+    assert np.allclose(held[0, :3], r.y[k0, i3, :3])
+    step = np.abs(r.u[k1, i3, :3] - r.y[k1, i3, :3])
+    assert np.all(step <= np.asarray(m.max_increment[:3]) + 1e-12)
 
 
 @pytest.mark.parametrize("ch", CHANNELS)

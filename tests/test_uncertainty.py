@@ -333,14 +333,14 @@ def test_predictor_law_has_zero_steady_error_with_a_dc_gain_error(num, den, dc):
 
 
 def test_predict_gives_the_summary_phase_table():
-    from ground_station.network_sim import predict
+    from ground_station.network_sim import simulate_sampled
+    from ground_station.predict import predict_phases
 
     m = parse_mission(small_mission("predictor"))
-    p = predict(m)
-    (ph,) = p["phases"]
+    (ph,) = predict_phases(m, channels=True)
     assert ph["settle_s"] is not None and 0 < ph["settle_s"] < 25
     assert set(ph["channels"]) == {"x", "y", "z", "phi", "theta", "psi"}
-    assert p["sigma"] == pytest.approx(design(m).sigma)
+    assert simulate_sampled(m).sigma == pytest.approx(design(m).sigma)
 
 
 # ------------------------------------------------------------------------------ flight
@@ -349,12 +349,12 @@ def test_built_in_mission_with_the_paper_delta_flies_with_the_predictor_law(tmp_
     """The paper's delta on every channel of every vehicle (applied on board), the predictor
     law at the certified sigma = sigma*/2 (0.994): the flight completes and its worst error per
     phase stays near the linear prediction's (measured: 2.15 / 4.20 / 2.20 / 0.82 m flown
-    against 2.37 / 3.56 / 1.46 / 0.29+ m predicted). It does not settle into the 5 cm band
+    against 2.37 / 3.56 / 1.44 / 0.29+ m predicted). It does not settle into the 5 cm band
     within the 10-15 s phases - neither flown nor predicted (the design's slowest mode: 23.5 s),
     which is what the certificate says about this K under this delta."""
     import json
 
-    from ground_station.network_sim import predict
+    from ground_station.predict import predict_phases
     from tests.conftest import up_out
 
     doc = with_delta(mission(form="predictor"), PAPER_DELTA)
@@ -362,7 +362,7 @@ def test_built_in_mission_with_the_paper_delta_flies_with_the_predictor_law(tmp_
     summary, _, _ = up_out(tmp_path, str(path))
     assert summary["completed"], json.dumps(summary)[:2000]
     assert summary["design"]["law"] == "predictor" and not summary["design"]["forced"]
-    pred = {p["name"]: p for p in predict(load_mission(path))["phases"]}
+    pred = {p["name"]: p for p in predict_phases(load_mission(path))}
     for p in summary["phases"]:
         bound = 1.5 * pred[p["name"]]["err_max_during_m"] + 0.6
         assert p["err_max_during_m"] < bound, (p, pred[p["name"]])
