@@ -289,9 +289,11 @@ def _table(d, where: str, allowed: set[str]) -> dict:
 
 
 def _param_specs() -> dict:
+    from onboard.params import ONBOARD_SPECS
     from sitl.params import SENS_SPECS, SIM_SPECS
 
-    return {s.name: s for s in (*SIM_SPECS, *SENS_SPECS)}
+    smc = [s for s in ONBOARD_SPECS if s.name.startswith("SMC_")]  # the controller's gains too
+    return {s.name: s for s in (*SIM_SPECS, *SENS_SPECS, *smc)}
 
 
 def _aliases() -> dict[str, str]:
@@ -308,13 +310,14 @@ def _range_text(lo: float, hi: float, unit: str) -> str:
 def _agent_params(raw, where: str, specs: dict) -> tuple[tuple[str, float], ...]:
     """An agent's ``params`` table checked against sitl/params.py (names, ranges, integers)."""
     if not isinstance(raw, dict):
-        raise MissionError(f"{where}: expected a table of SIM_ / SENS_ parameters")
+        raise MissionError(f"{where}: expected a table of SIM_ / SENS_ / SMC_ parameters")
     out = []
     for name, v in raw.items():
         spec = specs.get(name)
         if spec is None:
             raise MissionError(
-                f"{where}.{name}: not a SIM_ / SENS_ parameter of the vehicle (sitl/params.py)"
+                f"{where}.{name}: not a SIM_ / SENS_ / SMC_ parameter of the vehicle"
+                " (sitl/params.py, onboard/params.py)"
             )
         rng = _range_text(spec.minimum, spec.maximum, spec.unit)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):

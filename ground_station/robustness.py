@@ -76,6 +76,9 @@ UNLIKE_WIND = {
     "gust_duration_s": 2.0,
     "seed": 7,
 }
+#: ``unlike``'s agents also integrate in x and y (off by default: it slows the nominal
+#: formation's settling ~10 %), taking up the steady wind force (docs/smc.md).
+UNLIKE_SMC = {"SMC_X_I": 8.0, "SMC_Y_I": 8.0}
 TURBULENCE = {"turbulence": "dryden", "turbulence_m_s": 0.5, "turbulence_length_m": 50.0}
 #: Wall-time limit of one case (a lockstep mission of the built-in length takes 10-20 s).
 CASE_TIMEOUT_S = 600.0
@@ -122,7 +125,11 @@ def _unlike(doc: dict, turbulence: bool = False) -> dict:
     lo, hi = MASS_SPREAD
     for k, a in enumerate(out["agents"]):
         f = lo + (hi - lo) * (k / (n - 1) if n > 1 else 0.5)
-        a["params"] = {**a.get("params", {}), "SIM_MASS": round(NOMINAL_MASS_KG * f, 4)}
+        a["params"] = {
+            **a.get("params", {}),
+            "SIM_MASS": round(NOMINAL_MASS_KG * f, 4),
+            **UNLIKE_SMC,
+        }
     out["wind"] = {**UNLIKE_WIND, **(TURBULENCE if turbulence else {})}
     return out
 
