@@ -94,7 +94,8 @@ class Case:
     name: str
     claim: str
     doc: dict
-    expect: str  # "completes", "refused", "diverges" or "either"
+    expect: str  # "completes" (and settles), "flies" (completes, no divergence), "refused",
+    # "diverges" or "either"
     group: str = "case"  # "case", "sweep-nominal" or "sweep-delta"
     sigma_factor: float | None = None  # of the design's sigma* (sweeps)
     sigma_basis: str = ""  # "discrete" or "continuous" (sweeps)
@@ -216,7 +217,7 @@ def _sweep(doc: dict, group: str, claim: str, settle_from: int = 0) -> list[Case
                 f"{group}-{basis[0]}{f:g}",
                 claim,
                 _with_law(base, sigma=float(sigma), force=above),
-                "either" if above else "completes",
+                "either" if above else "flies",
                 group,
                 f,
                 basis,
@@ -397,6 +398,7 @@ def fly(case: Case, out: Path, timeout_s: float = CASE_TIMEOUT_S) -> dict:
         completed=bool(s.get("completed")),
         failure=s.get("failure"),
         diverged=diverged,
+        diverged_t_s=(diverged or {}).get("t_mission_s"),
         settled=settled,
         stable=bool(s.get("completed")) and not diverged and settled,
         phases=phases,
@@ -423,6 +425,8 @@ def verdict(row: dict) -> tuple[bool, str]:
     word = "diverged" if row.get("diverged") else ("stable" if row.get("stable") else "unsettled")
     if exp == "completes":
         return bool(row.get("stable")), word
+    if exp == "flies":  # a sweep below sigma*: its short phases need not settle
+        return bool(row.get("completed")) and not row.get("diverged"), word
     if exp == "diverges":
         return bool(row.get("diverged")), word
     if exp == "refused":

@@ -10,10 +10,10 @@ from pathlib import Path
 SWEEPS = (("sweep-nominal", "nominal model", "C0"), ("sweep-delta", "paper's delta", "C3"))
 
 
-def _pred(row: dict, key: str) -> float | None:
-    pred = row.get("predicted") or []
-    vals = [p.get(key) for p in pred if isinstance(p, dict) and p.get(key) is not None]
-    return max(vals) if vals else None
+def _phase(row: dict, key: str, k: int) -> float | None:
+    """Settling of phase ``k`` of a row's flown (``phases``) or predicted phase table."""
+    table = [p for p in (row.get(key) or []) if isinstance(p, dict) and "held" not in p["name"]]
+    return table[k].get("settle_s") if table else None
 
 
 def _x(row: dict) -> float | None:
@@ -31,7 +31,8 @@ def write_figures(doc: dict, out: Path) -> list[Path]:
 
     paths = []
     rows = doc["cases"]
-    fig, (ax_s, ax_e) = plt.subplots(1, 2, figsize=(12, 4.6))
+    fig, (ax_s, ax_d) = plt.subplots(1, 2, figsize=(12, 4.6))
+    top = 1.0
     for group, label, colour in SWEEPS:
         pts = sorted(
             (r for r in rows if r["group"] == group and _x(r) is not None), key=lambda r: _x(r)
@@ -39,41 +40,42 @@ def write_figures(doc: dict, out: Path) -> list[Path]:
         if not pts:
             continue
         xs = [_x(r) for r in pts]
-        for ax, key, pkey in ((ax_s, "settle_max_s", "settle_s"), (ax_e, "err_peak_m", None)):
-            flown = [r.get(key) if r.get("flown") else None for r in pts]
-            ax.plot(
-                xs,
-                [math.nan if v is None else v for v in flown],
-                "o-",
-                color=colour,
-                label=f"{label}: SITL",
-            )
-            if pkey is not None:
-                pred = [_pred(r, pkey) for r in pts]
-                ax.plot(
-                    xs,
-                    [math.nan if v is None else v for v in pred],
-                    "s--",
-                    color=colour,
-                    alpha=0.6,
-                    label=f"{label}: linear prediction",
-                )
-            for x, r in zip(xs, pts, strict=True):
-                if r.get("diverged") or (r.get("flown") and not r.get("stable")):
-                    ax.axvline(x, color=colour, alpha=0.15, lw=6)
-        for ax in (ax_s, ax_e):
-            ax.axvline(1.0, color="k", lw=0.8, ls=":")
-    ax_s.set_xscale("log")
-    ax_e.set_xscale("log")
-    ax_s.set_xlabel("sigma / sigma* (design, discrete)")
-    ax_e.set_xlabel("sigma / sigma* (design, discrete)")
-    ax_s.set_ylabel("slowest phase settling, 5 cm band [s]")
-    ax_e.set_ylabel("peak formation error [m]")
-    ax_e.set_yscale("log")
-    ax_s.set_title("settling against sigma (shaded: not stable on the SITL)")
-    ax_e.set_title("peak error against sigma")
+        flown = [_phase(r, "phases", -1) for r in pts]
+        pred = [_phase(r, "predicted", -1) for r in pts]
+        top = max([top, *(v for v in flown + pred if v is not None)])
+        ax_s.plot(
+            xs,
+            [math.nan if v is None else v for v in flown],
+            "o-",
+            color=colour,
+            label=f"{label}: SITL",
+        )
+        ax_s.plot(
+            xs,
+            [math.nan if v is None else v for v in pred],
+            "s--",
+            color=colour,
+            alpha=0.6,
+            label=f"{label}: linear prediction",
+        )
+        for x, r, v in zip(xs, pts, flown, strict=True):
+            if r.get("diverged"):
+                ax_d.plot(x, r["diverged_t_s"] or 0.0, "X", color=colour, ms=10)
+            if v is None:
+                mark = "X" if r.get("diverged") else "^"
+                ax_s.plot(x, top * 1.08, mark, color=colour, ms=9)
+        ax_d.plot([], [], "X", color=colour, label=f"{label}: held by the supervisor")
+    for ax in (ax_s, ax_d):
+        ax.axvline(1.0, color="k", lw=0.8, ls=":")
+        ax.set_xlabel("sigma / sigma* (the design's, sampled loop)")
+    ax_s.set_ylabel("settling of the last phase, 5 cm band [s]")
+    ax_s.set_title("settling against sigma (top: ^ not settled, X diverged)")
+    ax_d.set_ylabel("mission time of the divergence hold [s]")
+    ax_d.set_title("where the SITL diverges (the supervisor holds, then lands)")
     if ax_s.get_legend_handles_labels()[0]:
         ax_s.legend(fontsize=8)
+    if ax_d.get_legend_handles_labels()[0]:
+        ax_d.legend(fontsize=8)
     fig.tight_layout()
     p = out / "robustness_sweep.png"
     fig.savefig(p, dpi=110)

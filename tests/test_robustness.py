@@ -95,6 +95,9 @@ def test_verdicts():
     assert verdict(ok) == (True, "stable")
     assert verdict({**ok, "stable": False}) == (False, "unsettled")
     assert verdict({**ok, "expect": "either", "diverged": {"t_s": 3}}) == (True, "diverged")
+    slow = {**ok, "expect": "flies", "stable": False, "completed": True}
+    assert verdict(slow) == (True, "unsettled")
+    assert verdict({**slow, "diverged": {"t_s": 3}}) == (False, "diverged")
 
 
 @pytest.mark.slow
