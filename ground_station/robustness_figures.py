@@ -83,20 +83,39 @@ def write_figures(doc: dict, out: Path) -> list[Path]:
     paths.append(p)
 
     cases = [r for r in rows if r["group"] == "case"]
-    fig, ax = plt.subplots(figsize=(9, 4.2))
-    names = [r["name"] for r in cases]
-    rms = [r.get("err_rms_m") or 0.0 for r in cases]
-    mx = [r.get("err_max_m") or 0.0 for r in cases]
-    xs = range(len(cases))
-    ax.bar([x - 0.2 for x in xs], [v * 100 for v in rms], 0.4, label="RMS after settling")
-    ax.bar([x + 0.2 for x in xs], [v * 100 for v in mx], 0.4, label="max after settling")
-    for x, r in zip(xs, cases, strict=True):
+    phase_names = []
+    for r in cases:
+        for ph in r.get("phases") or []:
+            if "held" not in ph["name"] and ph["name"] not in phase_names:
+                phase_names.append(ph["name"])
+    fig, (ax_t, ax_e) = plt.subplots(1, 2, figsize=(13, 4.4))
+    width = 0.8 / max(1, len(phase_names))
+    for k, name in enumerate(phase_names):
+        xs, ts = [], []
+        for x, r in enumerate(cases):
+            ph = {p["name"]: p for p in r.get("phases") or []}.get(name)
+            if ph is None:
+                continue
+            pos = x - 0.4 + (k + 0.5) * width
+            if ph.get("settle_s") is None:
+                ax_t.text(pos, 0.3, "not\nsettled", ha="center", fontsize=6, rotation=90)
+            else:
+                xs.append(pos)
+                ts.append(ph["settle_s"])
+        ax_t.bar(xs, ts, width, label=name)
+    for x, r in enumerate(cases):
         if not r.get("flown"):
-            ax.text(x, 0.2, "refused by\nthe gate", ha="center", va="bottom", fontsize=8)
-    ax.set_xticks(list(xs), names, rotation=15)
-    ax.set_ylabel("formation error [cm]")
-    ax.set_title("robustness cases (lockstep SITL)")
-    ax.legend(fontsize=8)
+            ax_t.text(x, 0.3, "refused by\nthe gate", ha="center", va="bottom", fontsize=8)
+    names = [r["name"] for r in cases]
+    ax_t.set_xticks(range(len(cases)), names, rotation=15)
+    ax_t.set_ylabel("settling into the 5 cm band [s]")
+    ax_t.set_title("settling per phase (lockstep SITL)")
+    ax_t.legend(fontsize=7)
+    rms = [100 * (r.get("err_rms_m") or 0.0) for r in cases]
+    ax_e.bar(range(len(cases)), rms, 0.5, color="C7")
+    ax_e.set_xticks(range(len(cases)), names, rotation=15)
+    ax_e.set_ylabel("worst phase's RMS error after settling [cm]")
+    ax_e.set_title("formation error once settled")
     fig.tight_layout()
     p = out / "robustness_cases.png"
     fig.savefig(p, dpi=110)
