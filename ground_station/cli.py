@@ -321,7 +321,7 @@ def _cmd_gs(args: argparse.Namespace) -> int:
             except ValueError as exc:
                 raise CliError(str(exc)) from None
             if coordinator is None:
-                link = ShardLink(session, mission.swarm, name)
+                link = ShardLink(session, mission.swarm, name, lockstep)
         stop = threading.Event()
         signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
         signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())

@@ -55,6 +55,9 @@ from tiltswarm.swarm_keys import (
 #: Realtime: a shard whose reports stop for this long (wall) is said to be silent [s] (its
 #: agents' health then ages in the supervisor, which declares them lost in its window).
 SHARD_SILENT_S = 1.0
+#: Mission time from which a vehicle out of OFFBOARD mode is a fault: every vehicle has had
+#: time to switch to it [s].
+OFFBOARD_GRACE_S = 2.0
 #: How long a coordinator looks for another one of its swarm before it starts [s].
 PEER_LOOKUP_S = 0.5
 #: A diverged formation: every vehicle holds where it is this long, then the swarm lands (a
@@ -184,12 +187,12 @@ class Coordinator:
         self.rivals: set[str] = set()
         remote = zenoh.Locality.REMOTE
         self._token = session.liveliness().declare_token(coordinator_key(m.swarm, self.zid))
-        self._state_pub = _reliable_publisher(session, mission_key(m.swarm), remote)
+        self._state_pub = _reliable_publisher(session, mission_key(m.swarm), remote, lockstep)
         #: a shard of another process subscribes to the state (zenoh's matching status): in
         #: realtime, with none (one process), the state is neither encoded nor put
         self.state_heard = False
         self._matching = self._state_pub.declare_matching_listener(self._on_matching)
-        self._topo_pub = _reliable_publisher(session, topology_key(m.swarm), remote)
+        self._topo_pub = _reliable_publisher(session, topology_key(m.swarm), remote, lockstep)
         self._subs = [
             session.declare_subscriber(
                 f"{m.swarm}/gs/shard/*/report", self._on_report, allowed_origin=remote
@@ -575,9 +578,11 @@ class Coordinator:
         if self._log is not None:
             r = m.reference_at(tm)
             self._log.write("/gs/reference", self._ns(), {"t_mission_s": tm, "r": list(r)})
-        sup = self.supervisor  # after 2 s: every vehicle has had time to switch to OFFBOARD
-        if sup is not None and tm >= 2.0:
-            for topo in sup.update(self.now_s):
+        sup = self.supervisor
+        if sup is not None:
+            # a vehicle not yet in OFFBOARD is a fault only once every vehicle has had time to
+            # switch; every other fault (a silent link above all) counts from the start
+            for topo in sup.update(self.now_s, check_mode=tm >= OFFBOARD_GRACE_S):
                 self._publish_topology(topo)
             for ev in sup.events[self._sup_seen :]:
                 self._event(ev.kind, ev.reason, ev.agent)

@@ -114,7 +114,10 @@ class AgentNode:
         K=None,
         clock=None,
         inbox: Inbox | None = None,
+        lockstep: bool = True,
     ) -> None:
+        """``lockstep``: the output is never dropped (a lockstep step waits for it); in real
+        time a congested link drops it (the next period's supersedes it)."""
         import zenoh
 
         from tiltswarm.lockstep import _reliable_publisher
@@ -156,7 +159,7 @@ class AgentNode:
         # other processes hear the output over zenoh; the nodes of this process get it from
         # the station directly (:meth:`receive_output`), without a trip through zenoh
         self._pub = _reliable_publisher(
-            session, output_key(mission.swarm, agent), zenoh.Locality.REMOTE
+            session, output_key(mission.swarm, agent), zenoh.Locality.REMOTE, lockstep
         )
         self._token = session.liveliness().declare_token(alive_key(mission.swarm, agent))
         #: another process subscribes to this output (zenoh's matching status): with none,

@@ -151,7 +151,15 @@ class Shard:
         self.inbox = Inbox(self.link_clock)  # the neighbour outputs, kept once for all nodes
         self.nodes = {
             a: AgentNode(
-                m, self.design, a, self.session, self.links[a], K, self.link_clock, self.inbox
+                m,
+                self.design,
+                a,
+                self.session,
+                self.links[a],
+                K,
+                self.link_clock,
+                self.inbox,
+                lockstep=self.lockstep,
             )
             for a in self.local
         }
@@ -798,7 +806,7 @@ class ShardLink:
     :class:`MissionState` from ``S/gs/mission`` (every one, in order, under lockstep) and its
     reports to ``S/gs/shard/<name>/report``; the shard's liveliness token."""
 
-    def __init__(self, session, swarm: str, name: str) -> None:
+    def __init__(self, session, swarm: str, name: str, lockstep: bool = True) -> None:
         import collections
         import threading
 
@@ -813,7 +821,7 @@ class ShardLink:
         self._q: collections.deque[MissionState] = collections.deque()
         self._cv = threading.Condition()
         remote = zenoh.Locality.REMOTE
-        self._pub = _reliable_publisher(session, shard_report_key(swarm, name), remote)
+        self._pub = _reliable_publisher(session, shard_report_key(swarm, name), remote, lockstep)
         self._token = session.liveliness().declare_token(shard_alive_key(swarm, name))
         self._sub = session.declare_subscriber(
             mission_key(swarm), self._on_state, allowed_origin=remote

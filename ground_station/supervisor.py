@@ -90,11 +90,15 @@ SWINGS = 5
 SWING_WINDOW_S = 8.0
 SWING_DECAY = 0.8
 #: Growth: the largest error in each of GROWTH_WINDOWS consecutive windows of GROWTH_WINDOW_S
-#: at least GROWTH times the one before, the last at least GROWTH_FLOOR_M.
+#: at least GROWTH times the one before, the first at least GROWTH_START_M (out of the 5 cm
+#: settling band: an error that rises from a settled formation - the transient after agents
+#: rejoin and the slots re-space - is not a divergence until it keeps growing from there), the
+#: last at least GROWTH_FLOOR_M.
 GROWTH_WINDOW_S = 1.0
 GROWTH_WINDOWS = 3
 GROWTH = 1.25
 GROWTH_FLOOR_M = 0.3
+GROWTH_START_M = 0.05
 #: A vehicle flying the formation lower than this above its take-off point [m].
 ALTITUDE_FLOOR_M = 0.5
 #: A slot error that changes faster than this between two samples [m/s] is a jump of the slot
@@ -167,8 +171,9 @@ class DivergenceDetector:
       stable loop's overshoot decays faster than that, a loop past sigma* oscillates on or grows
       (the SITL's speed limits and the law's clip turn the linear growth into a limit cycle);
     - *growth*: the error's envelope (its largest value per window of ``growth_window_s``)
-      grows by ``growth`` or more ``growth_windows`` windows in a row, to ``growth_floor_m`` or
-      more: a divergence without oscillation (a DC loop gain above 1);
+      grows by ``growth`` or more ``growth_windows`` windows in a row, from ``growth_start_m``
+      or more to ``growth_floor_m`` or more: a divergence without oscillation (a DC loop gain
+      above 1);
     - *altitude*: below ``altitude_floor_m`` above the take-off point.
 
     A formation step is a commanded jump of every slot: the history starts again at each of
@@ -185,6 +190,7 @@ class DivergenceDetector:
     growth_windows: int = GROWTH_WINDOWS
     growth: float = GROWTH
     growth_floor_m: float = GROWTH_FLOOR_M
+    growth_start_m: float = GROWTH_START_M
     altitude_floor_m: float = ALTITUDE_FLOOR_M
     jump_speed_m_s: float = JUMP_SPEED_M_S
 
@@ -247,7 +253,9 @@ class DivergenceDetector:
         n = self.growth_windows
         if len(env) < n + 1 or env[-1] < self.growth_floor_m:
             return None
-        e = list(env)
+        e = list(env)[-(n + 1) :]
+        if e[0] < self.growth_start_m:
+            return None
         if not all(e[k + 1] >= self.growth * e[k] for k in range(n)):
             return None
         fig = e[-1] / max(e[0], 1e-9)
@@ -357,7 +365,7 @@ class Supervisor:
     def healthy(self) -> list[int]:
         return [a for a in self.mission.sysids if not self.health[a].lost]
 
-    def _fault(self, h: AgentHealth, now_s: float) -> str | None:
+    def _fault(self, h: AgentHealth, now_s: float, check_mode: bool = True) -> str | None:
         window = self.mission.heartbeat_window_s
         if now_s - h.last_heard_s > window:
             since = now_s - h.last_heard_s
@@ -371,16 +379,18 @@ class Supervisor:
             return "vehicle CRITICAL (failsafe)"
         if not h.alive:
             return "liveliness: formation node gone"
-        if h.mode != MODE_OFFBOARD:
+        if check_mode and h.mode != MODE_OFFBOARD:
             return f"vehicle left OFFBOARD (mode {h.mode})"
         return None
 
-    def update(self, now_s: float) -> list[Topology]:
-        """Check every agent at ``now_s``; returns the topologies decided (in order)."""
+    def update(self, now_s: float, check_mode: bool = True) -> list[Topology]:
+        """Check every agent at ``now_s``; returns the topologies decided (in order).
+        ``check_mode`` False: a vehicle not in OFFBOARD is not (yet) a fault (the formation's
+        first moments, while the vehicles switch)."""
         lost_now, back_now = [], []
         for a in self.mission.sysids:
             h = self.health[a]
-            why = self._fault(h, now_s)
+            why = self._fault(h, now_s, check_mode)
             if not h.lost and why is not None:
                 h.lost, h.reason, h.ok_since_s = True, why, None
                 lost_now.append(a)

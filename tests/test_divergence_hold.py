@@ -71,6 +71,16 @@ def test_a_growing_oscillation_trips_within_stated_periods():
     assert k - first_big <= (SWINGS + 2) * round(0.4 / DT), (k, first_big)
 
 
+def test_a_rise_from_a_settled_formation_that_then_decays_does_not_trip():
+    # the transient after agents rejoin: the error rises from a settled 2 mm to 0.6 m in 3.2 s
+    # (x300: three windows of more than x1.25 each) and decays; growth counts from 5 cm up
+    t = np.arange(0.0, 12.0, DT)
+    rise = 0.002 * np.exp(t * math.log(0.61 / 0.002) / 3.2)
+    err = np.where(t < 3.2, rise, 0.61 * np.exp(-(t - 3.2) / 1.5))
+    trip, _ = _feed(DivergenceDetector(), np.c_[err, np.zeros_like(t), np.zeros_like(t)])
+    assert trip is None, trip
+
+
 def test_a_monotone_divergence_trips_on_growth():
     # no oscillation: the error grows x1.6 a second from 5 cm (a loop gain above 1 at DC)
     t = np.arange(0.0, 10.0, DT)

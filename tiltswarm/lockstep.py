@@ -45,15 +45,21 @@ from tiltswarm.mavlink import CLOCK_MARKER_NAME, is_clock_marker, mav
 MARKER_NAME = CLOCK_MARKER_NAME.encode()
 
 
-def _reliable_publisher(session, key: str, destination=None):
+def _reliable_publisher(session, key: str, destination=None, lockstep: bool = True):
     """Clock traffic must never be dropped: zenoh's default congestion control drops samples
-    when a queue is full (it did, under CPU load); block instead, and send at once.
+    when a queue is full (it did, under CPU load); under lockstep block instead, and send at
+    once. In real time (``lockstep`` False) a sample that a congested link cannot take is
+    dropped: every stream put this way (states, reports, outputs) is superseded one control
+    period later, and a put that blocks behind a link going dead stalls the whole tick (a
+    host cut off from the others held the coordinator's tick up to 0.25 s, so the cut host's
+    agents were declared lost 0.55 s after they were last heard instead of 0.3 s).
     ``destination``: a ``zenoh.Locality`` (``REMOTE``: only other sessions hear it)."""
     import zenoh
 
+    cc = zenoh.CongestionControl
     return session.declare_publisher(
         key,
-        congestion_control=zenoh.CongestionControl.BLOCK,
+        congestion_control=cc.BLOCK if lockstep else cc.DROP,
         reliability=zenoh.Reliability.RELIABLE,
         express=True,
         **({} if destination is None else {"allowed_destination": destination}),
