@@ -7,6 +7,7 @@ import pytest
 
 from ground_station.vehicle_link import VehicleLink
 from onboard.commander import FlightMode
+from onboard.params import onboard_params
 from tests.sitl_helpers import Sitl
 from tiltswarm.mavlink import mav
 
@@ -132,7 +133,7 @@ def test_parameter_protocol(sitl):
     g.wait_for("refusal text", lambda st: any("SMC_X_K" in t and "range" in t for _, t in st.texts))
     g.send(mav.MAVLink_param_request_read_message(1, 1, b"SMC_Z_K", -1))
     v = g.wait_message("PARAM_VALUE", lambda m: m.param_id == "SMC_Z_K")
-    assert v.param_value == pytest.approx(1.5) and v.param_count == total
+    assert v.param_value == pytest.approx(onboard_params()["SMC_Z_K"]) and v.param_count == total
 
 
 def test_takeoff_offboard_hold_on_setpoint_loss_and_land(sitl):
