@@ -27,6 +27,8 @@ The cases:
                         model's prediction of its own setpoints (``law.form = "predictor"``):
                         certified, must complete and settle (its phases stretched to the
                         slower loop's settling, ``PHASE_OVER_SETTLE``)
+``delta-output``,       Remark 3: the same delta output-multiplicative ((I + D) M) and additive
+``delta-additive``      (M + D), predictor law, stretched likewise
 ``unlike``              masses 0.7x ... 1.3x across the agents, 3 m/s wind with gusts
 ``turbulence``          ``unlike`` with Dryden turbulence (seeded)
 ``sweep-nominal-*``     sigma from well below to above the design's sigma* (and around the
@@ -84,7 +86,15 @@ TURBULENCE = {"turbulence": "dryden", "turbulence_m_s": 0.5, "turbulence_length_
 CASE_TIMEOUT_S = 600.0
 #: A sweep flight: this long after its second formation starts.
 SWEEP_TAIL_S = 15.0
-CASE_NAMES = ("nominal", "delta-incremental", "delta-predictor", "unlike", "turbulence")
+CASE_NAMES = (
+    "nominal",
+    "delta-incremental",
+    "delta-predictor",
+    "delta-output",
+    "delta-additive",
+    "unlike",
+    "turbulence",
+)
 
 
 @dataclass
@@ -257,6 +267,21 @@ def build_cases(doc: dict, only: Iterable[str] | None = None) -> list[Case]:
             # (metres, on a slow mode); from the second phase on a step is only the formation's
             settle_from=1,
         ),
+        **{
+            f"delta-{kind}": (
+                lambda kind=kind: Case(
+                    f"delta-{kind}",
+                    f"Remark 3: the same delta {kind}"
+                    f"{'-multiplicative' if kind == 'output' else ''}, predictor law",
+                    stretched(
+                        _with_delta(_with_law(doc, form=TOLERANT_LAW, sigma="auto"), kind=kind)
+                    ),
+                    "completes",
+                    settle_from=1,
+                )
+            )
+            for kind in ("output", "additive")
+        },
         "unlike": lambda: Case(
             "unlike",
             "unlike vehicles: masses 0.7-1.3x, 3 m/s gusting wind",
