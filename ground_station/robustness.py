@@ -29,6 +29,9 @@ The cases:
                         slower loop's settling, ``PHASE_OVER_SETTLE``)
 ``delta-output``,       Remark 3: the same delta output-multiplicative ((I + D) M) and additive
 ``delta-additive``      (M + D), predictor law, stretched likewise
+``conditional-below``,  the paper's conditional stability: the incremental law under the delta
+``conditional-window``  at sigma = 1 (the roots: unstable) and 1.8 (inside the window they find
+                        stable), forced past the gate
 ``unlike``              masses 0.7x ... 1.3x across the agents, 3 m/s wind with gusts
 ``turbulence``          ``unlike`` with Dryden turbulence (seeded)
 ``sweep-nominal-*``     sigma from well below to above the design's sigma* (and around the
@@ -86,12 +89,18 @@ TURBULENCE = {"turbulence": "dryden", "turbulence_m_s": 0.5, "turbulence_length_
 CASE_TIMEOUT_S = 600.0
 #: A sweep flight: this long after its second formation starts.
 SWEEP_TAIL_S = 15.0
+#: The paper's conditional-stability case on the SITL: the incremental law under the delta
+#: is unstable for every small sigma and stable only in a window (about [1.58, 2] for the
+#: built-in mission): one sigma below it, one inside, both forced past the gate.
+CONDITIONAL = (("conditional-below", 1.0, "diverges"), ("conditional-window", 1.8, "either"))
 CASE_NAMES = (
     "nominal",
     "delta-incremental",
     "delta-predictor",
     "delta-output",
     "delta-additive",
+    "conditional-below",
+    "conditional-window",
     "unlike",
     "turbulence",
 )
@@ -281,6 +290,19 @@ def build_cases(doc: dict, only: Iterable[str] | None = None) -> list[Case]:
                 )
             )
             for kind in ("output", "additive")
+        },
+        **{
+            name: (
+                lambda name=name, sigma=sigma, expect=expect: Case(
+                    name,
+                    f"conditional stability: the incremental law under the delta at sigma = "
+                    f"{sigma:g}, {'outside' if expect == 'diverges' else 'inside'} the window "
+                    "the roots find stable (forced past the gate)",
+                    _with_delta(_with_law(doc, form="incremental", sigma=sigma, force=True)),
+                    expect,
+                )
+            )
+            for name, sigma, expect in CONDITIONAL
         },
         "unlike": lambda: Case(
             "unlike",
