@@ -40,6 +40,27 @@ def run_lockstep_flight(vehicle_port: int, sysid: int, steps: int, script: Scrip
     return {"dead": sorted(clock.dead), "events": clock.events, "state": link.state}
 
 
+def offboard_script(setpoint: Callable[[int], tuple[float, float, float]]) -> Script:
+    """Arm at step 10, take off to 2 m at 12, from step 290 stream ``setpoint(step)`` (north,
+    east, down) and switch to OFFBOARD at 300: a vehicle held at a setpoint of the test's."""
+
+    def script(step: int, link: VehicleLink) -> None:
+        if step % 25 == 0:
+            link.heartbeat()
+        if step == 10:
+            link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        if step == 12:
+            link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0)
+        if step >= 290:
+            link.setpoint(*setpoint(step))
+        if step == 300:
+            link.command(
+                mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, FlightMode.OFFBOARD
+            )
+
+    return script
+
+
 #: The scripted flight: 18 s of simulation at 20 ms a step.
 FLIGHT_STEPS = 900
 

@@ -4,6 +4,8 @@ import json
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from ground_station.design import builtin_model_path
 from sitl.launch import free_udp_port
 from tests.sitl_helpers import tiltswarm_cmd
@@ -23,6 +25,7 @@ def test_up_refuses_a_broken_mission_before_starting_anything(tmp_path):
     assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir())
 
 
+@pytest.mark.slow  # spawns tiltswarm processes: seconds each
 def test_gs_names_an_unreachable_vehicle(tmp_path):
     ports = [free_udp_port() for _ in range(2)]
     p = tmp_path / "m.toml"
@@ -67,6 +70,7 @@ def test_analyze_prints_the_design(tmp_path):
     assert "sigma* (sampled" in r.stdout
 
 
+@pytest.mark.slow  # spawns tiltswarm processes: seconds each
 def test_bad_link_impairment_is_one_line_before_anything_starts(tmp_path):
     for args, needle in (
         (["--link", "all:loss=200"], "all.loss_pct: 200.0 must be a percentage"),

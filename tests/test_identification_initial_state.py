@@ -183,6 +183,7 @@ def test_the_mid_motion_square_wave_cannot_give_real_poles_to_10_percent(name):
     assert 3.0 * pole_std(g, t, u, clean).max() < POLE_TOLERANCE
 
 
+@pytest.mark.slow  # four identifications: 4 s
 def test_the_lead_in_trim_is_still_a_choice_and_fails_without_a_lead_in():
     """``initial_condition="lead-in"`` is the former rule (trim = the input before it first
     changes, the mean output over that lead-in, from rest): right after a quiet lead-in,

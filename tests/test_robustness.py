@@ -14,7 +14,7 @@ import subprocess
 
 import pytest
 
-from ground_station.mission import default_mission, mission_doc, parse_mission
+from ground_station.mission import default_mission, mission_doc, parse_mission, write_mission
 from ground_station.robustness import (
     PAPER_DELTA,
     TOLERANT_LAW,
@@ -101,37 +101,58 @@ def test_verdicts():
 
 
 @pytest.mark.slow
-def test_robustness_flies_the_papers_uncertainty_and_unlike_vehicles(tmp_path):
+def test_robustness_refuses_the_incremental_law_under_the_delta_and_flies_unlike_vehicles(
+    tmp_path, default_up_run
+):
+    """Through the command: the gate refuses the incremental law under the paper's delta and
+    names why; masses 0.7x-1.3x in a 3 m/s gusting wind complete within twice the errors of
+    the nominal built-in mission (the session's shared lockstep run)."""
+    nominal, _ = default_up_run
     out = tmp_path / "rb"
     proc = subprocess.run(
-        [
-            *tiltswarm_argv(),
-            "robustness",
-            "--cases",
-            "nominal,delta-incremental,delta-predictor,unlike",
-            "--out",
-            str(out),
-        ],
+        [*tiltswarm_argv(), "robustness", "--cases", "delta-incremental,unlike", "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=900,
     )
-    doc = json.loads((out / "robustness.json").read_text())
-    rows = {r["name"]: r for r in doc["cases"]}
-    assert proc.returncode == (0 if doc["all_as_expected"] else 1), proc.stderr
-    nominal = rows["nominal"]
-    assert nominal["stable"], nominal
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    rows = {r["name"]: r for r in json.loads((out / "robustness.json").read_text())["cases"]}
     refused = rows["delta-incremental"]
     assert not refused["flown"] and "DC gain" in refused["refused"], refused
-    pred = rows["delta-predictor"]
-    assert pred["completed"] and pred["settled"] and not pred["diverged"], pred
-    assert pred["law"] == TOLERANT_LAW and pred["sigma"] <= pred["sigma_star"]
-    # stretched: the phases last long enough for the slower loop to settle
-    assert pred["phases"][1]["t_start_s"] > nominal["phases"][1]["t_start_s"]
     unlike = rows["unlike"]
     assert min(unlike["masses_kg"]) == pytest.approx(0.7 * 1.5)
     assert max(unlike["masses_kg"]) == pytest.approx(1.3 * 1.5)
     assert unlike["completed"] and unlike["settled"], unlike
     for key in ("err_rms_m", "err_max_m"):
-        assert unlike[key] <= 2.0 * nominal[key], (key, unlike[key], nominal[key])
+        worst = max(p[key] for p in nominal["phases"] if p[key] is not None)
+        assert unlike[key] <= 2.0 * worst, (key, unlike[key], worst)
     assert (out / "robustness_cases.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_the_predictor_law_flies_the_papers_delta_and_settles(tmp_path, doc):
+    """The paper's delta on every channel of every vehicle (applied on board), the predictor
+    law at the certified sigma*/2, the built-in mission's first two formations stretched as
+    the robustness case stretches them: it completes, settles the triangle in the 5 cm band,
+    never trips the divergence hold, and its worst error per phase stays near the linear
+    prediction's. (The first phase also walks every setpoint from y to y/2: it is the whole
+    mission's ``delta-predictor`` case, ``docs/robustness.md``, that shows it settle later.)"""
+    from ground_station.predict import predict_phases
+    from tests.conftest import up_out
+
+    (case,) = build_cases(doc, ["delta-predictor"])
+    short = sweep_doc(case.doc)
+    short["duration_s"] = short["formation"][1]["t"] + 40.0  # the triangle settles in ~27 s
+    m = parse_mission(short)
+    path = write_mission(m, tmp_path / "delta_predictor.toml")
+    summary, _, _ = up_out(tmp_path, str(path))
+    assert summary["completed"] and not summary.get("diverged"), summary["failure"]
+    design = summary["design"]
+    assert design["law"] == TOLERANT_LAW and not design["forced"]
+    assert 0 < design["sigma"] <= design["sigma_star"]
+    triangle = summary["phases"][1]
+    assert triangle["settle_s"] is not None, triangle
+    pred = {p["name"]: p for p in predict_phases(m)}
+    for p in summary["phases"]:
+        bound = 1.5 * pred[p["name"]]["err_max_during_m"] + 0.6
+        assert p["err_max_during_m"] < bound, (p, pred[p["name"]])

@@ -15,7 +15,6 @@ import subprocess
 import numpy as np
 import pytest
 
-from onboard.commander import FlightMode
 from onboard.estimate import StateEstimate
 from onboard.params import onboard_params
 from onboard.setpoint import Setpoint6
@@ -23,9 +22,8 @@ from onboard.smc import SlidingModeController
 from sitl.launch import free_udp_port, tiltswarm_argv
 from sitl.params import sensor_params, sim_params
 from sitl.vehicle import VehicleSim
-from tests.lockstep_gcs import run_lockstep_flight
+from tests.lockstep_gcs import offboard_script, run_lockstep_flight
 from tiltswarm.flightlog import read_flight_log
-from tiltswarm.mavlink import mav
 
 
 def _est(down_m: float = -2.0, vd_m_s: float = 0.0) -> StateEstimate:
@@ -116,20 +114,7 @@ def _fly(tmp_path, mass_kg: float):
     argv += ["--mavlink", f"udpin:127.0.0.1:{udp}", "--log", str(tmp_path)]
     argv += ["--param", f"SIM_MASS={mass_kg}"]
 
-    def script(step, link):
-        if step % 25 == 0:
-            link.heartbeat()
-        if step == 10:
-            link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-        if step == 12:
-            link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0)
-        if step >= 290:
-            link.setpoint(3.0 if step >= 800 else 0.0, 0.0, -2.0)
-        if step == 300:
-            link.command(
-                mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, FlightMode.OFFBOARD
-            )
-
+    script = offboard_script(lambda step: (3.0 if step >= 800 else 0.0, 0.0, -2.0))
     proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
     try:
         run_lockstep_flight(udp, 1, 1300, script)

@@ -341,28 +341,3 @@ def test_predict_gives_the_summary_phase_table():
     assert ph["settle_s"] is not None and 0 < ph["settle_s"] < 25
     assert set(ph["channels"]) == {"x", "y", "z", "phi", "theta", "psi"}
     assert simulate_sampled(m).sigma == pytest.approx(design(m).sigma)
-
-
-# ------------------------------------------------------------------------------ flight
-@pytest.mark.slow
-def test_built_in_mission_with_the_paper_delta_flies_with_the_predictor_law(tmp_path):
-    """The paper's delta on every channel of every vehicle (applied on board), the predictor
-    law at the certified sigma = sigma*/2 (0.994): the flight completes and its worst error per
-    phase stays near the linear prediction's (measured: 2.15 / 4.20 / 2.20 / 0.82 m flown
-    against 2.37 / 3.56 / 1.44 / 0.29+ m predicted). It does not settle into the 5 cm band
-    within the 10-15 s phases - neither flown nor predicted (the design's slowest mode: 23.5 s),
-    which is what the certificate says about this K under this delta."""
-    import json
-
-    from ground_station.predict import predict_phases
-    from tests.conftest import up_out
-
-    doc = with_delta(mission(form="predictor"), PAPER_DELTA)
-    path = write_mission(parse_mission(doc), tmp_path / "paper_delta.toml")
-    summary, _, _ = up_out(tmp_path, str(path))
-    assert summary["completed"], json.dumps(summary)[:2000]
-    assert summary["design"]["law"] == "predictor" and not summary["design"]["forced"]
-    pred = {p["name"]: p for p in predict_phases(load_mission(path))}
-    for p in summary["phases"]:
-        bound = 1.5 * pred[p["name"]]["err_max_during_m"] + 0.6
-        assert p["err_max_during_m"] < bound, (p, pred[p["name"]])

@@ -18,9 +18,8 @@ from onboard.commander import FlightMode
 from sitl.launch import free_udp_port, tiltswarm_argv
 from sitl.process import VehicleConfig, split_params
 from sitl.uncertainty import DiscreteFilter, OnboardUncertainty, hurwitz, parse_spec, parse_specs
-from tests.lockstep_gcs import run_lockstep_flight
+from tests.lockstep_gcs import offboard_script, run_lockstep_flight
 from tiltswarm.flightlog import read_flight_log
-from tiltswarm.mavlink import mav
 
 # ------------------------------------------------------------------ pure
 
@@ -188,22 +187,7 @@ def _fly_hover_offboard(tmp_path, extra: list[str], steps: int = 1600):
     argv = [*tiltswarm_argv(), "sitl", "--sysid", "1", "--clock", "lockstep"]
     argv += ["--mavlink", f"udpin:127.0.0.1:{udp}", "--log", str(tmp_path), *extra]
 
-    def script(step, link):
-        if step % 25 == 0:
-            link.heartbeat()
-        if step == 10:
-            link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-        if step == 12:
-            link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0)
-        if step >= 290:
-            link.setpoint(1.0, 1.0, -2.0)
-        if step == 300:
-            link.command(
-                mav.MAV_CMD_DO_SET_MODE,
-                mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                FlightMode.OFFBOARD,
-            )
-
+    script = offboard_script(lambda step: (1.0, 1.0, -2.0))
     proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
     try:
         result = run_lockstep_flight(udp, 1, steps, script)

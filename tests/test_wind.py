@@ -14,7 +14,7 @@ from sitl.launch import free_udp_port, tiltswarm_argv
 from sitl.params import sim_params
 from sitl.physics import RigidBodyState, TricopterPhysics
 from sitl.wind import DrydenTurbulence, GustSchedule, WindModel
-from tests.lockstep_gcs import FLIGHT_STEPS, flight_script, run_lockstep_flight
+from tests.lockstep_gcs import FLIGHT_STEPS, flight_script, offboard_script, run_lockstep_flight
 from tiltswarm.flightlog import read_flight_log
 
 # ------------------------------------------------------------------ pure
@@ -150,23 +150,8 @@ HOLD_BOUND_M = 0.04
 
 @pytest.mark.slow
 def test_vehicle_holds_position_in_steady_wind_with_gusts(tmp_path):
-    from onboard.commander import FlightMode
-    from tiltswarm.mavlink import mav
 
-    def script(step, link):
-        if step % 25 == 0:
-            link.heartbeat()
-        if step == 10:
-            link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-        if step == 12:
-            link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0)
-        if step >= 290:
-            link.setpoint(1.0, 1.0, -2.0)
-        if step == 300:
-            link.command(
-                mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, FlightMode.OFFBOARD
-            )
-
+    script = offboard_script(lambda step: (1.0, 1.0, -2.0))
     wind = {"SIM_WIND_N": 3.0, "SIM_WIND_GUST": 2.0, "SIM_WIND_GUST_T": 2.0}
     log = read_flight_log(_fly(tmp_path, {**wind, "SIM_WIND_SEED": 3}, script, 1500))
     w = log.topic("/vehicle/wind")
