@@ -57,7 +57,6 @@ __all__ = [
     "main",
     "model_delay_s",
     "predict_phases",
-    "simulate_mission",
     "summary_losses",
     "table_lines",
 ]
@@ -69,25 +68,6 @@ LAG_MODEL = "sitl_model_lag.toml"
 
 def lag_model_path() -> Path:
     return builtin_model_path().with_name(LAG_MODEL)
-
-
-def simulate_mission(
-    mission: Mission,
-    model_path: Path | str | None = None,
-    sigma: float | None = None,
-    *,
-    delay_steps: int | None = None,
-    losses: list[dict] | None = None,
-    clip: bool = True,
-    end_s: float | None = None,
-):
-    """:func:`ground_station.network_sim.simulate_sampled` as ``(t_s (T,), y (T, N, 6) as read
-    by the nodes, slot (T, N, 6), flying (T, N) bool, losses)``."""
-    r = simulate_sampled(
-        mission, sigma, model=model_path, delay_steps=delay_steps, losses=losses, clip=clip,
-        end_s=end_s,
-    )  # fmt: skip
-    return r.t_s, r.y, r.target, r.flying, list(r.losses)
 
 
 def predict_phases(

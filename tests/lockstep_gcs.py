@@ -40,17 +40,23 @@ def run_lockstep_flight(vehicle_port: int, sysid: int, steps: int, script: Scrip
     return {"dead": sorted(clock.dead), "events": clock.events, "state": link.state}
 
 
+def _beat_arm_take_off(step: int, link: VehicleLink) -> None:
+    """Every scripted flight's start: a heartbeat every 25 steps, arm at 10, take off to 2 m
+    at 12."""
+    if step % 25 == 0:
+        link.heartbeat()
+    if step == 10:
+        link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    if step == 12:
+        link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0)
+
+
 def offboard_script(setpoint: Callable[[int], tuple[float, float, float]]) -> Script:
     """Arm at step 10, take off to 2 m at 12, from step 290 stream ``setpoint(step)`` (north,
     east, down) and switch to OFFBOARD at 300: a vehicle held at a setpoint of the test's."""
 
     def script(step: int, link: VehicleLink) -> None:
-        if step % 25 == 0:
-            link.heartbeat()
-        if step == 10:
-            link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-        if step == 12:
-            link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0)
+        _beat_arm_take_off(step, link)
         if step >= 290:
             link.setpoint(*setpoint(step))
         if step == 300:
@@ -67,12 +73,7 @@ FLIGHT_STEPS = 900
 
 def flight_script(step: int, link: VehicleLink) -> None:
     """Arm, take off, fly an offboard ramp, land: all at fixed steps of the clock."""
-    if step % 25 == 0:
-        link.heartbeat()
-    if step == 10:
-        link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-    if step == 12:
-        link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0)
+    _beat_arm_take_off(step, link)
     if 300 <= step < 550:
         link.setpoint(0.6 * (step - 300) / 250, 0.2, -2.0, yaw_rad=0.1)
     if step == 305:
