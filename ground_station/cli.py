@@ -205,6 +205,21 @@ def _link_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _foxglove_arg(p: argparse.ArgumentParser) -> None:
+    from ground_station.live import DEFAULT_PORT
+
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=int,
+        const=DEFAULT_PORT,
+        metavar="PORT",
+        help=f"serve the ground station's topics (3D scene, errors, events) live on a Foxglove "
+        f"WebSocket at ws://127.0.0.1:PORT (default {DEFAULT_PORT}; 0 picks a free port and "
+        "prints it; docs/viewing.md)",
+    )
+
+
 def _zenoh_auth(args: argparse.Namespace):
     from tiltswarm.zenoh_util import zenoh_auth_from
 
@@ -240,6 +255,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
             signing_key=key,
             progress=progress,
             gs_processes=args.gs_processes,
+            foxglove=args.foxglove,
         )
     if not res.summary["completed"]:
         print(f"tiltswarm: mission not completed: {res.summary['failure']}", file=sys.stderr)
@@ -267,7 +283,7 @@ def _cmd_gs(args: argparse.Namespace) -> int:
     from ground_station.run import run_lockstep, run_realtime
     from ground_station.shard import Shard, ShardLink
     from ground_station.summary import station_clock, summarize, table, write_json
-    from ground_station.up import preflight
+    from ground_station.up import preflight, start_live
     from sitl.process import parse_clock
     from tiltswarm.clock_rate import clock_warning
     from tiltswarm.swarm_keys import check_name
@@ -288,9 +304,12 @@ def _cmd_gs(args: argparse.Namespace) -> int:
         check_name(name, "--shard-name")
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    if args.foxglove is not None and not run_coordinator:
+        raise CliError("--foxglove: the coordinator serves the live view (add --coordinator)")
     progress = Progress("quiet" if args.quiet else "auto", clock=args.clock)
     d = design(mission)
     preflight(mission, d, progress.say)
+    live = start_live(args.foxglove, mission, progress.announce)
     lockstep = kind == "lockstep"
     session = open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_mode, auth)
     coordinator = shard = link = None
@@ -303,6 +322,7 @@ def _cmd_gs(args: argparse.Namespace) -> int:
                     session,
                     log_path=Path(args.log) / "gs.mcap" if args.log else None,
                     lockstep=lockstep,
+                    live=live,
                 )
             except CoordinatorError as exc:
                 raise CliError(str(exc)) from None
@@ -333,7 +353,7 @@ def _cmd_gs(args: argparse.Namespace) -> int:
         finally:
             progress.close()
     finally:
-        for x in (link, shard, coordinator):
+        for x in (link, shard, coordinator, live):
             if x is not None:
                 x.close()
         session.close()
@@ -355,6 +375,38 @@ def _cmd_gs(args: argparse.Namespace) -> int:
         print(f"tiltswarm: mission not completed: {failure or summary['failure']}", file=sys.stderr)
         return 1
     return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from ground_station.live import LiveServer
+    from ground_station.replay import log_files, replay
+
+    files = log_files(args.logdir)
+    server = LiveServer(args.foxglove, name=f"tiltswarm replay: {Path(args.logdir).name}")
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
+    signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
+    print(f"replay: {', '.join(p.name for p in files)} at {args.speed:g}x")
+    print(f"foxglove: {server.url} (Foxglove: Open connection -> Foxglove WebSocket)", flush=True)
+    if not args.no_wait:
+        print("replay: waiting for a viewer to subscribe (Ctrl-C to stop)", flush=True)
+    try:
+        res = replay(
+            args.logdir,
+            server,
+            args.speed,
+            stop=stop,
+            wait_for=None if args.no_wait else (lambda: server.subscribed),
+        )
+    finally:
+        server.close()
+    span = "" if res.first_s is None else f", {res.first_s:.2f}-{res.last_s:.2f} s"
+    how = "stopped" if res.stopped else "done"
+    print(f"replay {how}: {res.messages} messages{span}")
+    return 1 if res.problems and not res.messages else 0
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
@@ -563,6 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
     _zenoh_auth_arg(upp)
     _link_arg(upp)
     signing_arg(upp)
+    _foxglove_arg(upp)
     upp.set_defaults(func=_cmd_up)
 
     gsp = sub.add_parser(
@@ -592,7 +645,36 @@ def build_parser() -> argparse.ArgumentParser:
     _quiet_arg(gsp)
     _link_arg(gsp)
     signing_arg(gsp)
+    _foxglove_arg(gsp)
     gsp.set_defaults(func=_cmd_gs)
+
+    rpl = sub.add_parser(
+        "replay",
+        help="stream a recorded run to a Foxglove WebSocket, as it flew (docs/viewing.md)",
+        description="Every channel of a run's MCAP logs (gs.mcap, vehicle<N>.mcap; the "
+        "vehicles' topics as /vehicle<N>/...) served on ws://127.0.0.1:PORT at their log "
+        "times. A truncated or partly corrupt log streams what is readable and says where it "
+        "stopped.",
+    )
+    rpl.add_argument("logdir", metavar="LOGDIR", help="a run's log folder, or one MCAP file")
+    from ground_station.live import DEFAULT_PORT
+
+    rpl.add_argument(
+        "--foxglove",
+        type=int,
+        default=DEFAULT_PORT,
+        metavar="PORT",
+        help=f"WebSocket port on 127.0.0.1 (default {DEFAULT_PORT}; 0 picks a free one)",
+    )
+    rpl.add_argument(
+        "--speed", type=float, default=1.0, help="times real time (default 1; inf: flat out)"
+    )
+    rpl.add_argument(
+        "--no-wait",
+        action="store_true",
+        help="start at once (default: when a viewer first subscribes)",
+    )
+    rpl.set_defaults(func=_cmd_replay)
 
     rtp = sub.add_parser(
         "router",

@@ -27,7 +27,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ground_station.design import Design
+from ground_station.live import LiveLog
 from ground_station.mission import Mission, mission_hash
+from ground_station.scene import SceneRecorder, scene_topics
 from ground_station.station import (
     CONFIGURE_TIMEOUT_S,
     LAND_TIMEOUT_S,
@@ -126,6 +128,7 @@ class Coordinator:
         lockstep: bool = False,
         wall=time.monotonic,
         supervise: bool = True,
+        live=None,
     ) -> None:
         import zenoh
 
@@ -204,10 +207,11 @@ class Coordinator:
                 coordinator_key(m.swarm, "*"), self._on_coordinator, history=True
             ),
         ]
+        topics = {**gs_topics(m.sysids), **scene_topics(m.sysids)}
         self._log = (
             FlightLogWriter(
                 log_path,
-                gs_topics(m.sysids),
+                topics,
                 metadata={
                     "mission": m.name,
                     # what a report needs to rebuild the phases from this log alone
@@ -217,10 +221,14 @@ class Coordinator:
                     "links": json.dumps(m.links.to_dict()),
                 },
                 flush_clock=(lambda: self.now_s) if lockstep else None,
+                mirror=live,
             )
             if log_path is not None
-            else None
+            else (LiveLog(live, topics) if live is not None else None)
         )
+        #: the 3D scene (ground_station.scene), into the log and the live view
+        self._scene = SceneRecorder(m, self._log) if self._log is not None else None
+        self._reference: tuple[float, ...] | None = None
         self._last_links_log = -math.inf
 
     def _other_coordinators(self, swarm: str) -> list[str]:
@@ -352,6 +360,7 @@ class Coordinator:
             )
         if self._log is None:
             return
+        self._scene.record(d, self.now_s)
         t = self.t0_s + tm if self.t0_s is not None else d["t_s"]
         rec = {k: v for k, v in d.items() if k not in ("agent", "t_s")}
         self._log.write(f"/gs/agent{a}", max(0, round(t * 1e9)), rec)
@@ -395,6 +404,7 @@ class Coordinator:
                     "text": text,
                 },
             )
+            self._scene.event(max(0, round(t_s * 1e9)), kind, agent, text)
 
     def _set_stage(self, stage: Stage, why: str = "", quiet: bool = False) -> None:
         if stage is Stage.LAND and self.t0_s is not None and self.t_land_mission_s is None:
@@ -422,6 +432,7 @@ class Coordinator:
         self._last_topology_put = self.now_s
         if self._log is not None:
             self._log.write("/gs/topology", self._ns(), topo.to_dict())
+            self._scene.topology(topo)
 
     @property
     def topology(self) -> Topology:
@@ -472,9 +483,9 @@ class Coordinator:
 
     def _log_links(self) -> None:
         self._last_links_log = self.now_s
-        self._log.write(
-            "/gs/links", self._ns(), {"links": self.link_stats(), "rejected": self.rejected()}
-        )
+        stats = self.link_stats()
+        self._log.write("/gs/links", self._ns(), {"links": stats, "rejected": self.rejected()})
+        self._scene.links(stats)
 
     def _live_shards(self) -> list[ShardInfo]:
         return [s for s in self.shards.values() if not s.refused]
@@ -511,6 +522,8 @@ class Coordinator:
         }.get(self.stage)
         if work is not None:
             work()
+        if self._scene is not None:
+            self._scene.tick(now_s, self._reference)
         return self.stage is not Stage.DONE
 
     def _claims(self) -> dict[int, list[str]]:
@@ -576,7 +589,7 @@ class Coordinator:
     def _formation(self) -> None:
         m, tm = self.mission, self.t_mission_s
         if self._log is not None:
-            r = m.reference_at(tm)
+            r = self._reference = m.reference_at(tm)
             self._log.write("/gs/reference", self._ns(), {"t_mission_s": tm, "r": list(r)})
         sup = self.supervisor
         if sup is not None:

@@ -150,6 +150,14 @@ class Progress:
         else:
             print(text, file=self.stream, flush=True)
 
+    def announce(self, text: str) -> None:
+        """A line the pilot asked for (where to connect a viewer): said in every mode, quiet
+        too."""
+        if self.mode == "quiet":
+            print(text, file=self.stream, flush=True)
+        else:
+            self.say(text)
+
     def close(self) -> None:
         if self._live is not None:
             self._live.stop()

@@ -29,6 +29,7 @@ from ground_station.design import Design
 from ground_station.mission import Fault, Mission, mission_hash
 from ground_station.node import AgentNode, Inbox, controller_tf
 from ground_station.station import (
+    ACTUATOR_STREAM_S,
     ALT_TOLERANCE_M,
     CONFIGURE_RETRY_S,
     CONFIGURE_TIMEOUT_S,
@@ -571,6 +572,7 @@ class Shard:
             mav.MAVLINK_MSG_ID_HEARTBEAT: 1e6 / m.heartbeat_rate_hz,
             mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1e6 * m.control_period_s,
             mav.MAVLINK_MSG_ID_ATTITUDE: 1e6 * m.control_period_s,
+            mav.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: 1e6 * ACTUATOR_STREAM_S,
         }
         for a, lk in self.links.items():
             s = self.seq[a]
@@ -744,6 +746,7 @@ class Shard:
                 lk.set_mode_async(MODE_OFFBOARD)
         slot = [ri + hi for ri, hi in zip(r, res.h, strict=True)]
         err = math.dist(res.y[:3], slot[:3])
+        act = lk.state.latest.get("ACTUATOR_OUTPUT_STATUS")
         self.samples.append(Sample(tm, a, err, flying))
         self._records.append(
             {
@@ -758,6 +761,7 @@ class Shard:
                 "sigma": res.sigma,
                 "err_m": err,
                 "flying": flying,
+                "tilt_rad": list(act.actuator[3:6]) if act is not None else None,
             }
         )
 

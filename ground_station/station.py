@@ -30,6 +30,9 @@ from enum import Enum
 from tiltswarm.flightlog import _num, _obj, _vec
 from tiltswarm.mavlink import mav
 
+#: ACTUATOR_OUTPUT_STATUS (the rotors' tilt angles, for the 3D scene) is asked for this often
+#: [s]: the scene's rate (ground_station.scene).
+ACTUATOR_STREAM_S = 0.1
 #: Command retry period [s of ground-station time].
 RETRY_S = 0.5
 #: GCS HEARTBEAT period to the vehicles [s].
@@ -91,6 +94,13 @@ def gs_topics(agents) -> dict[str, tuple[str, dict]]:
             "sigma": _num("1", "sigma_i in force"),
             "err_m": _num("m", "distance of the vehicle from its formation slot"),
             "flying": {"type": "boolean", "description": "in the formation (sigma_i > 0)"},
+            "tilt_rad": {
+                "type": ["array", "null"],
+                "items": {"type": "number"},
+                "unit": "rad",
+                "description": "tilt angles 1..3 its vehicle last streamed "
+                "(ACTUATOR_OUTPUT_STATUS; null: none yet) [rad]",
+            },
         },
     )
     topics = {f"/gs/agent{a}": ("tiltswarm.gs.AgentStep", agent_schema) for a in agents}

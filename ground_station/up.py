@@ -24,6 +24,7 @@ from pathlib import Path
 
 from ground_station.coordinator import Coordinator, serve_kills
 from ground_station.design import Design, design
+from ground_station.live import LiveServer
 from ground_station.mission import Mission, check_clock, write_mission
 from ground_station.progress import Progress
 from ground_station.run import run_lockstep, run_realtime
@@ -53,6 +54,15 @@ class UpResult:
     summary: dict
     log_dir: Path
     returncodes: dict[int, int | None]
+
+
+def start_live(port: int | None, mission: Mission, tell=print) -> LiveServer | None:
+    """The live view's server on ``port`` (None: none), and where to point a viewer."""
+    if port is None:
+        return None
+    live = LiveServer(port, name=f"tiltswarm: {mission.name}")
+    tell(f"foxglove: live view at {live.url} (Foxglove: Open connection -> Foxglove WebSocket)")
+    return live
 
 
 def preflight(mission: Mission, d: Design, echo=print, clock: str | None = None) -> None:
@@ -263,11 +273,14 @@ def up(
     signing_key: bytes | None = None,
     progress: Progress | None = None,
     gs_processes: int | None = None,
+    foxglove: int | None = None,
 ) -> UpResult:
     """Fly ``mission`` (module doc). ``progress``: the pilot's display before and during the
     flight (None: those lines go to ``echo``); the final summary goes to ``echo``.
     ``figures``: a folder, :data:`LOG_FIGURES` (the run's log folder's ``figures/``) or None.
-    ``gs_processes``: ground-station shard processes (None: :func:`default_gs_processes`)."""
+    ``gs_processes``: ground-station shard processes (None: :func:`default_gs_processes`).
+    ``foxglove``: serve the ground station's topics live on this port of 127.0.0.1 (0: a free
+    one; None: no server; :mod:`ground_station.live`)."""
     kind, speed = parse_clock(clock)
     check_clock(mission, kind)
     k = default_gs_processes(len(mission.agents)) if gs_processes is None else gs_processes
@@ -278,6 +291,7 @@ def up(
         figures = log_dir / "figures"
     d = the_design or design(mission)
     preflight(mission, d, say, clock=clock)
+    live = start_live(foxglove, mission, progress.announce if progress is not None else echo)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     session = open_session(listen=[endpoint], auth=zenoh_auth)
     procs, flown = _start_vehicles(mission, clock, log_dir, seed, signing_key)
@@ -303,7 +317,7 @@ def up(
     lockstep = kind == "lockstep"
     try:
         coordinator = Coordinator(
-            flown, d, session, log_path=log_dir / "gs.mcap", lockstep=lockstep
+            flown, d, session, log_path=log_dir / "gs.mcap", lockstep=lockstep, live=live
         )
         if k == 1:
             shard = Shard(
@@ -350,6 +364,8 @@ def up(
             shard.close()
         if coordinator is not None:
             coordinator.close()
+        if live is not None:
+            live.close()
         session.close()
         with contextlib.suppress(ValueError):
             signal.signal(signal.SIGINT, old)

@@ -3,7 +3,8 @@
 Consumes: decoded MAVLink messages from any link; the vehicle's telemetry snapshot each tick.
 Publishes: COMMAND_ACK, PARAM_VALUE, AUTOPILOT_VERSION, STATUSTEXT and the telemetry streams
 (HEARTBEAT, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, SYS_STATUS,
-EXTENDED_SYS_STATE, HOME_POSITION, SYSTEM_TIME) at rates set by ``MAV_CMD_SET_MESSAGE_INTERVAL``.
+EXTENDED_SYS_STATE, HOME_POSITION, SYSTEM_TIME; ACTUATOR_OUTPUT_STATUS when asked for) at rates
+set by ``MAV_CMD_SET_MESSAGE_INTERVAL``.
 
 Everything refused - a command or setpoint addressed to another system, a NaN or
 out-of-range field, an unknown parameter - is counted by reason in :attr:`rejected`, and
@@ -22,12 +23,12 @@ from onboard.commander import Commander, FlightMode, Reply, Result
 from onboard.flight_controller import FlightController
 from onboard.setpoint import Setpoint6
 from tiltswarm import __version__
+from tiltswarm.geo import geodetic
 from tiltswarm.mavlink import mav, overtaken
 from tiltswarm.params import ParamError, ParamTable
 from tiltswarm.rotation import euler_from_quat
 
 COMPONENT_ID = mav.MAV_COMP_ID_AUTOPILOT1
-EARTH_RADIUS_M = 6_378_137.0
 #: SYSTEM_TIME.time_unix_usec is this epoch plus simulation time (deterministic logs).
 SIM_EPOCH_US = 1_767_225_600_000_000  # 2026-01-01T00:00:00Z
 
@@ -42,7 +43,11 @@ DEFAULT_RATES_HZ: dict[int, float] = {
     mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
     mav.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     mav.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    # off unless asked for: actuator[0:3] rotor speeds [rad/s], [3:6] tilt angles [rad]
+    mav.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: 0.0,
 }
+#: ACTUATOR_OUTPUT_STATUS ``active``: the six outputs it carries (rotors 1-3, tilts 1-3).
+ACTUATORS_ACTIVE = 0b111111
 #: Messages that MAV_CMD_REQUEST_MESSAGE can produce.
 REQUESTABLE = {*DEFAULT_RATES_HZ, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
 
@@ -108,6 +113,8 @@ class Telemetry:
     battery_pct: float = 100.0
     comm_errors: int = 0
     drop_rate_pct: float = 0.0
+    rotor_speed_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tilt_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 Send = Callable[[object], None]
@@ -564,6 +571,11 @@ class MavlinkServer:
                 0.0,
                 int(t.time_s * 1e6),
             )
+        if mid == mav.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS:
+            out = [*t.rotor_speed_rad_s, *t.tilt_rad] + [0.0] * 26
+            return mav.MAVLink_actuator_output_status_message(
+                int(t.time_s * 1e6), ACTUATORS_ACTIVE, out
+            )
         if mid == mav.MAVLINK_MSG_ID_SYSTEM_TIME:
             return mav.MAVLink_system_time_message(SIM_EPOCH_US + int(t.time_s * 1e6), ms)
         if mid == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
@@ -587,10 +599,7 @@ class MavlinkServer:
 
     def global_position(self, north_m: float, east_m: float, down_m: float):
         """Latitude, longitude [deg] and altitude AMSL [m] of a local NED point (flat earth)."""
-        lat0, lon0, alt0 = self.home
-        lat = lat0 + math.degrees(north_m / EARTH_RADIUS_M)
-        lon = lon0 + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
-        return lat, lon, alt0 - down_m
+        return geodetic(self.home, north_m, east_m, down_m)
 
     @property
     def has_pending_text(self) -> bool:

@@ -288,6 +288,8 @@ class TricopterPhysics:
         self.params = params if params is not None else sim_params()
         p = self.params
         self._c = _Constants.from_params(p)
+        #: the true airframe (what a 3D view draws)
+        self.geometry = geometry_from_params(p)
         self._k = self._c.packed
         self.rate_hz: int = int(p["SIM_RATE_HZ"])
         self.dt = 1.0 / self.rate_hz

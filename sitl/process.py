@@ -34,12 +34,12 @@ from sitl.physics import RigidBodyState, TricopterPhysics
 from sitl.sensors import SensorModel
 from sitl.uncertainty import DeltaSpec, OnboardUncertainty
 from sitl.wind import needs_seed
+from tiltswarm import viewer
 from tiltswarm.flightlog import VEHICLE_TOPICS, FlightLogWriter
+from tiltswarm.geo import DEFAULT_HOME
 from tiltswarm.mavlink import MavLink, batched, mav
 from tiltswarm.params import ParamError, ParamTable
 from tiltswarm.rotation import euler_from_quat, quat_from_euler
-
-DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 
 FAULT_KINDS = ("rotor", "tilt", "sensor", "link")
 #: Rate of the commander and the battery model; the inner loop runs at SMC_RATE_HZ.
@@ -61,8 +61,9 @@ HOLD_S = 2 * WAKE_PERIOD_S
 MAX_DATAGRAMS = 8192
 #: The vehicle's log topics: :data:`tiltswarm.flightlog.VEHICLE_TOPICS` and the channels of
 #: the simulated world's options (written only when the option is on).
-SITL_TOPICS: dict[str, tuple[str, dict]] = {
+SITL_TOPICS: dict[str, object] = {
     **VEHICLE_TOPICS,
+    **viewer.VEHICLE_VIEWER_TOPICS,
     "/vehicle/uncertainty": (
         "tiltswarm.Uncertainty",
         {
@@ -578,6 +579,8 @@ class SitlVehicle:
             self.battery.current_a,
             self.battery.remaining_pct,
             bad,
+            rotor_speed_rad_s=tuple(self.physics.actuators.rotor_speed_rad_s),
+            tilt_rad=tuple(self.physics.actuators.tilt_rad),
         )
 
     # ------------------------------------------------------------------ logging
@@ -593,6 +596,11 @@ class SitlVehicle:
                     "severity": severity,
                     "mode": mode or self.commander.mode.name,
                 },
+            )
+            self.log.write(
+                "/vehicle/log",
+                self._now_ns(),
+                viewer.log_entry(self._now_ns(), f"vehicle{self.cfg.sysid}", text, severity),
             )
 
     def _now_ns(self) -> int:
@@ -658,6 +666,7 @@ class SitlVehicle:
     def _log_state(self, t: int) -> None:
         ph = self.physics
         s = ph._s
+        self._log_scene(t)
         self.log.write(
             "/vehicle/state",
             t,
@@ -681,6 +690,28 @@ class SitlVehicle:
                     "turbulence_ned_m_s": list(w.turbulence_ned),
                 },
             )
+
+    def _log_scene(self, t: int) -> None:
+        """The vehicle as it flies, for a 3D view: its true pose, its airframe with the rotors at
+        their tilt angles, its place on the globe (Foxglove's schemas, :mod:`tiltswarm.viewer`)."""
+        ph, log = self.physics, self.log
+        s = ph._s
+        frame = f"vehicle{self.cfg.sysid}"
+        log.write(
+            "/vehicle/tf",
+            t,
+            viewer.FrameTransforms(
+                transforms=[
+                    viewer.ned_in_map(t),
+                    viewer.body_transform(t, frame, s[0:3], viewer.quaternion_wxyz(s[6:10])),
+                ]
+            ),
+        )
+        body = viewer.tricopter_entity(
+            t, frame, frame, ph.geometry, ph.actuators.tilt_rad, label=str(self.cfg.sysid)
+        )
+        log.write("/vehicle/scene", t, viewer.SceneUpdate(entities=[body]))
+        log.write("/vehicle/fix", t, viewer.location_fix(t, frame, self.cfg.home, s[0:3]))
 
     def _log_slow(self) -> None:
         log = self.log

@@ -6,7 +6,14 @@ its description), so Foxglove shows the fields and a script knows what they mean
 ``log_time`` and ``publish_time`` are simulation time in nanoseconds.
 
 Messages are encoded with orjson (a non-finite float becomes ``null``); it is several times
-faster than the standard library's encoder, which mattered on the vehicle's hot path.
+faster than the standard library's encoder, which mattered on the vehicle's hot path. Beside
+the JSON channels, the logs carry channels of Foxglove's well-known schemas (frames, the 3D
+scene, positions on the globe, events: :mod:`tiltswarm.viewer`), protobuf-encoded: a topic whose
+specification is a ``foxglove.messages`` class instead of ``(schema name, JSON schema)``. The
+reader here returns the JSON channels; the others are for viewers (``tiltswarm replay``).
+
+A writer can pass every message on, as encoded, to a live viewer too (``mirror``: an object
+with ``write_bytes(topic, spec, time_ns, data)``, the ground station's Foxglove server).
 
 Crash safety: the writer closes a chunk and flushes it to the file at least every
 ``flush_interval_s`` of wall time (of simulation time under the lockstep clock, so that the
@@ -46,6 +53,25 @@ def _vec(unit: str, description: str, n: int = 3) -> dict:
 
 def _obj(title: str, props: dict[str, dict]) -> dict:
     return {"title": title, "type": "object", "properties": props, "required": list(props)}
+
+
+#: A topic's specification: ``(schema name, JSON schema)`` for a JSON channel, or a Foxglove
+#: SDK message class (``foxglove.messages.SceneUpdate``, ...) for a well-known protobuf one.
+TopicSpec = Any
+
+
+def topic_schema(spec: TopicSpec) -> tuple[str, str, bytes, str]:
+    """``(schema name, schema encoding, schema data, message encoding)`` of a topic spec."""
+    if isinstance(spec, tuple):
+        name, schema = spec
+        return name, SCHEMA_ENCODING, json.dumps(schema).encode(), MESSAGE_ENCODING
+    sch = spec.get_schema()
+    return sch.name, sch.encoding, bytes(sch.data), sch.encoding
+
+
+def encode(record: Any) -> bytes:
+    """A message's bytes: a dict as JSON, a Foxglove SDK message as its protobuf encoding."""
+    return orjson.dumps(record) if type(record) is dict else record.encode()
 
 
 #: Vehicle log topics: name -> (schema name, JSON schema). DESIGN.md contract topics:
@@ -191,6 +217,7 @@ class FlightLogWriter:
         flush_interval_s: float = 0.5,
         chunk_size: int = 256 * 1024,
         flush_clock: Callable[[], float] | None = None,
+        mirror: Any = None,
     ) -> None:
         from mcap.writer import CompressionType, Writer
 
@@ -207,28 +234,31 @@ class FlightLogWriter:
         self._seq: dict[str, int] = {}
         self.messages = 0
         self._closed = False
+        self.mirror = mirror
         if metadata:
             self._w.add_metadata("tiltswarm", {k: str(v) for k, v in metadata.items()})
 
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            schema_name, schema = self._topics[topic]
-            sid = self._w.register_schema(schema_name, SCHEMA_ENCODING, json.dumps(schema).encode())
-            cid = self._w.register_channel(topic, MESSAGE_ENCODING, sid)
+            name, encoding, data, message_encoding = topic_schema(self._topics[topic])
+            sid = self._w.register_schema(name, encoding, data)
+            cid = self._w.register_channel(topic, message_encoding, sid)
             self._channels[topic] = cid
             self._seq[topic] = 0
         return cid
 
-    def write(self, topic: str, time_ns: int, record: dict[str, Any]) -> None:
-        """Append one message stamped with simulation time ``time_ns``."""
+    def write(self, topic: str, time_ns: int, record: Any) -> None:
+        """Append one message stamped with simulation time ``time_ns`` (log and publish time):
+        a dict on a JSON topic, a Foxglove SDK message on a well-known one."""
         cid = self._channel(topic)
         seq = self._seq[topic]
         self._seq[topic] = seq + 1
-        self._w.add_message(
-            cid, log_time=time_ns, publish_time=time_ns, sequence=seq, data=orjson.dumps(record)
-        )
+        data = encode(record)
+        self._w.add_message(cid, log_time=time_ns, publish_time=time_ns, sequence=seq, data=data)
         self.messages += 1
+        if self.mirror is not None:
+            self.mirror.write_bytes(topic, self._topics[topic], time_ns, data)
         now = self._clock()
         if now - self._last_flush >= self._flush_interval:
             self.flush()
@@ -272,6 +302,8 @@ class FlightLog:
     messages: list[LogMessage] = field(default_factory=list)
     schemas: dict[str, dict] = field(default_factory=dict)
     metadata: dict[str, str] = field(default_factory=dict)
+    #: the channels not read (Foxglove's well-known schemas): topic -> schema name
+    viewer_topics: dict[str, str] = field(default_factory=dict)
     complete: bool = True
     problem: str = ""
 
@@ -322,7 +354,8 @@ def log_difference(a: Path | str, b: Path | str) -> str | None:
 
 
 def read_flight_log(path: Path | str, topics: set[str] | None = None) -> FlightLog:
-    """Read every message of an MCAP flight log (of ``topics`` only, if given), in file order.
+    """Read every JSON message of an MCAP flight log (of ``topics`` only, if given), in file
+    order; the well-known Foxglove channels are named in ``viewer_topics``, not decoded.
 
     A file cut short by a crash (no footer, a torn last chunk) is read up to the last whole
     chunk; ``complete`` is then False and ``problem`` says what stopped the reader.
@@ -344,9 +377,13 @@ def read_flight_log(path: Path | str, topics: set[str] | None = None) -> FlightL
                     sch = schemas.get(rec.schema_id)
                     if sch is not None and sch.encoding == SCHEMA_ENCODING:
                         log.schemas[rec.topic] = json.loads(sch.data)
+                    elif rec.message_encoding != MESSAGE_ENCODING:
+                        log.viewer_topics[rec.topic] = sch.name if sch is not None else ""
                 elif isinstance(rec, Message):
                     ch = channels.get(rec.channel_id)
                     if ch is None or (topics is not None and ch.topic not in topics):
+                        continue
+                    if ch.message_encoding != MESSAGE_ENCODING:
                         continue
                     log.messages.append(LogMessage(ch.topic, rec.log_time, orjson.loads(rec.data)))
                 elif isinstance(rec, Metadata):
