@@ -64,14 +64,19 @@ def link_figure(links: dict, out_dir: Path) -> list[Path]:
 
 def report_figures(logs: RunLogs, doc: dict, out_dir: Path | str) -> list[Path]:
     """The mission figures (:func:`ground_station.figures.mission_figures`, from gs.mcap and the
-    report's phases and losses) and, with ``/gs/links``, the link chart."""
+    report's phases, losses and fault windows: the figures of ``tiltswarm up``, drawn by the same
+    code, the spread form above eight agents included) and, with ``/gs/links``, the link
+    chart."""
     out_dir = Path(out_dir)
     written: list[Path] = []
     if logs.gs is not None and any(m.topic.startswith("/gs/agent") for m in logs.gs.messages):
         from ground_station.figures import mission_figures
 
+        windows = (doc.get("formation") or {}).get("fault_windows", [])
         written += mission_figures(
-            logs.gs.path, out_dir, {"phases": doc["phases"], "losses": doc["losses"]}
+            logs.gs.path,
+            out_dir,
+            {"phases": doc["phases"], "losses": doc["losses"], "fault_windows": windows},
         )
     if doc.get("gs_links") and doc["gs_links"]["links"]:
         written += link_figure(doc["gs_links"]["links"], out_dir)
