@@ -38,8 +38,15 @@ def run_lockstep(vehicle, sources=CLOCK_SOURCES) -> None:
     step = 0
     sources = tuple(sources)
 
+    #: the link each message of the step came on (by the message's id: alive until handled),
+    #: which its replies go back on: two ground stations may share a system id (QGroundControl
+    #: and MAVProxy are 255 as ours is) on different links (``--gcs``), and the sender's last
+    #: link would answer one's command to the other
+    came_on: dict[int, object] = {}
+
     def learn_link(link, msg) -> None:
         vehicle._reply_link[msg.get_srcSystem()] = link
+        came_on[id(msg)] = link
 
     while vehicle.running and ph.time_s < cfg.duration_s:
         wait_s = FIRST_GRANT_TIMEOUT_S if step <= 1 else GRANT_TIMEOUT_S
@@ -68,7 +75,9 @@ def run_lockstep(vehicle, sources=CLOCK_SOURCES) -> None:
         target = tracker.granted_s(sources)
         with batched(vehicle.links):
             for msg in msgs:
-                vehicle.server.handle(msg, vehicle.link_for(msg).send, now)
+                via = came_on.get(id(msg)) or vehicle.link_for(msg)
+                vehicle.server.handle(msg, via.send, now)
+            came_on.clear()
             while ph.time_s + 0.5 * ph.dt < target:
                 vehicle.step()
             for link in vehicle.links:
