@@ -14,7 +14,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from sitl.commands import add_demo_parser, add_sitl_parser, signing_arg, signing_key
+from sitl.commands import add_demo_parser, add_sitl_parser, gcs_arg, signing_arg, signing_key
 from tiltswarm import __version__
 from tiltswarm.usage import CliError, usage
 
@@ -238,6 +238,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
             args.seed,
             zenoh_auth=auth,
             signing_key=key,
+            gcs=args.gcs,
             progress=progress,
             gs_processes=args.gs_processes,
         )
@@ -552,6 +553,11 @@ def build_parser() -> argparse.ArgumentParser:
     upp.add_argument("--figures", metavar="DIR", help="figure folder (default LOG/figures)")
     upp.add_argument("--no-figures", action="store_true", help="write no figures")
     upp.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the vehicles")
+    gcs_arg(
+        upp,
+        "a ground station every vehicle also streams its telemetry to and obeys commands from: "
+        "one GCS on that port sees the whole swarm, each vehicle with its system id",
+    )
     upp.add_argument(
         "--gs-processes",
         type=int,

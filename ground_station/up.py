@@ -92,9 +92,18 @@ def vehicle_args(mission: Mission, sysid: int) -> list[str]:
 
 
 def _start_vehicles(
-    mission: Mission, clock: str, log_dir: Path, seed: int, signing_key: bytes | None = None
+    mission: Mission,
+    clock: str,
+    log_dir: Path,
+    seed: int,
+    signing_key: bytes | None = None,
+    gcs: Iterable[str] = (),
 ):
+    """One ``tiltswarm sitl`` an agent, listening on a free loopback port, each also sending to
+    every ``gcs`` URL (``--gcs``); returns the processes and the mission with the vehicles'
+    URLs as the ground station reaches them."""
     procs, agents = {}, []
+    gcs_args = [x for url in gcs for x in ("--gcs", url)]
     env = dict(os.environ)
     env.pop(SIGNING_KEY_ENV, None)
     if signing_key is not None:  # in the environment, not on the command line (ps shows it)
@@ -104,7 +113,7 @@ def _start_vehicles(
         port = free_udp_port(exclude=ports)
         ports.add(port)
         extra = [f"--start={a.start[0]},{a.start[1]}", "--seed", str(seed + a.sysid)]
-        extra += vehicle_args(mission, a.sysid)
+        extra += vehicle_args(mission, a.sysid) + gcs_args
         out = open(log_dir / f"vehicle{a.sysid}.out", "wb")  # noqa: SIM115 (closed in _stop)
         procs[a.sysid] = (
             subprocess.Popen(
@@ -117,6 +126,42 @@ def _start_vehicles(
         )
         agents.append(replace(a, mavlink=f"udpout:127.0.0.1:{port}"))
     return procs, replace(mission, agents=tuple(agents))
+
+
+#: Up to this many vehicles, ``up`` lists each vehicle's MAVLink URL on a line of its own;
+#: beyond it, ``sysid:port`` pairs, several a line (:func:`mavlink_lines`).
+URL_LINE_VEHICLES = 12
+LISTING_WIDTH = 100
+
+
+def mavlink_lines(flown: Mission, gcs: Iterable[str] = ()) -> list[str]:
+    """Where a ground-control station reaches the vehicles of ``flown`` (the mission with the
+    ports its vehicles listen on, as :func:`_start_vehicles` returns it, all on one host): how
+    to attach, then each vehicle's ``udpin`` URL with its system id - a line each up to
+    :data:`URL_LINE_VEHICLES` vehicles, else ``sysid:port`` pairs, several a line - and, with
+    ``gcs``, the ports every vehicle also sends to."""
+    import textwrap
+
+    from tiltswarm.mavlink import parse_url
+
+    ports = {a.sysid: parse_url(a.mavlink)[1:] for a in flown.agents}
+    host = next(iter(ports.values()))[0] if ports else "127.0.0.1"
+    lines = [
+        "MAVLink: each vehicle listens on its udpin URL; a GCS attaches to one with "
+        f"mavproxy.py --master udpout:{host}:PORT"
+    ]
+    lines += [
+        f"MAVLink: every vehicle also sends to {url} (--gcs): a GCS listening there sees all "
+        f"{len(ports)} (mavproxy.py --master {url.replace('udpout:', 'udpin:', 1)}, 'vehicle N')"
+        for url in gcs
+    ]
+    if len(ports) <= URL_LINE_VEHICLES:
+        return lines + [f"vehicle {s}: udpin:{h}:{p} (sysid {s})" for s, (h, p) in ports.items()]
+    pairs = " ".join(f"{s}:{p}" for s, (_, p) in ports.items())
+    text = f"vehicles (sysid:port on udpin:{host}): {pairs}"
+    return lines + textwrap.wrap(
+        text, LISTING_WIDTH, subsequent_indent="  ", break_on_hyphens=False
+    )
 
 
 def holds_run(folder: Path) -> list[str]:
@@ -261,11 +306,14 @@ def up(
     echo=print,
     zenoh_auth: ZenohAuth | None = None,
     signing_key: bytes | None = None,
+    gcs: Iterable[str] = (),
     progress: Progress | None = None,
     gs_processes: int | None = None,
 ) -> UpResult:
     """Fly ``mission`` (module doc). ``progress``: the pilot's display before and during the
     flight (None: those lines go to ``echo``); the final summary goes to ``echo``.
+    ``gcs``: ``udpout:`` URLs every vehicle also streams to and obeys (``--gcs``); where each
+    vehicle listens is said first (:func:`mavlink_lines`; not in the quiet display).
     ``figures``: a folder, :data:`LOG_FIGURES` (the run's log folder's ``figures/``) or None.
     ``gs_processes``: ground-station shard processes (None: :func:`default_gs_processes`)."""
     kind, speed = parse_clock(clock)
@@ -280,7 +328,9 @@ def up(
     preflight(mission, d, say, clock=clock)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     session = open_session(listen=[endpoint], auth=zenoh_auth)
-    procs, flown = _start_vehicles(mission, clock, log_dir, seed, signing_key)
+    procs, flown = _start_vehicles(mission, clock, log_dir, seed, signing_key, gcs)
+    for line in mavlink_lines(flown, gcs):
+        say(line)
     stop_flag = threading.Event()
     old = signal.getsignal(signal.SIGINT)
 

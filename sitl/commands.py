@@ -75,6 +75,32 @@ def signing_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _gcs_type(text: str) -> str:
+    from sitl.launch import gcs_url
+
+    try:
+        return gcs_url(text)
+    except ValueError as exc:  # argparse: "argument --gcs: <why>", exit status 2
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def gcs_arg(p: argparse.ArgumentParser, what: str) -> None:
+    """``--gcs URL`` (repeatable; ``tiltswarm sitl`` and ``tiltswarm up``): one more link a
+    vehicle sends on to a ground station's port; ``what``: the help's first words."""
+    from sitl.launch import GCS_URL_FORMS
+
+    p.add_argument(
+        "--gcs",
+        action="append",
+        default=[],
+        type=_gcs_type,
+        metavar="URL",
+        help=f"{what} (repeatable): {GCS_URL_FORMS}, all meaning udpout (send to HOST:PORT), "
+        "e.g. udpout:127.0.0.1:14550, where QGroundControl listens by default (MAVProxy: "
+        "--master udpin:127.0.0.1:14550, then 'vehicle N' to switch)",
+    )
+
+
 def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
     try:
         vals = tuple(float(x) for x in text.split(","))
@@ -97,6 +123,7 @@ def _sitl_config(args: argparse.Namespace):
     if not 1 <= args.sysid <= 255:
         raise CliError(f"--sysid {args.sysid}: must be 1..255")
     urls = args.mavlink or [f"udpin:127.0.0.1:{14540 + args.sysid}"]
+    urls = list(dict.fromkeys([*urls, *args.gcs]))  # --gcs: links after the first (link_for)
     parse_clock(args.clock)
     home = _floats(args.home, (3,), "--home")
     if not (-90 <= home[0] <= 90 and -180 <= home[1] <= 180):
@@ -178,6 +205,11 @@ def add_sitl_parser(sub: argparse._SubParsersAction) -> None:
         default=[],
         help="udpin:HOST:PORT or udpout:HOST:PORT (repeatable); "
         "default udpin:127.0.0.1:<14540+sysid>",
+    )
+    gcs_arg(
+        st,
+        "a ground station the vehicle also streams its telemetry to and obeys commands from, "
+        "besides its --mavlink links",
     )
     st.add_argument(
         "--clock",

@@ -63,6 +63,45 @@ def free_udp_port(exclude=()) -> int:
     raise OSError("no free UDP port on 127.0.0.1")
 
 
+#: What ``--gcs`` takes (``tiltswarm sitl`` and ``tiltswarm up``), for help and errors.
+GCS_URL_FORMS = "udpout:HOST:PORT, udp:HOST:PORT or HOST:PORT"
+
+
+def gcs_url(text: str) -> str:
+    """A ground station's address for ``--gcs``, as the ``udpout:IP:PORT`` link a vehicle
+    sends to: ``udpout:HOST:PORT``, ``udp:HOST:PORT`` or ``HOST:PORT`` all mean "send to
+    HOST:PORT" (as MAVProxy's ``--out udp:`` and PX4's ground-station link do; in a ``--mavlink``
+    URL pymavlink's ``udp:`` would listen instead). The host is resolved here, once, so that a
+    name costs no look-up a datagram. Raises ``ValueError`` naming ``text``.
+
+    >>> gcs_url("localhost:14550")
+    'udpout:127.0.0.1:14550'
+    """
+    parts = text.split(":")
+    if len(parts) == 3 and parts[0] == "udpin":
+        raise ValueError(
+            f"{text!r}: a ground station's address to send to ({GCS_URL_FORMS}); a port the "
+            "vehicle listens on is a --mavlink udpin: URL"
+        )
+    scheme = parts[0] in ("udpout", "udp", "udpin", "tcp", "tcpin")  # not a host name
+    if len(parts) == 3 and parts[0] in ("udpout", "udp"):
+        parts, scheme = parts[1:], False
+    if len(parts) != 2 or scheme or not parts[0]:
+        raise ValueError(f"{text!r}: expected {GCS_URL_FORMS}")
+    host, port_s = parts
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise ValueError(f"{text!r}: port {port_s!r} is not a number") from None
+    if not 1 <= port <= 65535:
+        raise ValueError(f"{text!r}: port {port} out of range (1..65535)")
+    try:
+        ip = socket.gethostbyname(host)
+    except (OSError, UnicodeError):
+        raise ValueError(f"{text!r}: unknown host {host!r}") from None
+    return f"udpout:{ip}:{port}"
+
+
 def sitl_argv(
     sysid: int,
     port: int,
