@@ -211,13 +211,29 @@ def _foxglove_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--foxglove",
         nargs="?",
-        type=int,
         const=DEFAULT_PORT,
         metavar="PORT",
         help=f"serve the ground station's topics (3D scene, errors, events) live on a Foxglove "
         f"WebSocket at ws://127.0.0.1:PORT (default {DEFAULT_PORT}; 0 picks a free port and "
         "prints it; docs/viewing.md)",
     )
+
+
+def _foxglove_port(args: argparse.Namespace) -> int | None:
+    """``--foxglove``'s port; ``--foxglove MISSION.toml`` (the optional port took the mission
+    file) is the default port and that mission."""
+    from ground_station.live import DEFAULT_PORT
+
+    v = args.foxglove
+    if v is None or isinstance(v, int):
+        return v
+    try:
+        return int(v)
+    except ValueError:
+        if getattr(args, "mission", None) is None and v.endswith(".toml"):
+            args.mission = v
+            return DEFAULT_PORT
+        raise CliError(f"--foxglove {v!r}: expected a TCP port number") from None
 
 
 def _zenoh_auth(args: argparse.Namespace):
@@ -230,6 +246,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     from ground_station.up import up
     from sitl.process import parse_clock
 
+    foxglove = _foxglove_port(args)
     parse_clock(args.clock)
     auth = _zenoh_auth(args)
     mission = _load_mission(args.mission, args.link)
@@ -256,7 +273,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
             gcs=args.gcs,
             progress=progress,
             gs_processes=args.gs_processes,
-            foxglove=args.foxglove,
+            foxglove=foxglove,
         )
     if not res.summary["completed"]:
         print(f"tiltswarm: mission not completed: {res.summary['failure']}", file=sys.stderr)
@@ -290,6 +307,7 @@ def _cmd_gs(args: argparse.Namespace) -> int:
     from tiltswarm.swarm_keys import check_name
     from tiltswarm.zenoh_util import open_session
 
+    foxglove = _foxglove_port(args)
     kind, speed = parse_clock(args.clock)
     auth = _zenoh_auth(args)
     mission = _load_mission(args.mission, args.link)
@@ -305,12 +323,12 @@ def _cmd_gs(args: argparse.Namespace) -> int:
         check_name(name, "--shard-name")
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    if args.foxglove is not None and not run_coordinator:
+    if foxglove is not None and not run_coordinator:
         raise CliError("--foxglove: the coordinator serves the live view (add --coordinator)")
     progress = Progress("quiet" if args.quiet else "auto", clock=args.clock)
     d = design(mission)
     preflight(mission, d, progress.say)
-    live = start_live(args.foxglove, mission, progress.announce)
+    live = start_live(foxglove, mission, progress.announce)
     lockstep = kind == "lockstep"
     session = open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_mode, auth)
     coordinator = shard = link = None

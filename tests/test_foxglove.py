@@ -369,3 +369,21 @@ def test_replay_of_a_damaged_log_streams_what_is_readable(tmp_path):
     whole = len(decoded(good)[1])
     assert whole < res.messages < 2 * whole  # all of vehicle9, part of gs
     assert len(said) == 2 and all(s.startswith("replay: ") for s in said)
+
+
+def test_foxglove_flag_port_or_mission_after_it():
+    """``--foxglove`` alone is port 8765; ``--foxglove 0`` a free port; ``--foxglove M.toml``
+    the default port and that mission (the optional port took it); anything else refused."""
+    from ground_station.cli import CliError, _foxglove_port, build_parser
+
+    def port(*argv):
+        args = build_parser().parse_args(["up", *argv])
+        return _foxglove_port(args), args.mission
+
+    assert port("--foxglove") == (8765, None)
+    assert port("--foxglove", "0") == (0, None)
+    assert port("m.toml", "--foxglove", "9000") == (9000, "m.toml")
+    assert port("--foxglove", "m.toml") == (8765, "m.toml")
+    assert port() == (None, None)
+    with pytest.raises(CliError, match="expected a TCP port"):
+        port("--foxglove", "abc")
