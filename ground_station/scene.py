@@ -15,7 +15,8 @@ time_ns, message)`` (the ``gs.mcap`` writer, the live server or both):
                          the graph's edges coloured by link health
 ``/gs/slots``            ``foxglove.PosesInFrame``: the agents' slots r + h_i
 ``/gs/reference_pose``   ``foxglove.PosesInFrame``: the leader reference r_0
-``/gs/agent<N>/fix``     ``foxglove.LocationFix``: agent N on the globe (from the home position)
+``/gs/agent<N>/fix``     ``foxglove.LocationFix``: agent N on the globe (from the home position),
+                         every :data:`FIX_PERIOD_S`
 ``/gs/log``              ``foxglove.Log``: the ground station's events, as they happen
 
 Link health of an edge i-j (the worse of its two directions, ``zenoh/<j>-><i>`` of the link
@@ -39,6 +40,9 @@ from tiltswarm.swarm_keys import Topology
 
 #: Scene rate [s of ground-station time]: 10 Hz, as the vehicles' logs.
 SCENE_PERIOD_S = 0.1
+#: The fixes' rate [s]: 2 Hz is plenty for a map, and N messages a scene were a fifth of the
+#: ground station's log writes (bench/scene.py).
+FIX_PERIOD_S = 0.5
 LINK_POOR_PCT = 5.0
 LINK_BAD_PCT = 50.0
 #: A record older than this [s] makes its agent's edges red.
@@ -85,7 +89,7 @@ class SceneRecorder:
         #: agents the supervisor declared lost and has not re-admitted
         self.lost: set[int] = set()
         self._loss_pct: dict[tuple[int, int], float] = {}
-        self._last_s = -math.inf
+        self._last_s = self._last_fix_s = -math.inf
         self.scenes = 0
 
     # ---------------------------------------------------------------- inputs
@@ -136,6 +140,9 @@ class SceneRecorder:
         if now_s - self._last_s < SCENE_PERIOD_S - 1e-9 or not self._latest:
             return False
         self._last_s = now_s
+        fixes = now_s - self._last_fix_s >= FIX_PERIOD_S - 1e-9
+        if fixes:
+            self._last_fix_s = now_s
         t = max(0, round(now_s * 1e9))
         agents = [a for a in self.agents if a in self._latest]
         states = {a: self.state_of(a) for a in agents}
@@ -158,11 +165,12 @@ class SceneRecorder:
             if slot is not None and state != "lost":
                 slots.append(viewer.pose(slot))
                 entities.append(self._slot_entity(t, a, y, slot))
-            self.sink.write(
-                f"/gs/agent{a}/fix",
-                t,
-                viewer.location_fix(t, frame, self.home, y[:3], viewer.COLORS[state]),
-            )
+            if fixes:
+                self.sink.write(
+                    f"/gs/agent{a}/fix",
+                    t,
+                    viewer.location_fix(t, frame, self.home, y[:3], viewer.COLORS[state]),
+                )
         entities.append(self._edges_entity(t, now_s, agents))
         self.sink.write("/gs/tf", t, fm.FrameTransforms(transforms=tfs))
         self.sink.write("/gs/scene", t, fm.SceneUpdate(entities=entities))

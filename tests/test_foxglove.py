@@ -353,7 +353,7 @@ def test_replay_of_a_damaged_log_streams_what_is_readable(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     data = good.read_bytes()
-    (run / "gs.mcap").write_bytes(data[: len(data) * 2 // 3])
+    (run / "gs.mcap").write_bytes(data[: len(data) // 3])  # inside the data section
     (run / "vehicle2.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x07garbage" * 50)
     shutil.copy(good, run / "vehicle9.mcap")
     server = LiveServer(0)

@@ -60,8 +60,18 @@ VEHICLE_VIEWER_TOPICS = {
 __all__ = ["FrameTransforms", "LocationFix", "Log", "PosesInFrame", "SceneUpdate"]
 
 
+_COLOR_CACHE: dict[str, fm.Color] = {}
+
+
 def color(name_or_rgba: str | Sequence[float]) -> fm.Color:
-    r, g, b, a = COLORS[name_or_rgba] if isinstance(name_or_rgba, str) else name_or_rgba
+    """A :data:`COLORS` entry (made once) or an ``(r, g, b, a)`` as a ``foxglove.Color``."""
+    if isinstance(name_or_rgba, str):
+        c = _COLOR_CACHE.get(name_or_rgba)
+        if c is None:
+            r, g, b, a = COLORS[name_or_rgba]
+            c = _COLOR_CACHE[name_or_rgba] = fm.Color(r=r, g=g, b=b, a=a)
+        return c
+    r, g, b, a = name_or_rgba
     return fm.Color(r=r, g=g, b=b, a=a)
 
 
