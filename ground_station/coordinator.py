@@ -320,6 +320,10 @@ class Coordinator:
                 apply_health(self.supervisor, info.heartbeats, info.agents, r.health, now_s)
             records.extend(r.records or ())
             events.extend(r.events or ())
+            if self._scene is not None:
+                for a, pose in sorted((r.poses or {}).items()):
+                    if a in info.agents:
+                        self._scene.pose(a, pose, now_s)
         records.sort(key=lambda d: (d["t_s"], d["agent"]))
         for d in records:
             self._record(d)

@@ -10,9 +10,10 @@ time_ns, message)`` (the ``gs.mcap`` writer, the live server or both):
 ``/gs/tf``               ``foxglove.FrameTransforms``: ``map`` -> ``ned`` -> ``agent<N>``
 ``/gs/scene``            ``foxglove.SceneUpdate``: each tricopter drawn as itself (three arms,
                          the propeller discs at their tilt angles, its id above it), coloured by
-                         its state (in the formation, held, lost: a red ``LOST`` at its last
-                         pose); its slot (a translucent sphere, a thin line from the vehicle);
-                         the graph's edges coloured by link health
+                         its state (in the formation, held out of it, lost: a red ``LOST`` at
+                         its last pose; taking off or landing: grey, from the poses the shards
+                         report outside the formation); its slot (a translucent sphere, a
+                         thin line from the vehicle); the graph's edges by link health
 ``/gs/slots``            ``foxglove.PosesInFrame``: the agents' slots r + h_i
 ``/gs/reference_pose``   ``foxglove.PosesInFrame``: the leader reference r_0
 ``/gs/agent<N>/fix``     ``foxglove.LocationFix``: agent N on the globe (from the home position),
@@ -21,9 +22,9 @@ time_ns, message)`` (the ``gs.mcap`` writer, the live server or both):
 
 Link health of an edge i-j (the worse of its two directions, ``zenoh/<j>-><i>`` of the link
 statistics): green below :data:`LINK_POOR_PCT` loss, amber up to :data:`LINK_BAD_PCT`, red
-above, and red when either end's record is :data:`STALE_S` older than the newest agent's (after
-the formation, when every record stops, the scene stands as it was). An edge of the mission
-graph that the supervisor took out (an end lost) is drawn thin and red.
+above, and red when either end's record is :data:`STALE_S` older than the newest agent's (its
+vehicle went silent). An edge of the mission graph that the supervisor took out (an end lost)
+is drawn thin and red. Outside the formation no edge is drawn.
 """
 
 from __future__ import annotations
@@ -99,6 +100,16 @@ class SceneRecorder:
         self._latest[a] = rec
         self._seen_s[a] = now_s
 
+    def pose(self, a: int, pose: list[float], now_s: float) -> None:
+        """Agent ``a``'s vehicle outside the formation (take-off, landing): its pose (6) and
+        tilt angles (3, if known) as streamed; drawn in the ``transit`` colour, no slot."""
+        if len(pose) < 6 or not all(math.isfinite(x) for x in pose):
+            return
+        tilt = pose[6:9] if len(pose) >= 9 else None
+        self._latest[a] = {"agent": a, "y": pose[:6], "slot": None, "tilt_rad": tilt}
+        self._latest[a]["transit"] = True
+        self._seen_s[a] = now_s
+
     def topology(self, topo: Topology) -> None:
         self._topology = topo
 
@@ -133,6 +144,8 @@ class SceneRecorder:
         if a in self.lost:
             return "lost"
         rec = self._latest.get(a)
+        if rec is not None and rec.get("transit"):
+            return "transit"
         return "flying" if rec is not None and rec.get("flying") else "held"
 
     def tick(self, now_s: float, reference: tuple[float, ...] | None) -> bool:
@@ -226,7 +239,7 @@ class SceneRecorder:
 
     def _edges_entity(self, t: int, now_s: float, agents: list[int]) -> fm.SceneEntity:
         """The topology's edges by link health; the mission graph's edges it took out, red."""
-        where = {a: self._latest[a]["y"] for a in agents}
+        where = {a: self._latest[a]["y"] for a in agents if not self._latest[a].get("transit")}
         topo = self._topology
         live = [(i, j) for i, j, _ in (topo.edges if topo is not None else self.mission.edges)]
         up = {(min(i, j), max(i, j)) for i, j in live}

@@ -192,6 +192,7 @@ class Shard:
         self._new_events: list[dict] = []
         self._report_seq = 0
         self._last_links_report = -math.inf
+        self._last_poses = -math.inf
         self._stage_work = {
             Stage.CONNECT: self._connect,
             Stage.CONFIGURE: self._configure,
@@ -340,6 +341,10 @@ class Shard:
         for a, lk in self.links.items():
             c = lk.state.clock
             clock[a] = [c.factor, c.recent]
+        poses = None
+        if self.stage is not Stage.FORMATION and now - self._last_poses >= ACTUATOR_STREAM_S:
+            self._last_poses = now
+            poses = self.poses()
         return ShardReport(
             self.name,
             self.mission.swarm,
@@ -363,7 +368,21 @@ class Shard:
             links=links,
             rejected=rejected,
             clock=clock,
+            poses=poses,
         )
+
+    def poses(self) -> dict[int, list[float]]:
+        """Each vehicle's pose and tilts as last streamed (:class:`ShardReport` ``poses``)."""
+        out = {}
+        for a, lk in self.links.items():
+            latest = lk.state.latest
+            p, att = latest.get("LOCAL_POSITION_NED"), latest.get("ATTITUDE")
+            if p is None or att is None:
+                continue
+            act = latest.get("ACTUATOR_OUTPUT_STATUS")
+            tilts = list(act.actuator[3:6]) if act is not None else []
+            out[a] = [p.x, p.y, p.z, att.roll, att.pitch, att.yaw, *tilts]
+        return out
 
     # ---------------------------------------------------------------- helpers
     def link_clock(self) -> tuple[float, float]:

@@ -360,7 +360,10 @@ class ShardReport:
     ``events``: its events since then (``t_s``, ``kind``, ``agent``, ``text``); ``injected``:
     agent -> mission time of the first fault it injected; ``links`` / ``rejected``: the
     cumulative link statistics (once a second, else None); ``clock``: agent -> [achieved clock
-    factor, recent factor] of its vehicle (None: not measured yet)."""
+    factor, recent factor] of its vehicle (None: not measured yet); ``poses``: outside the
+    formation (take-off, landing), agent -> its vehicle's pose and tilts as last streamed
+    (north, east, down [m], roll, pitch, yaw [rad], then the three tilt angles [rad] if known),
+    ten times a second, for the 3D view."""
 
     shard: str
     swarm: str
@@ -382,6 +385,7 @@ class ShardReport:
     links: dict | None = None
     rejected: dict | None = None
     clock: dict[int, list] | None = None
+    poses: dict[int, list[float]] | None = None
 
     def encode(self) -> bytes:
         return orjson.dumps(
@@ -406,6 +410,7 @@ class ShardReport:
                 "links": self.links,
                 "rejected": self.rejected,
                 "clock": {str(a): v for a, v in (self.clock or {}).items()},
+                "poses": {str(a): v for a, v in (self.poses or {}).items()},
             }
         )
 
@@ -434,6 +439,7 @@ class ShardReport:
                 d.get("links"),
                 d.get("rejected"),
                 {int(a): v for a, v in d.get("clock", {}).items()},
+                {int(a): [float(x) for x in v] for a, v in d.get("poses", {}).items()},
             )
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise PayloadError(f"shard report: {type(exc).__name__}: {exc}") from None

@@ -34,11 +34,12 @@ NED_FRAME = "ned"
 PROP_RADIUS_M = 0.127
 
 #: Agent states and their colours (r, g, b, a): in the formation, held out of it (sigma 0),
-#: lost (the supervisor's decision), and for the rotors and slots.
+#: lost (the supervisor's decision), taking off or landing; the rotors, slots and links.
 COLORS = {
     "flying": (0.20, 0.55, 0.95, 1.0),
     "held": (0.95, 0.65, 0.10, 1.0),
     "lost": (0.90, 0.15, 0.15, 1.0),
+    "transit": (0.65, 0.65, 0.70, 1.0),
     "rotor": (0.85, 0.85, 0.85, 0.55),
     "slot": (0.30, 0.85, 0.40, 0.45),
     "link_ok": (0.25, 0.80, 0.35, 0.9),
