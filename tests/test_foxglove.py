@@ -387,3 +387,32 @@ def test_foxglove_flag_port_or_mission_after_it():
     assert port() == (None, None)
     with pytest.raises(CliError, match="expected a TCP port"):
         port("--foxglove", "abc")
+
+
+def test_take_off_and_landing_drawn_from_the_shards_poses(tmp_path):
+    """Outside the formation the shards report poses: the vehicles are drawn grey at them, with
+    no slot and no edge; a pose with NaN in it is ignored. The poses survive the report's
+    encoding."""
+    from tiltswarm.swarm_keys import ShardReport
+
+    m = default_mission()
+    r = ShardReport("gs-1", m.swarm, m.name, "h", tuple(m.sysids), 1, "takeoff", 1.0)
+    r.poses = {a: [float(a), 0.0, -1.0, 0.0, 0.0, 0.3, 0.1, 0.0, -0.1] for a in m.sysids}
+    back = ShardReport.decode(r.encode())
+    assert back.poses == r.poses
+    path = tmp_path / "gs.mcap"
+    with FlightLogWriter(path, scene_topics(m.sysids)) as w:
+        rec = SceneRecorder(m, w)
+        for a, pose in back.poses.items():
+            rec.pose(a, pose, 1.0)
+        rec.pose(1, [math.nan] * 9, 1.05)
+        assert rec.tick(1.1, None)
+    _, msgs = decoded(path)
+    (scene,) = [x for t, _, x in msgs if t == "/gs/scene"]
+    body = {e.id: e for e in scene.entities}
+    assert {f"agent{a}" for a in m.sysids} <= set(body)
+    assert not any(i.startswith("slot") for i in body) and body["links"].lines == []
+    assert all(abs(body[f"agent{a}"].cubes[0].color.r - 0.65) < 1e-6 for a in m.sysids)
+    (tf,) = [x for t, _, x in msgs if t == "/gs/tf"]
+    a1 = next(f for f in tf.transforms if f.child_frame_id == "agent1")
+    assert a1.translation.x == 1.0 and a1.translation.z == -1.0
