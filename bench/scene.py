@@ -9,9 +9,11 @@ into an MCAP file and, in the third pass, also to a live Foxglove server with on
 subscribed to every channel (a protocol client in another process, reading as fast as it can;
 the CPU counted is this process's: the writer, the recorder and the SDK's server threads).
 
-Prints and writes (``bench/results/scene.json``): per N, the CPU [% of a core] per agent per
-second of flight of each pass, and the scene's share ``(scene - reference) / reference``; the
-gs.mcap bytes per second of flight with and without the scene.
+And a vehicle log's scene (``sitl.process``: tf, scene, fix at 10 Hz) against one of its JSON
+records. Prints and writes (``bench/results/scene.json``): per N, the CPU [% of a core] per
+agent per second of flight of each pass, and the scene's share ``(scene - reference) /
+reference``; the gs.mcap bytes per second of flight with and without the scene; the vehicle's
+CPU [us] a scene and a record.
 
     python bench/scene.py [--counts 6,30,100] [--flight 20]
 """
@@ -137,6 +139,36 @@ def one_pass(m, flight_s: float, scene: bool, live: bool, folder: Path) -> dict:
     }
 
 
+def vehicle_scene(n: int, folder: Path) -> dict:
+    """A vehicle log's scene (tf, scene, fix: ``sitl.process`` at 10 Hz) against one
+    ``/vehicle/output`` JSON record, CPU [us] a call, in the same run."""
+    from sitl.process import SITL_TOPICS
+    from tiltswarm import viewer
+    from tiltswarm.airframe import TricopterGeometry
+
+    geo = TricopterGeometry(0.3, 1.2e-5, 1.9e-7)
+    s = [1.0, 2.0, -2.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
+    out = {"x_m": 1.0, "y_m": 2.0, "z_m": -2.0, "roll_rad": 0.0, "pitch_rad": 0.0}
+    out |= {"yaw_rad": 0.0, "vel_ned_m_s": [0.0] * 3, "euler_rate_rad_s": [0.0] * 3}
+    res = {}
+    with FlightLogWriter(folder / "vehicle1.mcap", SITL_TOPICS) as w:
+        for label in ("scene", "output_record"):
+            t0 = time.process_time()
+            for k in range(n):
+                t = k * 100_000_000
+                if label == "output_record":
+                    w.write("/vehicle/output", t, out)
+                    continue
+                body = viewer.body_transform(t, "vehicle1", s[0:3], viewer.quaternion_wxyz(s[6:10]))
+                tf = viewer.FrameTransforms(transforms=[viewer.ned_in_map(t), body])
+                w.write("/vehicle/tf", t, tf)
+                ent = viewer.tricopter_entity(t, "vehicle1", "vehicle1", geo, (0.1, 0.0, -0.1))
+                w.write("/vehicle/scene", t, viewer.SceneUpdate(entities=[ent]))
+                w.write("/vehicle/fix", t, viewer.location_fix(t, "vehicle1", (47.4, 8.5, 488), s))
+            res[f"{label}_us"] = 1e6 * (time.process_time() - t0) / n
+    return res
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--counts", default="6,30,100")
@@ -166,6 +198,13 @@ def main() -> int:
                 f"%, {lv['viewer_messages']} messages seen); gs.mcap "
                 f"{ref['mcap_bytes_per_s'] / 1e3:.0f} -> {sc['mcap_bytes_per_s'] / 1e3:.0f} kB/s"
             )
+        v = vehicle_scene(3000, Path(tmp))
+        out["vehicle"] = v
+        print(
+            f"vehicle log: a scene {v['scene_us']:.1f} us (10 Hz: "
+            f"{v['scene_us'] * 10 / 1e4:.3f} % of a core), one /vehicle/output record "
+            f"{v['output_record_us']:.1f} us"
+        )
     path = write_result("scene", out, {"counts": args.counts, "flight_s": args.flight})
     print(f"wrote {path}")
     return 0
