@@ -271,27 +271,25 @@ def _busy_port() -> socket.socket:
     return s
 
 
-def test_port_in_use_is_one_line(tmp_path):
+def _replay_on_a_busy_port(folder: Path) -> tuple[subprocess.CompletedProcess, int]:
     with _busy_port() as s:
         port = s.getsockname()[1]
         r = subprocess.run(
-            [*tiltswarm_cmd(), "replay", str(tmp_path), "--foxglove", str(port)],
+            [*tiltswarm_cmd(), "replay", str(folder), "--foxglove", str(port)],
             capture_output=True,
             text=True,
             timeout=60,
         )
+    return r, port
+
+
+def test_port_in_use_is_one_line(tmp_path):
+    r, _ = _replay_on_a_busy_port(tmp_path)
     assert r.returncode == 2
     # the folder is checked first: an empty one is refused naming it
     assert "no MCAP file" in r.stderr and str(tmp_path) in r.stderr
     (tmp_path / "gs.mcap").write_bytes(b"")
-    with _busy_port() as s:
-        port = s.getsockname()[1]
-        r = subprocess.run(
-            [*tiltswarm_cmd(), "replay", str(tmp_path), "--foxglove", str(port)],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+    r, port = _replay_on_a_busy_port(tmp_path)
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
     assert f"port {port}" in r.stderr and "in use" in r.stderr
 
