@@ -5,6 +5,7 @@ are in test_sitl_clock_log_signing.py and test_hostile_network.py)."""
 import select
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -43,6 +44,12 @@ def test_greetings_and_markers_teach_the_peer_but_are_not_counted():
             tracker.add(m)
         assert tracker.complete([255], -1) and not tracker.complete([255], 0)
         assert tracker.take() == []  # a greeting is nothing to act on
+        early = MarkerTracker()  # another GCS of system id 255 speaks before the greeting
+        early.add(got[-1])
+        assert not early.complete([255], -1), "a heartbeat grants no step"
+        early.add(got[0])
+        assert early.complete([255], -1) and early.granted_s([255]) == 0.0
+        assert [m.get_type() for m in early.take()] == ["HEARTBEAT"]
         assert len(vehicle.peers) == 1  # learnt from the greeting
         s = vehicle.stats
         assert (s.rx_messages, s.rx_datagrams, s.bad_frames) == (1, 1, 0)
@@ -104,3 +111,37 @@ def test_a_vehicle_that_stops_answering_is_left_out_and_the_run_ends_on_a_marker
         stop.set()
         for lk in [*vehicles, *gcs.values()]:
             lk.close()
+
+
+def _udp_rx_queue(port: int) -> int | None:
+    """Bytes waiting in the receive queue of the UDP socket bound to 127.0.0.1:``port``
+    (``/proc/net/udp``), None if there is none."""
+    want = f"0100007F:{port:04X}"
+    for line in Path("/proc/net/udp").read_text().splitlines()[1:]:
+        f = line.split()
+        if f[1] == want:
+            return int(f[4].split(":")[1], 16)
+    return None
+
+
+def test_a_gcs_that_speaks_before_the_clock_does_not_start_it(tmp_path):
+    """A lockstep vehicle hears another ground station of system id 255 (QGroundControl and
+    MAVProxy are 255, as ours is) before its clock's greeting: it waits for the greeting, then
+    flies the steps it is granted and takes the early heartbeats as messages of step 0."""
+    from tests.lockstep_gcs import run_lockstep_flight
+    from tests.sitl_helpers import Sitl, wait_until
+
+    v = Sitl(tmp_path, clock="lockstep")
+    try:
+        # the log is opened after the links: the vehicle's socket is bound
+        wait_until("the vehicle's log", v.log_path.exists, timeout_s=20)
+        for _ in range(3):
+            v.gcs.heartbeat()
+        # the vehicle has read them (its socket's receive queue is empty) before any greeting
+        wait_until("the heartbeats read", lambda: _udp_rx_queue(v.port) == 0, timeout_s=20)
+        got = run_lockstep_flight(v.port, 1, 60, lambda step, link: None)
+        assert got["dead"] == [] and got["state"].counts.get("HEARTBEAT", 0) >= 1
+        assert v.alive(), v.stderr()
+    finally:
+        v.stop()
+    assert "Traceback" not in v.stderr(), v.stderr()

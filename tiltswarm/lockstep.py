@@ -107,9 +107,12 @@ class MarkerTracker:
             self.pending.setdefault(src, []).append(msg)
 
     def complete(self, senders, step: int) -> bool:
-        """Every sender's marker ``step`` is in; ``step = -1``: every sender has been heard
-        from (before step 0, when a udpin link learns its peers)."""
-        return all(self.latest.get(s, -2) >= step for s in senders)
+        """Every sender's marker ``step`` is in; ``step = -1``: every sender's greeting (or a
+        later marker) is in (before step 0, when a udpin link learns its peers). Any other
+        message does not count: another ground station of the same system id (QGroundControl
+        and MAVProxy are 255, as ours is) talking first would otherwise start a step that no
+        marker granted."""
+        return all(s in self.granted_ms and self.latest[s] >= step for s in senders)
 
     def collect(
         self,
