@@ -235,11 +235,15 @@ def test_live_view_while_a_lockstep_mission_flies(tmp_path):
     try:
         assert seen.wait(60), "up printed nothing"
         url = _url(lines)
-        stalled = FoxgloveClient(url)  # never read from: the server must drop for it
         viewer = FoxgloveClient(url)
         assert viewer.subprotocol == SUBPROTOCOL
         want = {**GS_SCHEMAS, "/gs/agent3/fix": "foxglove.LocationFix"}
         chans = viewer.wait_channels([*want, "/gs/agent1"], 120)
+        # a viewer that subscribes to everything and then never reads again: its socket and
+        # its queue on the server fill, and the server must drop for it, not wait
+        stalled = FoxgloveClient(url)
+        stalled.wait_channels([*want, "/gs/agent1"], 60)
+        stalled.subscribe(list(stalled.channels))
         for topic, name in want.items():
             assert chans[topic]["schemaName"] == name and chans[topic]["encoding"] == "protobuf"
         assert chans["/gs/agent1"]["encoding"] == "json"
@@ -414,3 +418,48 @@ def test_take_off_and_landing_drawn_from_the_shards_poses(tmp_path):
     (tf,) = [x for t, _, x in msgs if t == "/gs/tf"]
     a1 = next(f for f in tf.transforms if f.child_frame_id == "agent1")
     assert a1.translation.x == 1.0 and a1.translation.z == -1.0
+
+
+def test_a_stalled_viewer_is_dropped_for_never_waited_for():
+    """A viewer subscribed and not reading: the server queues a backlog for it and drops the
+    rest; the writer goes on (5,000 messages of 10 kB, beyond any queue and socket buffer),
+    and the viewer, reading again, gets the backlog and then the new messages."""
+    from ground_station.live import BACKLOG, LiveServer
+
+    server = LiveServer(0)
+    viewer = None
+    try:
+        ch = server.channel("/big", "big", "jsonschema", b"{}", "json")
+        viewer = FoxgloveClient(server.url)
+        viewer.wait_channels(["/big"], 10)
+        viewer.subscribe(["/big"])
+        assert wait_for_subscription(server)
+        data = json.dumps({"k": 0, "pad": "x" * 10_000}).encode()
+        for k in range(5000):
+            ch.log(data, log_time=k + 1)
+        got = 0
+        while True:  # what the server kept for it: the backlog and what the sockets held
+            before = got
+            viewer.pump(1.0)
+            got += len(viewer.pending)
+            viewer.pending.clear()
+            if got == before:
+                break
+        assert 0 < got < 5000, got
+        assert got <= BACKLOG + 1000  # the backlog and the socket buffers, no more
+        ch.log(json.dumps({"k": 5001}).encode(), log_time=5001)
+        late = viewer.wait_for(lambda r: r.log_time_ns == 5001, 10)
+        assert late.message == {"k": 5001}
+    finally:
+        if viewer is not None:
+            viewer.close()
+        server.close()
+
+
+def wait_for_subscription(server, deadline_s: float = 10.0) -> bool:
+    import time
+
+    end = time.monotonic() + deadline_s
+    while not server.subscribed and time.monotonic() < end:
+        time.sleep(0.01)
+    return server.subscribed
