@@ -78,6 +78,13 @@ def _at(v) -> fm.Pose:
     return fm.Pose(position=fm.Vector3(x=v[0], y=v[1], z=v[2]), orientation=_IDENTITY)
 
 
+def _next_due(due_s: float, now_s: float, period_s: float) -> float:
+    """The next time on the grid of ``period_s`` after ``due_s``; from ``now_s`` when more
+    than a period behind (a stall, or the first)."""
+    nxt = due_s + period_s
+    return nxt if nxt > now_s else now_s + period_s
+
+
 class SceneRecorder:
     """Keeps the latest of each agent and writes the scene (module doc) when it is due."""
 
@@ -90,7 +97,9 @@ class SceneRecorder:
         #: agents the supervisor declared lost and has not re-admitted
         self.lost: set[int] = set()
         self._loss_pct: dict[tuple[int, int], float] = {}
-        self._last_s = self._last_fix_s = -math.inf
+        #: when the next scene and the next fixes are due: on a grid of their periods, so that a
+        #: tick a little late (realtime) does not stretch the period
+        self._due_s = self._fix_due_s = -math.inf
         self.scenes = 0
 
     # ---------------------------------------------------------------- inputs
@@ -150,12 +159,12 @@ class SceneRecorder:
 
     def tick(self, now_s: float, reference: tuple[float, ...] | None) -> bool:
         """Write the scene at ``now_s`` if one is due (and any agent has been seen)."""
-        if now_s - self._last_s < SCENE_PERIOD_S - 1e-9 or not self._latest:
+        if now_s < self._due_s - 1e-9 or not self._latest:
             return False
-        self._last_s = now_s
-        fixes = now_s - self._last_fix_s >= FIX_PERIOD_S - 1e-9
+        self._due_s = _next_due(self._due_s, now_s, SCENE_PERIOD_S)
+        fixes = now_s >= self._fix_due_s - 1e-9
         if fixes:
-            self._last_fix_s = now_s
+            self._fix_due_s = _next_due(self._fix_due_s, now_s, FIX_PERIOD_S)
         t = max(0, round(now_s * 1e9))
         agents = [a for a in self.agents if a in self._latest]
         states = {a: self.state_of(a) for a in agents}
