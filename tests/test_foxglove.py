@@ -463,3 +463,46 @@ def wait_for_subscription(server, deadline_s: float = 10.0) -> bool:
     while not server.subscribed and time.monotonic() < end:
         time.sleep(0.01)
     return server.subscribed
+
+
+def as_decoded(msg):
+    """A Foxglove SDK message through its protobuf encoding and back, as a viewer reads it."""
+    from mcap.records import Schema
+    from mcap_protobuf.decoder import DecoderFactory
+
+    sch = type(msg).get_schema()
+    schema = Schema(id=1, name=sch.name, encoding=sch.encoding, data=bytes(sch.data))
+    return DecoderFactory().decoder_for("protobuf", schema)(msg.encode())
+
+
+def test_frames_and_rotor_discs_point_where_the_airframe_does():
+    """The scene's geometry against the project's rotation and airframe code: ``map`` -> ``ned``
+    takes north-east-down to east-north-up; a body pose is the attitude's quaternion; each
+    propeller disc's axis is its rotor's thrust axis at its tilt (eq. 5), reversed."""
+    from ground_station.scene import GEOMETRY
+    from tiltswarm import viewer
+    from tiltswarm.airframe import THRUST_AXIS_UNTILTED
+    from tiltswarm.rotation import body_to_ned, quat_from_euler
+
+    def rotate(q, v):
+        return body_to_ned(q.w, q.x, q.y, q.z, v)
+
+    q_map_ned = as_decoded(viewer.FrameTransforms(transforms=[viewer.ned_in_map(0)]))
+    q_map_ned = q_map_ned.transforms[0].rotation
+    assert rotate(q_map_ned, (1.0, 2.0, -3.0)) == pytest.approx((2.0, 1.0, 3.0))
+    pose = as_decoded(viewer.PosesInFrame(poses=[viewer.pose((0, 0, 0, 0.1, -0.2, 2.0))]))
+    q = pose.poses[0].orientation
+    assert (q.w, q.x, q.y, q.z) == pytest.approx(quat_from_euler(0.1, -0.2, 2.0))
+    tilts = (0.3, -0.2, 0.1)
+    ent = viewer.tricopter_entity(0, "agent1", "agent1", GEOMETRY, tilts)
+    (ent,) = as_decoded(viewer.SceneUpdate(entities=[ent])).entities
+    for disc, t, a, hub in zip(
+        ent.cylinders, GEOMETRY.tilt_directions, tilts, GEOMETRY.rotor_positions_m, strict=True
+    ):
+        thrust = [
+            math.cos(a) * u + math.sin(a) * ti
+            for u, ti in zip(THRUST_AXIS_UNTILTED, t, strict=True)
+        ]
+        axis = rotate(disc.pose.orientation, (0.0, 0.0, 1.0))
+        assert axis == pytest.approx([-x for x in thrust])
+        assert (disc.pose.position.x, disc.pose.position.y) == pytest.approx(hub[:2])

@@ -27,6 +27,7 @@ from foxglove.messages import FrameTransforms, LocationFix, Log, PosesInFrame, S
 
 from tiltswarm.airframe import TricopterGeometry
 from tiltswarm.geo import geodetic
+from tiltswarm.rotation import quat_from_euler
 
 MAP_FRAME = "map"
 NED_FRAME = "ned"
@@ -82,15 +83,7 @@ def stamp(time_ns: int) -> fm.Timestamp:
 
 def quaternion_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> fm.Quaternion:
     """The body (FRD) to NED rotation of Z-Y-X Euler angles [rad]."""
-    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
-    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
-    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
-    return fm.Quaternion(
-        w=cr * cp * cy + sr * sp * sy,
-        x=sr * cp * cy - cr * sp * sy,
-        y=cr * sp * cy + sr * cp * sy,
-        z=cr * cp * sy - sr * sp * cy,
-    )
+    return quaternion_wxyz(quat_from_euler(roll_rad, pitch_rad, yaw_rad))
 
 
 def quaternion_wxyz(q_wxyz: Sequence[float]) -> fm.Quaternion:
