@@ -506,3 +506,14 @@ def test_frames_and_rotor_discs_point_where_the_airframe_does():
         axis = rotate(disc.pose.orientation, (0.0, 0.0, 1.0))
         assert axis == pytest.approx([-x for x in thrust])
         assert (disc.pose.position.x, disc.pose.position.y) == pytest.approx(hub[:2])
+
+
+def test_gs_serves_the_view_only_where_the_coordinator_runs():
+    r = subprocess.run(
+        [*tiltswarm_cmd(), "gs", "--agents", "1", "--foxglove", "0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "--foxglove" in r.stderr and "--coordinator" in r.stderr
