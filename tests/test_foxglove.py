@@ -517,3 +517,33 @@ def test_gs_serves_the_view_only_where_the_coordinator_runs():
     )
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
     assert "--foxglove" in r.stderr and "--coordinator" in r.stderr
+
+
+def test_without_a_log_the_scene_goes_to_the_server_alone():
+    """``tiltswarm gs --coordinator --foxglove`` without ``--log``: the coordinator's topics go
+    to the live server through a writer with no file (LiveLog)."""
+    from ground_station.live import LiveLog, LiveServer
+    from ground_station.station import gs_topics
+
+    m = default_mission()
+    server = LiveServer(0)
+    viewer = None
+    try:
+        sink = LiveLog(server, {**gs_topics(m.sysids), **scene_topics(m.sysids)})
+        rec = SceneRecorder(m, sink)
+        for a in m.sysids:
+            rec.record(_record(a, [float(a), 0.0, -2.0, 0.0, 0.0, 0.0]), 0.0)
+        sink.write("/gs/reference", 1, {"t_mission_s": 0.0, "r": [0.0] * 6})
+        assert rec.tick(0.0, None)
+        viewer = FoxgloveClient(server.url)
+        viewer.wait_channels(["/gs/scene", "/gs/reference"], 10)
+        viewer.subscribe(["/gs/scene"])
+        assert wait_for_subscription(server)
+        assert rec.tick(0.1, None)
+        got = viewer.wait_for(lambda r: r.topic == "/gs/scene", 10)
+        assert {f"agent{a}" for a in m.sysids} <= entity_ids(got.message)
+        assert got.log_time_ns == 100_000_000
+    finally:
+        if viewer is not None:
+            viewer.close()
+        server.close()
