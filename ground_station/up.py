@@ -339,7 +339,9 @@ def up(
         figures = log_dir / "figures"
     d = the_design or design(mission)
     preflight(mission, d, say, clock=clock)
-    live = start_live(foxglove, mission, progress.announce if progress is not None else echo)
+    live = None
+    if foxglove is not None:
+        live = start_live(foxglove, mission, progress.announce if progress is not None else echo)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     session = open_session(listen=[endpoint], auth=zenoh_auth)
     procs, flown = _start_vehicles(mission, clock, log_dir, seed, signing_key, gcs)
