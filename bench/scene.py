@@ -150,6 +150,7 @@ def vehicle_scene(n: int, folder: Path) -> dict:
     s = [1.0, 2.0, -2.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
     out = {"x_m": 1.0, "y_m": 2.0, "z_m": -2.0, "roll_rad": 0.0, "pitch_rad": 0.0}
     out |= {"yaw_rad": 0.0, "vel_ned_m_s": [0.0] * 3, "euler_rate_rad_s": [0.0] * 3}
+    home = (47.4, 8.5, 488.0)
     res = {}
     with FlightLogWriter(folder / "vehicle1.mcap", SITL_TOPICS) as w:
         for label in ("scene", "output_record"):
@@ -159,12 +160,10 @@ def vehicle_scene(n: int, folder: Path) -> dict:
                 if label == "output_record":
                     w.write("/vehicle/output", t, out)
                     continue
-                body = viewer.body_transform(t, "vehicle1", s[0:3], viewer.quaternion_wxyz(s[6:10]))
-                tf = viewer.FrameTransforms(transforms=[viewer.ned_in_map(t), body])
-                w.write("/vehicle/tf", t, tf)
-                ent = viewer.tricopter_entity(t, "vehicle1", "vehicle1", geo, (0.1, 0.0, -0.1))
-                w.write("/vehicle/scene", t, viewer.SceneUpdate(entities=[ent]))
-                w.write("/vehicle/fix", t, viewer.location_fix(t, "vehicle1", (47.4, 8.5, 488), s))
+                for topic, msg in viewer.vehicle_scene(
+                    t, 1, s[0:3], s[6:10], geo, (0.1, 0.0, -0.1), home
+                ):
+                    w.write(topic, t, msg)
             res[f"{label}_us"] = 1e6 * (time.process_time() - t0) / n
     return res
 

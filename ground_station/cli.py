@@ -409,7 +409,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
     signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
     print(f"replay: {', '.join(p.name for p in files)} at {args.speed:g}x")
-    print(f"foxglove: {server.url} (Foxglove: Open connection -> Foxglove WebSocket)", flush=True)
+    print(f"foxglove: {server.hint}", flush=True)
     if not args.no_wait:
         print("replay: waiting for a viewer to subscribe (Ctrl-C to stop)", flush=True)
     try:

@@ -97,6 +97,11 @@ class LiveServer:
         return f"ws://{HOST}:{self.port}"
 
     @property
+    def hint(self) -> str:
+        """Where a viewer connects, and how."""
+        return f"{self.url} (Foxglove: Open connection -> Foxglove WebSocket)"
+
+    @property
     def app_url(self) -> str:
         """The Foxglove app's link that opens this server."""
         return self._server.app_url() or ""

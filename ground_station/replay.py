@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ground_station.live import LiveServer
+from tiltswarm.flightlog import stream_problem
 
 
 class ReplayError(ValueError):
@@ -140,11 +141,7 @@ def _messages(path: Path, result: ReplayResult) -> Iterator[tuple[int, int, str,
                     ended = True
         except Exception as exc:
             at = "" if last_ns is None else f", streamed up to {last_ns * 1e-9:.2f} s"
-            what = (
-                "truncated: the file ends inside a record"
-                if type(exc).__name__ == "EndOfFile"
-                else f"corrupt: {type(exc).__name__}: {exc}"
-            )
+            what = stream_problem(exc)
             result.problems[path.name] = f"{what} (byte {fh.tell()}{at}, {n} messages)"
             return
     if not ended:

@@ -115,8 +115,13 @@ class SceneRecorder:
         if len(pose) < 6 or not all(math.isfinite(x) for x in pose):
             return
         tilt = pose[6:9] if len(pose) >= 9 else None
-        self._latest[a] = {"agent": a, "y": pose[:6], "slot": None, "tilt_rad": tilt}
-        self._latest[a]["transit"] = True
+        self._latest[a] = {
+            "agent": a,
+            "y": pose[:6],
+            "slot": None,
+            "tilt_rad": tilt,
+            "transit": True,
+        }
         self._seen_s[a] = now_s
 
     def topology(self, topo: Topology) -> None:
@@ -253,17 +258,18 @@ class SceneRecorder:
         live = [(i, j) for i, j, _ in (topo.edges if topo is not None else self.mission.edges)]
         up = {(min(i, j), max(i, j)) for i, j in live}
         gone = [(i, j) for i, j, _ in self.mission.edges if (min(i, j), max(i, j)) not in up]
-        lines = [
-            fm.LinePrimitive(
+
+        def line(i: int, j: int, thickness: float, health: str) -> fm.LinePrimitive:
+            return fm.LinePrimitive(
                 type=fm.LinePrimitiveLineType.LineStrip,
                 thickness=thickness,
                 points=[_point(where[i]), _point(where[j])],
-                color=viewer.color(self.health(i, j, now_s) if thickness > 0.02 else "link_bad"),
+                color=viewer.color(health),
             )
-            for edges, thickness in ((live, 0.03), (gone, 0.01))
-            for i, j in edges
-            if i in where and j in where
-        ]
+
+        drawn = [(i, j) for i, j in live if i in where and j in where]
+        lines = [line(i, j, 0.03, self.health(i, j, now_s)) for i, j in drawn]
+        lines += [line(i, j, 0.01, "link_bad") for i, j in gone if i in where and j in where]
         return fm.SceneEntity(
             timestamp=viewer.stamp(t), frame_id=viewer.NED_FRAME, id="links", lines=lines
         )

@@ -379,9 +379,7 @@ class Shard:
             p, att = latest.get("LOCAL_POSITION_NED"), latest.get("ATTITUDE")
             if p is None or att is None:
                 continue
-            act = latest.get("ACTUATOR_OUTPUT_STATUS")
-            tilts = list(act.actuator[3:6]) if act is not None else []
-            out[a] = [p.x, p.y, p.z, att.roll, att.pitch, att.yaw, *tilts]
+            out[a] = [p.x, p.y, p.z, att.roll, att.pitch, att.yaw, *(_tilts(lk) or ())]
         return out
 
     # ---------------------------------------------------------------- helpers
@@ -765,7 +763,6 @@ class Shard:
                 lk.set_mode_async(MODE_OFFBOARD)
         slot = [ri + hi for ri, hi in zip(r, res.h, strict=True)]
         err = math.dist(res.y[:3], slot[:3])
-        act = lk.state.latest.get("ACTUATOR_OUTPUT_STATUS")
         self.samples.append(Sample(tm, a, err, flying))
         self._records.append(
             {
@@ -780,7 +777,7 @@ class Shard:
                 "sigma": res.sigma,
                 "err_m": err,
                 "flying": flying,
-                "tilt_rad": list(act.actuator[3:6]) if act is not None else None,
+                "tilt_rad": _tilts(lk),
             }
         )
 
@@ -893,3 +890,10 @@ class ShardLink:
         for x in (self._sub, self._pub, self._token):
             with contextlib.suppress(Exception):
                 x.undeclare()
+
+
+def _tilts(lk: VehicleLink) -> list[float] | None:
+    """The tilt angles [rad] its vehicle last streamed (ACTUATOR_OUTPUT_STATUS ``actuator[3:6]``,
+    onboard.mavlink_server), None before the first."""
+    act = lk.state.latest.get("ACTUATOR_OUTPUT_STATUS")
+    return list(act.actuator[3:6]) if act is not None else None

@@ -61,7 +61,7 @@ def start_live(port: int | None, mission: Mission, tell=print) -> LiveServer | N
     if port is None:
         return None
     live = LiveServer(port, name=f"tiltswarm: {mission.name}")
-    tell(f"foxglove: live view at {live.url} (Foxglove: Open connection -> Foxglove WebSocket)")
+    tell(f"foxglove: live view at {live.hint}")
     return live
 
 

@@ -597,11 +597,9 @@ class SitlVehicle:
                     "mode": mode or self.commander.mode.name,
                 },
             )
-            self.log.write(
-                "/vehicle/log",
-                self._now_ns(),
-                viewer.log_entry(self._now_ns(), f"vehicle{self.cfg.sysid}", text, severity),
-            )
+            t = self._now_ns()
+            name = f"vehicle{self.cfg.sysid}"
+            self.log.write("/vehicle/log", t, viewer.log_entry(t, name, text, severity))
 
     def _now_ns(self) -> int:
         return self.physics.steps * round(1e9 / self.physics.rate_hz)
@@ -694,24 +692,12 @@ class SitlVehicle:
     def _log_scene(self, t: int) -> None:
         """The vehicle as it flies, for a 3D view: its true pose, its airframe with the rotors at
         their tilt angles, its place on the globe (Foxglove's schemas, :mod:`tiltswarm.viewer`)."""
-        ph, log = self.physics, self.log
+        ph = self.physics
         s = ph._s
-        frame = f"vehicle{self.cfg.sysid}"
-        log.write(
-            "/vehicle/tf",
-            t,
-            viewer.FrameTransforms(
-                transforms=[
-                    viewer.ned_in_map(t),
-                    viewer.body_transform(t, frame, s[0:3], viewer.quaternion_wxyz(s[6:10])),
-                ]
-            ),
-        )
-        body = viewer.tricopter_entity(
-            t, frame, frame, ph.geometry, ph.actuators.tilt_rad, label=str(self.cfg.sysid)
-        )
-        log.write("/vehicle/scene", t, viewer.SceneUpdate(entities=[body]))
-        log.write("/vehicle/fix", t, viewer.location_fix(t, frame, self.cfg.home, s[0:3]))
+        for topic, msg in viewer.vehicle_scene(
+            t, self.cfg.sysid, s[0:3], s[6:10], ph.geometry, ph.actuators.tilt_rad, self.cfg.home
+        ):
+            self.log.write(topic, t, msg)
 
     def _log_slow(self) -> None:
         log = self.log

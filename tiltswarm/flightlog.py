@@ -319,6 +319,13 @@ class FlightLog:
         return max((m.time_s for m in self.messages), default=0.0)
 
 
+def stream_problem(exc: Exception) -> str:
+    """What stopped a stream reader: a file cut short inside a record, or a corrupt one."""
+    if type(exc).__name__ == "EndOfFile":
+        return "truncated: the file ends inside a record (writer did not finish)"
+    return f"corrupt record: {type(exc).__name__}: {exc}"
+
+
 def _iter_stream(fh) -> Iterator:
     from mcap.stream_reader import StreamReader
 
@@ -392,10 +399,7 @@ def read_flight_log(path: Path | str, topics: set[str] | None = None) -> FlightL
                     seen_end = True
         except Exception as exc:  # truncated or corrupt tail
             log.complete = False
-            if type(exc).__name__ == "EndOfFile":
-                log.problem = "truncated: the file ends inside a record (writer did not finish)"
-            else:
-                log.problem = f"corrupt record: {type(exc).__name__}: {exc}"
+            log.problem = stream_problem(exc)
     if not seen_end and log.complete:
         log.complete = False
         log.problem = "file ends without an MCAP footer (writer did not finish)"

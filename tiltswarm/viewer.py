@@ -216,6 +216,28 @@ def location_fix(
     )
 
 
+def vehicle_scene(
+    time_ns: int,
+    sysid: int,
+    position_ned_m: Sequence[float],
+    q_wxyz: Sequence[float],
+    geometry: TricopterGeometry,
+    tilt_rad: Sequence[float],
+    home: Sequence[float],
+) -> list[tuple[str, object]]:
+    """A vehicle log's viewer messages at ``time_ns`` (:data:`VEHICLE_VIEWER_TOPICS` but the
+    log): its pose (``map`` -> ``ned`` -> ``vehicle<N>``), its airframe at ``tilt_rad`` [rad],
+    its place on the globe from ``home``; ``(topic, message)`` pairs."""
+    frame = f"vehicle{sysid}"
+    body = body_transform(time_ns, frame, position_ned_m, quaternion_wxyz(q_wxyz))
+    entity = tricopter_entity(time_ns, frame, frame, geometry, tilt_rad, label=str(sysid))
+    return [
+        ("/vehicle/tf", FrameTransforms(transforms=[ned_in_map(time_ns), body])),
+        ("/vehicle/scene", SceneUpdate(entities=[entity])),
+        ("/vehicle/fix", location_fix(time_ns, frame, home, position_ned_m)),
+    ]
+
+
 #: MAVLink STATUSTEXT severities (0 emergency .. 7 debug) as Foxglove log levels.
 _SEVERITY_LEVEL = {
     0: fm.LogLevel.Fatal,
