@@ -151,6 +151,11 @@ class Coordinator:
         self.clock = RateMeter()
         self._ticks = 0
         self.late_ticks, self.late_max_s = 0, 0.0
+        #: realtime: the latest a tick has started after its due time so far [s of wall]
+        self.jitter_s = 0.0
+        #: realtime: every interval in which a station (this process's loop, or a shard's)
+        #: did not listen: {t_s, t_mission_s, ms, shard}; ground-station time
+        self.stalls: list[dict] = []
         self.processing_s: list[float] = []
         self.tokens_seen: set[int] = set()
         steps = [t for t, _ in m.formation] + [t for t, _ in m.reference]
@@ -316,6 +321,8 @@ class Coordinator:
             info.clock = r.clock or {}
             for a, t in (r.injected or {}).items():
                 self.injected.setdefault(a, t)
+            for a0, a1 in r.deaf or ():
+                self._deaf(now_s - a0, now_s - a1, info.agents, r.shard)
             if self.supervisor is not None:
                 apply_health(self.supervisor, info.heartbeats, info.agents, r.health, now_s)
             records.extend(r.records or ())
@@ -481,9 +488,38 @@ class Coordinator:
         return dict.fromkeys(self.mission.sysids)
 
     def note_lateness(self, late_s: float, period_s: float) -> None:
+        self.jitter_s = max(self.jitter_s, late_s)
         if late_s > period_s:
             self.late_ticks += 1
             self.late_max_s = max(self.late_max_s, late_s)
+
+    def note_deaf(self, t0_s: float, t1_s: float, wall_s: float = 0.0) -> None:
+        """Realtime: this process's loop did not run from ``t0_s`` to ``t1_s`` (ground-station
+        time; ``wall_s`` of wall time): no report was taken, for any agent (a coordinator
+        without a local shard); a shard's silence then does not count against it."""
+        self._deaf(t0_s, t1_s, None, self.name)
+        now = self.wall()
+        for info in self.shards.values():
+            if math.isfinite(info.last_wall):
+                info.last_wall = min(now, info.last_wall + wall_s)
+
+    def _deaf(self, t0_s: float, t1_s: float, agents, where: str) -> None:
+        """A station did not listen (for ``agents``; None: all): the supervisor leaves the
+        silence out, and a pause of a heartbeat window or more is an event of its own."""
+        if self.supervisor is not None:
+            self.supervisor.deaf(t0_s, t1_s, agents)
+        ms = (t1_s - t0_s) * 1e3
+        tm = None if self.t0_s is None else round(t0_s - self.t0_s, 4)
+        self.stalls.append(
+            {"t_s": round(t0_s, 4), "t_mission_s": tm, "ms": round(ms, 1), "shard": where}
+        )
+        if t1_s - t0_s >= self.mission.heartbeat_window_s:
+            whose = (
+                " (coordinator)"
+                if where == self.name
+                else (f" (shard {where})" if len(self.shards) > 1 else "")
+            )
+            self._event("stall", f"station stalled {ms:.0f} ms{whose}: loss checks deferred")
 
     def _log_links(self) -> None:
         self._last_links_log = self.now_s
@@ -499,7 +535,10 @@ class Coordinator:
         """One control period at ``now_s`` (after this period's reports are absorbed); False
         when the mission is over."""
         self.now_s = now_s
-        self.clock.add(self._ticks * self.mission.control_period_s, self.wall())
+        # realtime: the station's own time (ticks a pause missed are skipped, not run late)
+        self.clock.add(
+            self._ticks * self.mission.control_period_s if self.lockstep else now_s, self.wall()
+        )
         self._ticks += 1
         if not self.lockstep:
             wall = self.wall()
@@ -565,6 +604,7 @@ class Coordinator:
         missing = [a for a in self.mission.sysids if a not in claims]
         shards = self._live_shards()
         if not missing and shards and all(s.configured for s in shards):
+            self._check_window()
             self._set_stage(Stage.TAKEOFF, "every vehicle configured: arm and take off")
             return
         limit = self.mission.connect_timeout_s + CONFIGURE_TIMEOUT_S
@@ -577,6 +617,22 @@ class Coordinator:
             else:
                 late = [s.name for s in shards if not s.configured]
                 self._fail(f"shard {', '.join(late)} not ready after {limit:g} s")
+
+    def _check_window(self) -> None:
+        """Before take-off: a heartbeat window shorter than three control periods and the
+        station's own jitter (its latest tick so far) is warned about, with the numbers - a
+        window the station cannot keep declares healthy vehicles lost."""
+        m = self.mission
+        window, dt = m.heartbeat_window_s, m.control_period_s
+        need = 3 * dt + self.jitter_s
+        if window < need - 1e-9:
+            self._event(
+                "warning",
+                f"heartbeat window {window * 1e3:.0f} ms is shorter than three control periods "
+                f"({3 * dt * 1e3:.0f} ms) and this station's jitter ({self.jitter_s * 1e3:.0f} "
+                f"ms, its latest tick so far): {need * 1e3:.0f} ms at least "
+                "(health.heartbeat_rate_hz, health.missed_heartbeats)",
+            )
 
     def _takeoff(self) -> None:
         err = self._shard_error()

@@ -26,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TextIO
 
-from ground_station.summary import HELD_PHASE, SETTLE_TOLERANCE_M
+from ground_station.summary import HELD_PHASE, SETTLE_TOLERANCE_M, TOGETHER_S, agents_text
 from tiltswarm.clock_rate import SHORTFALL, requested_factor
 
 #: Live panel redraws per second of wall time.
@@ -131,6 +131,11 @@ class Progress:
         self._err: dict[int, tuple[float, float, bool]] = {}  # agent -> (t, err, flying)
         self._phase: str | None = None
         self._phase_t0 = 0.0
+        #: the agents of the loss (or rejoin) phase in force, its kind and last addition
+        self._group: set[int] = set()
+        self._group_kind = ""
+        self._group_t = -math.inf
+        self._group_phase: str | None = None
         self._ok_since: float | None = None
         self._settled_said = False
         self._steps: list[tuple[float, str]] | None = None
@@ -184,9 +189,10 @@ class Progress:
                     f"waiting for {len(station.links)} vehicle(s)"
                 )
         st = self._look(station)
-        for ev in station.events[self._events_seen :]:
-            self._on_event(st, ev)
+        new = station.events[self._events_seen :]
         self._events_seen = len(station.events)
+        for ev in _together(new):
+            self._on_event(st, ev)
         self._follow_phase(st)
         self._check_clock(st, station)
         now = self.wall()
@@ -238,16 +244,29 @@ class Progress:
         tm = ev.get("t_mission_s")
         when = f"t {tm:7.2f} s" if tm is not None else f"gs {ev['t_s']:7.2f} s"
         label = {"lost": "LOST", "error": "ERROR", "diverged": "DIVERGED"}.get(kind, kind)
-        if kind in ("lost", "rejoined") and ev.get("agent") is not None:
-            label += f" agent {ev['agent']}"
+        agents = ev.get("agents") or ([ev["agent"]] if ev.get("agent") is not None else [])
+        if kind in ("lost", "rejoined") and agents:
+            label += f" agent{'s' if len(agents) > 1 else ''} {agents_text(agents)}"
         self.say(f"[{when}] {label}: {ev['text']}")
-        if kind in ("lost", "rejoined") and tm is not None:
-            name = f"without {ev['agent']}" if kind == "lost" else f"{ev['agent']} rejoined"
-            self._start_phase(name, tm)
+        if kind in ("lost", "rejoined") and tm is not None and agents:
+            # agents lost (or back) in the same or adjacent ticks: one phase
+            joins = (
+                self._group_kind == kind
+                and self._phase == self._group_phase
+                and 0 <= tm - self._group_t <= TOGETHER_S + 1e-9
+            )
+            self._group = (self._group | set(agents)) if joins else set(agents)
+            t0 = self._phase_t0 if joins else tm
+            self._group_kind, self._group_t = kind, tm
+            text = agents_text(self._group)
+            self._group_phase = f"without {text}" if kind == "lost" else f"{text} rejoined"
+            self._start_phase(self._group_phase, t0)
         if kind == "diverged" and tm is not None:
             self._start_phase(HELD_PHASE, tm)
 
     def _start_phase(self, name: str, t0: float) -> None:
+        if name == self._phase and t0 == self._phase_t0:
+            return
         self._phase, self._phase_t0 = name, t0
         self._ok_since, self._settled_said = None, False
         self.say(f"[t {t0:7.2f} s] phase {name}: starts")
@@ -323,3 +342,24 @@ class Progress:
         for a in st.lost:
             tab.add_row(str(a), "-", "LOST")
         return Group(head, tab) if rows or st.lost else head
+
+
+def _together(events: list[dict]) -> list[dict]:
+    """The events of one update, with the losses (and the rejoins) of one tick that share a
+    reason made one line: ``agents`` lists them."""
+    out: list[dict] = []
+    for ev in events:
+        prev = out[-1] if out else None
+        if (
+            prev is not None
+            and ev["kind"] in ("lost", "rejoined")
+            and prev["kind"] == ev["kind"]
+            and prev.get("agent") is not None
+            and ev.get("agent") is not None
+            and prev["text"] == ev["text"]
+            and prev.get("t_mission_s") == ev.get("t_mission_s")
+        ):
+            prev["agents"] = [*prev.get("agents", [prev["agent"]]), ev["agent"]]
+            continue
+        out.append(dict(ev))
+    return out

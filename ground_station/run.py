@@ -19,6 +19,7 @@ is called directly, with the same result.
 from __future__ import annotations
 
 import gc
+import math
 import selectors
 import time
 from collections.abc import Callable
@@ -48,6 +49,10 @@ HELLO_S = 0.1
 #: time (divided by the speed-up) for the rest of the burst before the laws run.
 COALESCE_MIN_VEHICLES = 4
 COALESCE_S = 0.0015
+
+#: Realtime: a look at the sockets more than this many control periods (of wall time) after
+#: the last one is a stall of the station: it was not listening (run_realtime).
+STALL_PERIODS = 2
 
 #: Pace: a vehicle's factor counts once it has been measured over this much wall time [s] and
 #: while it was heard within :data:`PACE_HEARD_S` (a killed or frozen one does not hold the
@@ -93,6 +98,11 @@ class StationClock:
             self.rate = self.pace(wall_s)
             self._next_pace = wall_s + PACE_UPDATE_S
         return self.sim_s
+
+    def at(self, wall_s: float) -> float:
+        """Ground-station time at wall time ``wall_s`` (before or after the last call), at the
+        present pace: an arrival stamp read late counts at its own time."""
+        return self.sim_s + (wall_s - self.wall_s) * self.rate
 
     def wall_at(self, sim_s: float) -> float:
         """The wall time at which ground-station time reaches ``sim_s`` at the present pace."""
@@ -153,7 +163,15 @@ def run_realtime(
     x ``speed``, held back to the slowest vehicle of ``shard``) until the mission is over:
     ``shard`` and/or ``coordinator`` (a shard without one follows the coordinator of another
     process over ``link``); ``on_tick(coordinator or shard)`` after each tick (the pilot's
-    display)."""
+    display).
+
+    Each tick first reads whatever its sockets hold, so it decides on what arrived before it
+    (a tick late after a pause sees the vehicles' messages of the pause, at their kernel
+    arrival stamps). A tick more than a period late is not caught up with ticks back to back:
+    the ones missed are skipped. Each look at the sockets more than :data:`STALL_PERIODS`
+    control periods after the last one is a stall - the station was not listening - and is
+    said to the shard (or the coordinator, without one), whose supervisor leaves that silence
+    out (:meth:`~ground_station.supervisor.Supervisor.deaf`)."""
     station = coordinator if coordinator is not None else shard
     _freeze_start_up()
     dt = station.mission.control_period_s
@@ -164,14 +182,48 @@ def run_realtime(
     for a, lk in links.items():
         sel.register(lk.link.sock, selectors.EVENT_READ, a)
     clock = StationClock(speed, links, time.monotonic())
+    listener = shard if shard is not None else coordinator
     if shard is not None:
         shard.poll_in_tick = False  # the loop below reads the links
+        shard.station_time = clock.at
+    stall_s = STALL_PERIODS * dt / speed
+    looked = time.monotonic()  # the last look at the sockets
+
+    def look(t: float) -> None:
+        nonlocal looked
+        if t - looked > stall_s:
+            listener.note_deaf(clock.at(looked), clock.at(t), t - looked)
+        looked = t
+
+    def take(ready: list[int], k: int) -> None:
+        """The messages of the vehicles ``ready``; in the formation, their laws."""
+        shard.now_s = clock.advance(time.monotonic())
+        for a in ready:
+            links[a].poll()
+        shard.observe(ready)  # stamped on arrival, not at the next tick
+        if not shard.flying_formation:
+            return
+        # every vehicle heard in this wake-up at once: outputs first, then the laws (each
+        # with its neighbours' newest outputs)
+        fresh = [a for a in ready if shard.new_telemetry(a)]
+        for a in fresh:
+            shard.node_publish(a, k)
+        for a in fresh:
+            shard.node_control(a)
+            # the setpoint's age at the station: from its telemetry's kernel arrival
+            shard.processing_s.append(time.monotonic() - links[a].state.position_wall_s)
+
     k, aborted = 0, False
     while True:
         if should_stop() and not aborted:
             station.abort("interrupted: landing")
             aborted = True
+        if shard is not None:  # what came in since the last look, before the tick decides
+            ready = [key.data for key, _ in sel.select(0)]
+            if ready:
+                take(ready, k)
         now = time.monotonic()
+        look(now)  # (a take that ran long, starved of the CPU, was no listening either)
         late, period = now - clock.wall_at(k * dt), dt / clock.rate
         for s in (shard, coordinator):
             if s is not None:
@@ -185,35 +237,28 @@ def run_realtime(
                 _linger(coordinator)
             return
         k += 1
+        behind = math.floor(clock.advance(time.monotonic()) / dt)
+        if behind > k:  # the ticks missed are skipped: the next is the next one due
+            k = behind + 1
         while (left := clock.wall_at(k * dt) - time.monotonic()) > 0:
             if shard is None:
                 time.sleep(left)
+                look(time.monotonic())
                 continue
             ready = [key.data for key, _ in sel.select(left)]
-            if not ready:
-                clock.advance(time.monotonic())
-                continue
             t_rx = time.monotonic()
+            look(t_rx)
+            if not ready:
+                clock.advance(t_rx)
+                continue
             if shard.flying_formation and len(links) >= COALESCE_MIN_VEHICLES:
                 # the vehicles' telemetry of a period comes in a burst (their streams keep
                 # one wall-clock grid, docs/sitl.md): sleep the burst out and take it whole -
                 # one wake-up for the swarm instead of one per vehicle
                 time.sleep(max(0.0, min(COALESCE_S / speed, left - (time.monotonic() - t_rx))))
                 ready = [key.data for key, _ in sel.select(0)]
-            shard.now_s = clock.advance(time.monotonic())
-            for a in ready:
-                links[a].poll()
-            shard.observe(ready)  # stamped on arrival, not at the next tick
-            if not shard.flying_formation:
-                continue
-            # every vehicle heard in this wake-up at once: outputs first, then the laws (each
-            # with its neighbours' newest outputs)
-            fresh = [a for a in ready if shard.new_telemetry(a)]
-            for a in fresh:
-                shard.node_publish(a, k)
-            for a in fresh:
-                shard.node_control(a)
-                shard.processing_s.append(time.monotonic() - t_rx)
+            take(ready, k)
+            look(time.monotonic())
 
 
 def _shard_step(shard: Shard, vclock: VehicleClock, by_sysid: dict, state) -> object:

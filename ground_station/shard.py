@@ -204,6 +204,14 @@ class Shard:
         self.poll_in_tick = not self.lockstep
         self.late_ticks = 0  # realtime: ticks more than a control period late
         self.late_max_s = 0.0
+        #: realtime: wall time (monotonic) -> ground-station time, for the arrival stamps of
+        #: what the links read (the driver's clock; None: a message counts at ``now_s``)
+        self.station_time: Callable[[float], float] | None = None
+        #: realtime: when this shard did not listen to its vehicles, (start, end) in
+        #: ground-station time: all of them, and those not reported yet
+        self.stalls: list[tuple[float, float]] = []
+        self._deaf_new: list[tuple[float, float]] = []
+        self._stamps_said = False
         self.failure: str | None = None
         self.aborted: str | None = None
         self.t_land_mission_s: float | None = None
@@ -341,6 +349,7 @@ class Shard:
         for a, lk in self.links.items():
             c = lk.state.clock
             clock[a] = [c.factor, c.recent]
+        deaf, self._deaf_new = self._deaf_new, []
         poses = None
         if self.stage is not Stage.FORMATION and now - self._last_poses >= ACTUATOR_STREAM_S:
             self._last_poses = now
@@ -369,6 +378,7 @@ class Shard:
             rejected=rejected,
             clock=clock,
             poses=poses,
+            deaf=[[round(now - t0, 6), round(now - t1, 6)] for t0, t1 in deaf],
         )
 
     def poses(self) -> dict[int, list[float]]:
@@ -452,6 +462,16 @@ class Shard:
                 "this swarm in real time (--clock lockstep does, at its own pace)",
             )
 
+    def note_deaf(self, t0_s: float, t1_s: float, wall_s: float = 0.0) -> None:
+        """Realtime: the shard did not look at its vehicles' sockets from ``t0_s`` to ``t1_s``
+        (ground-station time; ``wall_s`` of wall time; the driver measures it): the supervisor
+        is told with the next report, and does not count the silence then against a vehicle;
+        nor does the shard count the coordinator's silence then against the coordinator."""
+        self.stalls.append((t0_s, t1_s))
+        self._deaf_new.append((t0_s, t1_s))
+        if math.isfinite(self._state_wall):
+            self._state_wall = min(self.wall(), self._state_wall + wall_s)
+
     def clock_event(self, agent: int, text: str) -> None:
         """The lockstep clock gave up on vehicle ``agent`` (its driver says why)."""
         self._event("clock", text, agent)
@@ -497,7 +517,10 @@ class Shard:
     def tick(self, now_s: float) -> bool:
         """One control period at ground-station time ``now_s``; False once the shard is done."""
         self.now_s = now_s
-        self.clock.add(self._ticks * self.mission.control_period_s, self.wall())
+        # realtime: the station's own time (ticks a pause missed are skipped, not run late)
+        self.clock.add(
+            self._ticks * self.mission.control_period_s if self.lockstep else now_s, self.wall()
+        )
         self._ticks += 1
         if self.poll_in_tick:  # else the driver hands over the messages as they come
             for lk in self.links.values():
@@ -525,20 +548,35 @@ class Shard:
         return self.stage is not Stage.DONE
 
     def observe(self, agents=None) -> None:
-        """Take what arrived into the vehicles' health, stamped with the ground-station time now
-        (the realtime driver calls this as messages arrive, for the vehicles it heard from,
-        :meth:`tick` once a period for all)."""
+        """Take what arrived into the vehicles' health (the realtime driver calls this as
+        messages arrive, for the vehicles it heard from, :meth:`tick` once a period for all).
+        In realtime each message counts at its arrival (the kernel's receive stamp, mapped to
+        ground-station time by :attr:`station_time`), so a station that read its sockets late
+        does not age what had come in meanwhile; under lockstep, at the step's time."""
+        now, at = self.now_s, self.station_time
         for a in self.links if agents is None else agents:
-            st = self.links[a].state
+            lk = self.links[a]
+            st = lk.state
             s = self.seq[a]
             hb = st.latest.get("HEARTBEAT")
             if hb is not None and st.counts["HEARTBEAT"] != s.heartbeats_seen:
                 s.heartbeats_seen = st.counts["HEARTBEAT"]
-                s.last_heartbeat_s = s.last_heard_s = self.now_s
+                t = now if at is None else min(now, at(st.heartbeat_wall_s))
+                s.last_heartbeat_s = t
+                s.last_heard_s = max(s.last_heard_s, t)
                 s.system_status, s.mode = int(hb.system_status), int(hb.custom_mode)
             if st.received != s.messages_seen:
                 s.messages_seen = st.received
-                s.last_heard_s = max(s.last_heard_s, self.now_s)
+                t = now if at is None else min(now, at(st.heard_wall_s))
+                s.last_heard_s = max(s.last_heard_s, t)
+                if not self._stamps_said and at is not None and lk.kernel_stamps is False:
+                    self._stamps_said = True
+                    self._event(
+                        "warning",
+                        "no kernel receive stamps on this platform (SO_TIMESTAMPNS): messages "
+                        "count as arrived when read, so a station that pauses sees its vehicles "
+                        "late (the loss rule still leaves out the time it was not listening)",
+                    )
 
     def _all(self, pred) -> bool:
         return all(pred(a, lk) for a, lk in self.links.items())

@@ -47,20 +47,57 @@ def attitude_error(y, slot) -> tuple[float, float, float]:
 # after-the-fact report (ground_station/report.py) from the logs.
 
 
+#: Losses (or rejoins) detected this close together [s of mission time] are one event: one
+#: phase ("without 5, 6"), as the supervisor makes them one topology change - the same
+#: control tick or adjacent ones (two 20 ms periods, and a little for a late tick).
+TOGETHER_S = 0.045
+
+
+def grouped(times: Iterable[tuple[float, int]], together_s: float = TOGETHER_S):
+    """``(t, agent)`` pairs as ``(t of the first, [agents])`` groups: each time within
+    ``together_s`` of the one before it joins its group."""
+    out: list[tuple[float, list[int]]] = []
+    last = -math.inf
+    for t, a in sorted(times):
+        if out and t - last <= together_s + 1e-9:
+            if a not in out[-1][1]:
+                out[-1][1].append(a)
+        else:
+            out.append((t, [a]))
+        last = t
+    return out
+
+
+def agents_text(agents: Iterable[int]) -> str:
+    """``5, 6`` (sorted)."""
+    return ", ".join(str(a) for a in sorted(agents))
+
+
 def phase_starts(
     formation_steps: Iterable[tuple[float, str]], duration_s: float, loss_records: Iterable[dict]
 ) -> list[tuple[float, str]]:
     """``(t, name)`` of every phase: each formation step before ``duration_s``, each loss
-    detection (``without N``) and each rejoin (``N rejoined``), in time order.
+    detection (``without N``) and each rejoin (``N rejoined``), in time order. Agents lost
+    (or back) together - within :data:`TOGETHER_S` - make one phase (``without 5, 6``).
 
     ``loss_records``: dicts with ``agent``, ``t_detected_s`` and ``t_rejoined_s`` (or None).
     """
+    loss_records = list(loss_records)
     starts = [(t, name) for t, name in formation_steps if t < duration_s]
-    for loss in loss_records:
-        starts.append((loss["t_detected_s"], f"without {loss['agent']}"))
-        if loss.get("t_rejoined_s") is not None:
-            starts.append((loss["t_rejoined_s"], f"{loss['agent']} rejoined"))
+    lost = grouped((x["t_detected_s"], x["agent"]) for x in loss_records)
+    back = grouped(
+        (x["t_rejoined_s"], x["agent"]) for x in loss_records if x.get("t_rejoined_s") is not None
+    )
+    starts += [(t, f"without {agents_text(g)}") for t, g in lost]
+    starts += [(t, f"{agents_text(g)} rejoined") for t, g in back]
     return sorted(starts)
+
+
+def loss_phase_of(name: str, agent: int) -> bool:
+    """Whether phase ``name`` is a ``without ...`` phase that names ``agent``."""
+    if not name.startswith("without "):
+        return False
+    return str(agent) in [x.strip() for x in name[len("without ") :].split(",")]
 
 
 def lost_times(loss_records: Iterable[dict], faults: Iterable[tuple[float, int]]) -> list[float]:
@@ -191,7 +228,7 @@ def loss_table(
             (
                 p
                 for p in phase_list
-                if p["name"] == f"without {a}" and abs(p["t_start_s"] - t_det) < 1e-3
+                if loss_phase_of(p["name"], a) and -1e-3 < t_det - p["t_start_s"] <= TOGETHER_S
             ),
             None,
         )
@@ -332,7 +369,36 @@ def station_clock(station, clock: str) -> dict:
     out = clock_summary(clock, station.clock.factor, vehicles)
     out["station_late_ticks"] = station.late_ticks  # realtime: ticks > one period late
     out["station_late_max_ms"] = round(station.late_max_s * 1e3, 1)
+    stalls = station_stall_list(station)
+    out["station_stall_count"] = len(stalls)  # realtime: pauses the station did not listen
+    out["station_stall_max_ms"] = max((s["ms"] for s in stalls), default=0.0)
+    out["station_stall_total_ms"] = round(sum(s["ms"] for s in stalls), 1)
     return out
+
+
+def station_stall_list(station) -> list[dict]:
+    """Every interval in which the station did not listen (realtime; ``t_s``,
+    ``t_mission_s``, ``ms``, ``shard``): the coordinator's record, or a lone shard's."""
+    stalls = getattr(station, "stalls", None) or []
+    if stalls and isinstance(stalls[0], tuple):  # a shard's own (start, end) pairs
+        t0 = station.t0_s
+        return [
+            {
+                "t_s": round(a, 4),
+                "t_mission_s": None if t0 is None else round(a - t0, 4),
+                "ms": round((b - a) * 1e3, 1),
+                "shard": station.name,
+            }
+            for a, b in stalls
+        ]
+    return list(stalls)
+
+
+def station_stalls(station) -> list[dict]:
+    """The summary's ``station_stalls``: the station's pauses of a heartbeat window or more
+    (each an event of its own, never a loss; the shorter ones are counted in ``clock``)."""
+    window = station.mission.heartbeat_window_s
+    return [s for s in station_stall_list(station) if s["ms"] >= window * 1e3 - 1e-6]
 
 
 def summarize(station, extra: dict | None = None) -> dict:
@@ -350,6 +416,7 @@ def summarize(station, extra: dict | None = None) -> dict:
         "links": station.mission.links.to_dict(),  # the simulated impairment flown
         "link_stats": station.link_stats(),
         "rejected": station.rejected(),
+        "station_stalls": station_stalls(station),
         **(extra or {}),
     }
 

@@ -9,15 +9,28 @@ Publishes: :class:`~tiltswarm.swarm_keys.Topology` decisions (the caller puts th
 An agent is *lost* when any of these holds (the first one found is the reason):
 
 - the link silent - no HEARTBEAT nor any other message - for ``missed_heartbeats /
-  heartbeat_rate_hz`` seconds (the mission's window: a random loss of a few heartbeats on a
-  lossy link is not a loss while the telemetry streams get through);
-- no HEARTBEAT (which carries the status) for three windows while other messages arrive;
+  heartbeat_rate_hz`` seconds *while the station was listening* (the mission's window: a
+  random loss of a few heartbeats on a lossy link is not a loss while the telemetry streams
+  get through);
+- no HEARTBEAT (which carries the status) for three windows, counted the same way, while other
+  messages arrive;
 - its vehicle reports ``system_status`` EMERGENCY (hardware fault) or CRITICAL (a failsafe);
 - its node's liveliness token is gone;
 - its vehicle left OFFBOARD (it is not flying the formation law any more).
 
-On a loss: ``sigma_i = 0`` at once (Proposition 1: the agent is open-loop and drops out), then
-a new topology over the healthy agents from :func:`ground_station.reconfigure.reconfigure` -
+The station tells the supervisor when it was not listening (:meth:`Supervisor.deaf`: its loop
+did not look at its sockets - a long tick, a collection, the scheduler, a SIGSTOP): silence in
+those intervals is not counted against a vehicle, so a station that pauses does not declare
+its swarm lost, and a vehicle that really went silent during the pause is declared one window
+of listening after it (messages are stamped with their kernel arrival, so what came in during
+the pause counts at its time). For :data:`STALL_MODE_GRACE_S` after a pause of a window or
+more, a vehicle out of OFFBOARD is not a fault: it held on its own rule while the station was
+away, and the station takes it back.
+
+On a loss: ``sigma_i = 0`` at once (Proposition 1: the agent is open-loop and drops out), then,
+at the next update (one control period later, so that agents lost in the same or adjacent
+ticks make one change), a new topology over the healthy agents from
+:func:`ground_station.reconfigure.reconfigure` -
 connected, pinned, re-checked by the design's sigma* gate before it is applied. If the gate
 refuses, every healthy agent is pinned and the gate asked again; if it still refuses, the
 sigma_i = 0 topology stays and the refusal is logged. An agent whose vehicle again beats,
@@ -49,6 +62,38 @@ MODE_OFFBOARD = 3
 #: Telemetry that keeps coming while the HEARTBEATs (with the vehicle's status) do not: lost
 #: after this many windows.
 HEARTBEAT_WINDOWS = 3
+#: After a station pause of a heartbeat window or more, a vehicle out of OFFBOARD is not a
+#: fault for this long [s of ground-station time] (it held on its own timeout; the shard asks
+#: it back to OFFBOARD with its next setpoint, RETRY_S apart).
+STALL_MODE_GRACE_S = 1.5
+#: Deaf intervals are kept this many heartbeat windows back (the longest silence a rule looks
+#: at is HEARTBEAT_WINDOWS windows).
+DEAF_KEEP_WINDOWS = 2 * HEARTBEAT_WINDOWS + 2
+
+
+def merge_interval(spans: list[tuple[float, float]], t0: float, t1: float) -> None:
+    """Add ``[t0, t1]`` to the sorted, disjoint ``spans`` in place (merging overlaps)."""
+    if t1 <= t0:
+        return
+    out: list[tuple[float, float]] = []
+    placed = False
+    for a, b in spans:
+        if b < t0 or placed:
+            out.append((a, b))
+        elif a > t1:
+            out.append((t0, t1))
+            out.append((a, b))
+            placed = True
+        else:
+            t0, t1 = min(a, t0), max(b, t1)
+    if not placed:
+        out.append((t0, t1))
+    spans[:] = sorted(out)
+
+
+def overlap(spans: list[tuple[float, float]], t0: float, t1: float) -> float:
+    """How much of ``[t0, t1]`` the disjoint ``spans`` cover."""
+    return sum(max(0.0, min(b, t1) - max(a, t0)) for a, b in spans)
 
 
 @dataclass
@@ -320,6 +365,12 @@ class Supervisor:
     def __post_init__(self) -> None:
         m = self.mission
         self._trips: list[Trip] = []
+        #: per agent: when the station was not listening (sorted, disjoint, station time)
+        self._deaf: dict[int, list[tuple[float, float]]] = {a: [] for a in m.sysids}
+        #: agents lost (and back) at the last update whose new graph is decided at this one
+        self._pending: tuple[list[int], list[int]] | None = None
+        #: per agent: end of the last deaf interval of a window or more
+        self._long_deaf_end: dict[int, float] = dict.fromkeys(m.sysids, -math.inf)
         for a in m.sysids:
             self.health.setdefault(a, AgentHealth(a))
         self.topology = Topology(
@@ -344,6 +395,26 @@ class Supervisor:
         if h is not None:
             h.last_heard_s = max(h.last_heard_s, now_s)
 
+    def deaf(self, t0_s: float, t1_s: float, agents: Iterable[int] | None = None) -> None:
+        """The station (for ``agents``, None: all) did not listen from ``t0_s`` to ``t1_s``:
+        silence then is not counted (module doc)."""
+        window = self.mission.heartbeat_window_s
+        for a in self.mission.sysids if agents is None else agents:
+            spans = self._deaf.get(a)
+            if spans is None:
+                continue
+            merge_interval(spans, t0_s, t1_s)
+            keep = t1_s - DEAF_KEEP_WINDOWS * window
+            spans[:] = [(x, y) for x, y in spans if y >= keep]
+            if t1_s - t0_s >= window:
+                self._long_deaf_end[a] = max(self._long_deaf_end[a], t1_s)
+
+    def listened(self, agent: int, t0_s: float, t1_s: float) -> float:
+        """How long of ``[t0_s, t1_s]`` the station listened for ``agent``."""
+        if not math.isfinite(t0_s):
+            return math.inf
+        return (t1_s - t0_s) - overlap(self._deaf.get(agent, []), t0_s, t1_s)
+
     def liveliness(self, agent: int, alive: bool) -> None:
         h = self.health.get(agent)
         if h is not None:
@@ -367,10 +438,17 @@ class Supervisor:
 
     def _fault(self, h: AgentHealth, now_s: float, check_mode: bool = True) -> str | None:
         window = self.mission.heartbeat_window_s
-        if now_s - h.last_heard_s > window:
+        a = h.agent
+        if (
+            now_s - h.last_heard_s > window
+            and (heard := self.listened(a, h.last_heard_s, now_s)) > window
+        ):
             since = now_s - h.last_heard_s
-            return f"link silent: nothing for {since:.2f} s (window {window:.2f} s)"
-        if now_s - h.last_heartbeat_s > HEARTBEAT_WINDOWS * window:
+            deaf = "" if heard >= since - 1e-9 else f", {heard:.2f} s of it listening"
+            return f"link silent: nothing for {since:.2f} s{deaf} (window {window:.2f} s)"
+        if now_s - h.last_heartbeat_s > HEARTBEAT_WINDOWS * window and (
+            self.listened(a, h.last_heartbeat_s, now_s) > HEARTBEAT_WINDOWS * window
+        ):
             since = now_s - h.last_heartbeat_s
             return f"heartbeat: none for {since:.2f} s while other messages arrive"
         if h.system_status == MAV_STATE_EMERGENCY:
@@ -379,6 +457,8 @@ class Supervisor:
             return "vehicle CRITICAL (failsafe)"
         if not h.alive:
             return "liveliness: formation node gone"
+        if check_mode and now_s - self._long_deaf_end[a] < STALL_MODE_GRACE_S:
+            check_mode = False  # held on its own rule while the station was away
         if check_mode and h.mode != MODE_OFFBOARD:
             return f"vehicle left OFFBOARD (mode {h.mode})"
         return None
@@ -416,10 +496,11 @@ class Supervisor:
             return out  # held: no topology is decided any more
         if (lost_now or back_now) and self.detector is not None:
             self.detector.restart()  # the slots are re-spaced
-        if lost_now:
+        pending, self._pending = self._pending, None
+        if lost_now and pending is None:
+            # sigma_i = 0 at once; the new graph waits one tick for the agents lost with them
             t = self.topology
             sig = {a: (0.0 if a in lost_now else s) for a, s in t.sigma.items()}
-            names = ", ".join(str(a) for a in lost_now)
             out.append(
                 self._decide(
                     Topology(
@@ -428,14 +509,18 @@ class Supervisor:
                         t.edges,
                         t.pinning,
                         sig,
-                        f"agent {names} lost: sigma = 0",
+                        f"agent {', '.join(map(str, lost_now))} lost: sigma = 0",
                     ),
                     now_s,
                 )
             )
+            self._pending = (lost_now, back_now)
+            return out
+        if pending is not None:
+            lost_now, back_now = pending[0] + lost_now, pending[1] + back_now
         if lost_now or back_now:
-            what = (f"lost {lost_now}" if lost_now else "") + (
-                f" rejoined {back_now}" if back_now else ""
+            what = (f"lost {sorted(lost_now)}" if lost_now else "") + (
+                f" rejoined {sorted(back_now)}" if back_now else ""
             )
             new = self._reconfigured(now_s, what.strip())
             if new is not None:

@@ -101,6 +101,23 @@ def vehicle_args(mission: Mission, sysid: int) -> list[str]:
     return out + sitl_args(mission.uncertainty, sysid, mission.sysids)
 
 
+#: ``up`` runs its vehicle processes this much nicer than itself (``os.setpriority``): the
+#: ground station, which every vehicle depends on, gets the CPU first when both want it. On a
+#: machine the swarm overloads (24 realtime vehicles wanted ~1.8 of the 2 cores here, the
+#: station ~0.45 more), the vehicles at the same priority left the station a quarter of a core
+#: and it did not read its sockets for 0.3-1.9 s at a time; at +10 it reads every 60 ms at
+#: worst and the vehicles fall behind their clock instead, which the station follows and
+#: reports (docs/performance.md). Where nothing overloads the machine it changes nothing.
+VEHICLE_NICE = 10
+
+
+def lower_priority(pid: int, by: int = VEHICLE_NICE) -> None:
+    """Make process ``pid`` ``by`` nicer than this one (where the platform allows)."""
+    with contextlib.suppress(OSError, AttributeError):
+        mine = os.getpriority(os.PRIO_PROCESS, 0)
+        os.setpriority(os.PRIO_PROCESS, pid, min(19, mine + by))
+
+
 def _start_vehicles(
     mission: Mission,
     clock: str,
@@ -125,15 +142,14 @@ def _start_vehicles(
         extra = [f"--start={a.start[0]},{a.start[1]}", "--seed", str(seed + a.sysid)]
         extra += vehicle_args(mission, a.sysid) + gcs_args
         out = open(log_dir / f"vehicle{a.sysid}.out", "wb")  # noqa: SIM115 (closed in _stop)
-        procs[a.sysid] = (
-            subprocess.Popen(
-                sitl_argv(a.sysid, port, clock, log_dir, extra),
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                env=env,
-            ),
-            out,
+        proc = subprocess.Popen(
+            sitl_argv(a.sysid, port, clock, log_dir, extra),
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=env,
         )
+        lower_priority(proc.pid)
+        procs[a.sysid] = (proc, out)
         agents.append(replace(a, mavlink=f"udpout:127.0.0.1:{port}"))
     return procs, replace(mission, agents=tuple(agents))
 

@@ -45,7 +45,11 @@ class VehicleState:
     texts: list[tuple[int, str]] = field(default_factory=list)
     params: dict[str, float] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
+    #: arrival (monotonic clock; the kernel's receive stamp where the platform gives one) of
+    #: the last HEARTBEAT, of the last message of any kind and of the last LOCAL_POSITION_NED
     heartbeat_wall_s: float = -math.inf
+    heard_wall_s: float = -math.inf
+    position_wall_s: float = -math.inf
     #: stamped messages that arrived after a newer one of their type (kept out of latest)
     out_of_order: int = 0
     received: int = 0  # every message taken in
@@ -70,6 +74,7 @@ class VehicleLink:
         history: tuple[str, ...] = (),
     ) -> None:
         self.link = MavLink(url, sysid, compid, signing_key)
+        self.link.stamp_arrivals()  # health reads when a message arrived, not when it was read
         self.target = target_sysid
         self.state = VehicleState(history={t: [] for t in history})
         self.heartbeat_period_s = heartbeat_period_s
@@ -93,16 +98,29 @@ class VehicleLink:
             self.heartbeat()
             self._last_hb = now
         n = 0
-        for m in self.link.recv():
-            if m.get_srcSystem() == self.target:
-                self.absorb(m, now)
+        stamps: list[float] = []
+        target = self.target
+        for m, arrived in zip(self.link.recv(stamps=stamps), stamps, strict=True):
+            if m.get_srcSystem() == target:
+                self.absorb(m, arrived)
                 n += 1
         return n
 
+    @property
+    def kernel_stamps(self) -> bool | None:
+        """Whether this link's datagrams carry the kernel's receive stamp (None: none read
+        yet)."""
+        return self.link.kernel_stamps
+
     def absorb(self, m, wall_s: float | None = None) -> None:
-        """Take one message from the vehicle into :attr:`state`."""
+        """Take one message from the vehicle into :attr:`state`, arrived at ``wall_s`` on the
+        monotonic clock (None: now)."""
         st = self.state
         st.received += 1
+        if wall_s is None:
+            wall_s = time.monotonic()
+        if wall_s > st.heard_wall_s:
+            st.heard_wall_s = wall_s
         t = m.get_type()
         prev = st.latest.get(t)
         stamp = getattr(m, "time_boot_ms", None)
@@ -115,9 +133,10 @@ class VehicleLink:
         if t in st.history:
             st.history[t].append(m)
         if t == "LOCAL_POSITION_NED":
-            st.clock.add(m.time_boot_ms / 1000.0, time.monotonic() if wall_s is None else wall_s)
+            st.clock.add(m.time_boot_ms / 1000.0, wall_s)
+            st.position_wall_s = wall_s
         elif t == "HEARTBEAT":
-            st.heartbeat_wall_s = time.monotonic() if wall_s is None else wall_s
+            st.heartbeat_wall_s = wall_s
         elif t == "COMMAND_ACK":
             st.acks.append(Ack(m.command, m.result))
         elif t == "STATUSTEXT":

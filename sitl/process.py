@@ -14,11 +14,8 @@ All timestamps are simulation time.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import signal
-import socket
-import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,7 +34,7 @@ from sitl.wind import needs_seed
 from tiltswarm import viewer
 from tiltswarm.flightlog import VEHICLE_TOPICS, FlightLogWriter
 from tiltswarm.geo import DEFAULT_HOME
-from tiltswarm.mavlink import MavLink, batched, mav
+from tiltswarm.mavlink import DATA, EMPTY, MavLink, batched, mav
 from tiltswarm.params import ParamError, ParamTable
 from tiltswarm.rotation import euler_from_quat, quat_from_euler
 
@@ -128,9 +125,6 @@ SITL_TOPICS: dict[str, object] = {
         },
     ),
 }
-
-#: ``SO_TIMESTAMPNS`` (Linux; the socket module does not name it).
-SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
 
 @dataclass(frozen=True)
@@ -404,9 +398,9 @@ class SitlVehicle:
                 peers = len(link.peers)
                 msgs = link.recv(1)
                 got = sock.got
-                if got is _EMPTY and not msgs:
+                if got is EMPTY and not msgs:
                     break
-                if got is _DATA and sock.stamp is not None:
+                if got is DATA and sock.stamp is not None:
                     if offset is None:
                         offset = time.time() - time.monotonic()
                     arrived = sim0 + (sock.stamp - offset - wall0) * factor
@@ -416,7 +410,7 @@ class SitlVehicle:
                 new_peer = len(link.peers) > peers
                 if msgs or new_peer:
                     inbox.append((arrived, link, msgs, new_peer))
-                if got is _EMPTY:
+                if got is EMPTY:
                     break
             link.cut = self.link_cut
         if len(self.links) > 1 and len(inbox) > n0 + 1:
@@ -777,8 +771,7 @@ class SitlVehicle:
         dt = ph.dt
         self.poll_in_ticks = False
         for link in self.links:
-            if not isinstance(link.sock, _StampedSocket):
-                link.sock = _StampedSocket(link.sock)
+            link.stamp_arrivals()
         read_every = self._poll_every * self.divisor
         long_batch = max(read_every, round(LONG_BATCH_S / dt))
         hold_s = HOLD_S  # 0 while behind the clock: what is read is applied at the next tick
@@ -827,52 +820,8 @@ class SitlVehicle:
             link.close()
 
 
-_EMPTY, _DATA, _ERROR = "empty", "data", "error"
-
-
 def _arrival(entry: tuple) -> float:
     return entry[0]
-
-
-class _StampedSocket:
-    """A link's UDP socket that keeps the kernel's receive stamp of the datagram it read last
-    (``SO_TIMESTAMPNS``: wall-clock time) and what its last ``recvfrom`` found (:data:`_DATA`,
-    :data:`_EMPTY` or :data:`_ERROR`), so that the free-running loop can read a link a datagram
-    at a time through :meth:`MavLink.recv` and know when each arrived. Everything else is the
-    socket's own."""
-
-    def __init__(self, sock: socket.socket) -> None:
-        self._sock = sock
-        self.sendto = sock.sendto
-        self.fileno = sock.fileno
-        self.stamp: float | None = None
-        self.got = _EMPTY
-        # without kernel stamps a message counts as arrived when it is read
-        with contextlib.suppress(OSError):
-            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-
-    def recvfrom(self, bufsize: int):
-        try:
-            data, anc, _flags, addr = self._sock.recvmsg(bufsize, 64)
-        except (BlockingIOError, InterruptedError):
-            self.got = _EMPTY
-            raise
-        except OSError:
-            self.got = _ERROR
-            raise
-        self.got = _DATA
-        self.stamp = None
-        for level, kind, raw in anc:
-            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(raw) >= 16:
-                sec, nsec = _TIMESPEC.unpack_from(raw)
-                self.stamp = sec + nsec * 1e-9
-        return data, addr
-
-    def __getattr__(self, name: str):
-        return getattr(self._sock, name)
-
-
-_TIMESPEC = struct.Struct("qq")
 
 
 def _on_grid(now: float, t_sim: float, factor: float) -> float:

@@ -100,7 +100,9 @@ def test_silent_agent_is_lost_after_the_window_then_rejoins(mission_design):
             lost_at = t
         t = round(t + dt, 6)
     assert window < lost_at - last <= window + dt + 1e-9
-    first, second = decisions
+    (first,) = decisions  # sigma_3 = 0 at once; the new graph one tick later
+    (second,) = sup.update(t)
+    t = round(t + dt, 6)
     assert first.sigma[3] == 0.0 and first.edges == tuple(m.edges)  # sigma_3 = 0 at once
     assert second.sigma[3] == 0.0 and all(3 not in e[:2] for e in second.edges)
     assert len(components([a for a in m.sysids if a != 3], second.edges)) == 1
@@ -125,14 +127,20 @@ def test_emergency_and_losing_the_pinned_agent(mission_design):
     sup.update(0.0)
     sup.heartbeat(1, 0.02, 6, 4)  # agent 1, the only pinned one: EMERGENCY
     _beat(sup, [2, 3, 4, 5, 6], 0.02)
-    first, second = sup.update(0.02)
+    (first,) = sup.update(0.02)
+    _beat(sup, [2, 3, 4, 5, 6], 0.04)
+    (second,) = sup.update(0.04)
     assert first.sigma[1] == 0.0
     assert "EMERGENCY" in sup.losses[0].reason
     assert second.pinning[1] == 0.0 and sum(g > 0 for g in second.pinning.values()) == 1
     assert "pinned" in second.reason
     sup.liveliness(5, False)
-    _, third = sup.update(0.04)
-    assert third.sigma[5] == 0.0 and "liveliness" in sup.losses[1].reason
+    _beat(sup, [2, 3, 4, 5, 6], 0.06)
+    (zero,) = sup.update(0.06)
+    _beat(sup, [2, 3, 4, 5, 6], 0.08)
+    (third,) = sup.update(0.08)
+    assert zero.sigma[5] == 0.0 and third.sigma[5] == 0.0
+    assert "liveliness" in sup.losses[1].reason
 
 
 def test_offsets_are_respaced_without_the_lost_agent(mission_design):

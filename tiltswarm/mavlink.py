@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import socket
+import struct
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -145,6 +146,57 @@ def _category(reason: str) -> str:
         if needle in low:
             return cat
     return "malformed frame"
+
+
+#: ``SO_TIMESTAMPNS`` (Linux; the socket module does not name it).
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC = struct.Struct("qq")
+#: What a :class:`StampedSocket`'s last ``recvfrom`` found.
+EMPTY, DATA, ERROR = "empty", "data", "error"
+
+
+class StampedSocket:
+    """A link's UDP socket that keeps the kernel's receive stamp of the datagram it read last
+    (``SO_TIMESTAMPNS``: wall-clock time, :attr:`stamp`) and what its last ``recvfrom`` found
+    (:data:`DATA`, :data:`EMPTY` or :data:`ERROR`), so that a reader knows when each datagram
+    arrived, not when it was read: a process that wakes late (descheduled, a long tick, a
+    pause) still sees its peers' messages at their arrival. :attr:`kernel` says whether the
+    platform stamps (None until the first datagram: a socket option accepted is no promise).
+    Everything else is the socket's own."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self._sock = sock
+        self.sendto = sock.sendto
+        self.fileno = sock.fileno
+        self.stamp: float | None = None
+        self.got = EMPTY
+        self.kernel: bool | None = None
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        except OSError:  # without kernel stamps a message counts as arrived when it is read
+            self.kernel = False
+
+    def recvfrom(self, bufsize: int):
+        try:
+            data, anc, _flags, addr = self._sock.recvmsg(bufsize, 64)
+        except (BlockingIOError, InterruptedError):
+            self.got = EMPTY
+            raise
+        except OSError:
+            self.got = ERROR
+            raise
+        self.got = DATA
+        self.stamp = None
+        for level, kind, raw in anc:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(raw) >= 16:
+                sec, nsec = _TIMESPEC.unpack_from(raw)
+                self.stamp = sec + nsec * 1e-9
+        if self.kernel is None:
+            self.kernel = self.stamp is not None
+        return data, addr
+
+    def __getattr__(self, name: str):
+        return getattr(self._sock, name)
 
 
 class MavLink:
@@ -287,41 +339,76 @@ class MavLink:
         for peer in self.peers:
             self.sock.sendto(data, peer)
 
-    def recv(self, max_datagrams: int = 256) -> list:
-        """All messages that have arrived, decoded; malformed frames are counted, not returned."""
+    def stamp_arrivals(self) -> None:
+        """Read the kernel's receive stamp of every datagram from now on
+        (:class:`StampedSocket`; :meth:`recv` hands them out)."""
+        if not isinstance(self.sock, StampedSocket):
+            self.sock = StampedSocket(self.sock)
+
+    @property
+    def kernel_stamps(self) -> bool | None:
+        """Whether datagrams carry the kernel's receive stamp (None: not known yet, or not
+        asked for with :meth:`stamp_arrivals`)."""
+        return getattr(self.sock, "kernel", None)
+
+    def recv(self, max_datagrams: int = 256, stamps: list[float] | None = None) -> list:
+        """All messages that have arrived, decoded; malformed frames are counted, not returned.
+        ``stamps``: gets each returned message's arrival on the monotonic clock - its
+        datagram's kernel receive stamp after :meth:`stamp_arrivals` where the platform gives
+        one, else the time it was read (a message the simulated impairment held: when it was
+        let through)."""
         out = []
+        sock = self.sock
+        offset = None  # wall clock - monotonic clock, read once per call
         for _ in range(max_datagrams):
             try:
-                data, addr = self.sock.recvfrom(65535)
+                data, addr = sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:  # ICMP port unreachable from an earlier send
                 continue
+            n0 = len(out)
             if self.cut:  # only the lockstep clock's markers pass a cut link
                 out.extend(m for m in self._parse(data) if is_clock_marker(m))
-                continue
-            msgs = self._parse(data)
-            if not msgs or not all(is_clock_marker(m) for m in msgs):
-                self.stats.rx_datagrams += 1
-                self.stats.rx_bytes += len(data)
-            # a peer is whoever sent a frame we accept (with signing: a good signature), so
-            # strangers cannot crowd the ground station out of the peer list
-            if msgs and self.mode == "udpin" and addr not in self.peers:
-                if len(self.peers) >= _MAX_PEERS:
-                    self.peers.pop(0)
-                self.peers.append(addr)
-            if self.impair_rx is None:
-                out.extend(msgs)
-                continue
-            now, window = self.impair_clock()
-            for m in msgs:
-                if is_clock_marker(m):
-                    out.append(m)
+            else:
+                self._take_datagram(data, addr, out)
+            if stamps is not None and len(out) > n0:
+                kernel = getattr(sock, "stamp", None)
+                if kernel is None:
+                    arrived = time.monotonic()
                 else:
-                    out.extend(self.impair_rx.offer(m, now, window))
+                    if offset is None:
+                        offset = time.time() - time.monotonic()
+                    arrived = kernel - offset
+                stamps.extend([arrived] * (len(out) - n0))
         if self.impair_rx is not None and self.impair_rx.queued:
+            n0 = len(out)
             out.extend(self.impair_rx.due(self.impair_clock()[0]))
+            if stamps is not None and len(out) > n0:
+                stamps.extend([time.monotonic()] * (len(out) - n0))
         return out
+
+    def _take_datagram(self, data: bytes, addr, out: list) -> None:
+        """One datagram's messages into ``out`` (through the simulated impairment)."""
+        msgs = self._parse(data)
+        if not msgs or not all(is_clock_marker(m) for m in msgs):
+            self.stats.rx_datagrams += 1
+            self.stats.rx_bytes += len(data)
+        # a peer is whoever sent a frame we accept (with signing: a good signature), so
+        # strangers cannot crowd the ground station out of the peer list
+        if msgs and self.mode == "udpin" and addr not in self.peers:
+            if len(self.peers) >= _MAX_PEERS:
+                self.peers.pop(0)
+            self.peers.append(addr)
+        if self.impair_rx is None:
+            out.extend(msgs)
+            return
+        now, window = self.impair_clock()
+        for m in msgs:
+            if is_clock_marker(m):
+                out.append(m)
+            else:
+                out.extend(self.impair_rx.offer(m, now, window))
 
     def _parse(self, data: bytes) -> list:
         frames = _frames(data)

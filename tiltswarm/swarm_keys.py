@@ -363,7 +363,9 @@ class ShardReport:
     factor, recent factor] of its vehicle (None: not measured yet); ``poses``: outside the
     formation (take-off, landing), agent -> its vehicle's pose and tilts as last streamed
     (north, east, down [m], roll, pitch, yaw [rad], then the three tilt angles [rad] if known),
-    ten times a second, for the 3D view."""
+    ten times a second, for the 3D view. ``deaf``: the intervals since the last report in
+    which the shard did not listen to its vehicles (its loop stalled), each as [age of its
+    start, age of its end] at ``now_s`` [s]: the supervisor does not count silence in them."""
 
     shard: str
     swarm: str
@@ -386,6 +388,7 @@ class ShardReport:
     rejected: dict | None = None
     clock: dict[int, list] | None = None
     poses: dict[int, list[float]] | None = None
+    deaf: list[list[float]] | None = None
 
     def encode(self) -> bytes:
         return orjson.dumps(
@@ -411,6 +414,7 @@ class ShardReport:
                 "rejected": self.rejected,
                 "clock": {str(a): v for a, v in (self.clock or {}).items()},
                 "poses": {str(a): v for a, v in (self.poses or {}).items()},
+                "deaf": self.deaf or [],
             }
         )
 
@@ -440,6 +444,7 @@ class ShardReport:
                 d.get("rejected"),
                 {int(a): v for a, v in d.get("clock", {}).items()},
                 {int(a): [float(x) for x in v] for a, v in d.get("poses", {}).items()},
+                [[float(a0), float(a1)] for a0, a1 in d.get("deaf", [])],
             )
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise PayloadError(f"shard report: {type(exc).__name__}: {exc}") from None
