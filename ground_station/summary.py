@@ -373,6 +373,8 @@ def station_clock(station, clock: str) -> dict:
     out["station_stall_count"] = len(stalls)  # realtime: pauses the station did not listen
     out["station_stall_max_ms"] = max((s["ms"] for s in stalls), default=0.0)
     out["station_stall_total_ms"] = round(sum(s["ms"] for s in stalls), 1)
+    # every pause, [mission time of its start (None: before the formation), ms]
+    out["station_stall_spans"] = [[s["t_mission_s"], s["ms"]] for s in stalls]
     return out
 
 
