@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ground_station.mission import CHANNELS
-from ground_station.summary import clean
+from ground_station.summary import agents_text, clean, grouped
 from tiltswarm.flightlog import read_flight_log
 
 UNITS = {"x": "m", "y": "m", "z": "m", "phi": "rad", "theta": "rad", "psi": "rad"}
@@ -317,12 +317,18 @@ def timeline_figure(s: dict, summary: dict | None = None):
     ax.axhline(0.05, color="k", lw=0.8, ls=":", label="5 cm")
     for win in (summary or {}).get("fault_windows", []):
         ax.axvspan(win["t_start_s"], win["t_end_s"], color="r", alpha=0.12, lw=0)
-    for loss in (summary or {}).get("losses", []):
+    losses = (summary or {}).get("losses", [])
+    for loss in losses:
         ax.axvline(loss["t_lost_s"], color="r", lw=0.8)
         ax.axvline(loss["t_detected_s"], color="r", lw=0.8, ls="--")
         if loss.get("t_reformed_s") is not None:
             ax.axvline(loss["t_reformed_s"], color="g", lw=0.8, ls="--")
-        ax.text(loss["t_lost_s"], 1.0, f" agent {loss['agent']} lost", color="r", fontsize=8)
+    # agents lost together (detected in the same or adjacent ticks): one label
+    for _t, group in grouped((x["t_detected_s"], k) for k, x in enumerate(losses)):
+        first = min(losses[k]["t_lost_s"] for k in group)
+        who = agents_text({losses[k]["agent"] for k in group})
+        plural = "s" if len(group) > 1 else ""
+        ax.text(first, 1.0, f" agent{plural} {who} lost", color="r", fontsize=8)
     ax.set_xlabel("mission time [s]")
     ax.set_ylabel("distance from slot [m]")
     ax.grid(alpha=0.3, which="both")

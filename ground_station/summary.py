@@ -486,6 +486,14 @@ def table(summary: dict) -> str:
             f"clock {ck['requested']}: achieved {ck['achieved_min']:.2f}x at worst, "
             f"{ck['achieved_median']:.2f}x median (simulated s per wall s)"
         )
+    stalls = summary.get("station_stalls") or []
+    if stalls:
+        worst = max(x["ms"] for x in stalls)
+        lines.append(
+            f"station stalled {len(stalls)} time(s) for a heartbeat window or more (worst "
+            f"{worst:.0f} ms): loss checks deferred, nobody lost for it; this machine may not "
+            "fly this swarm in real time (--clock lockstep flies it exactly)"
+        )
     lines.append("completed" if summary["completed"] else f"NOT completed: {summary['failure']}")
     return "\n".join(lines)
 
