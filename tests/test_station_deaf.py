@@ -190,3 +190,36 @@ def test_the_station_reads_the_kernel_arrival_stamp_not_the_read_time():
     finally:
         link.close()
         tx.close()
+
+
+def test_a_window_the_station_cannot_keep_is_warned_before_take_off(mission_design):
+    """A heartbeat window shorter than three control periods plus the station's jitter so far
+    is said before take-off, with the numbers; a window with room is not."""
+    from dataclasses import replace
+
+    from ground_station.coordinator import Coordinator
+    from sitl.launch import free_tcp_port
+    from tiltswarm.zenoh_util import open_session
+
+    m, d = mission_design
+    session = open_session(listen=[f"tcp/127.0.0.1:{free_tcp_port()}"])
+    try:
+        cases = ((10.0, 3, 0.25, True), (10.0, 3, 0.01, False), (50.0, 2, 0.0, True))
+        for rate, missed, late_s, warned in cases:
+            mm = replace(
+                m, swarm=f"w{rate:g}{late_s:g}", heartbeat_rate_hz=rate, missed_heartbeats=missed
+            )
+            c = Coordinator(mm, d, session)
+            try:
+                c.note_lateness(late_s, mm.control_period_s)
+                c._check_window()
+                said = [e["text"] for e in c.events if "heartbeat window" in e["text"]]
+                assert bool(said) is warned, (rate, missed, late_s, said)
+                if warned:
+                    need = 3 * mm.control_period_s + late_s
+                    assert f"{need * 1e3:.0f} ms at least" in said[0], said
+                    assert f"{mm.heartbeat_window_s * 1e3:.0f} ms" in said[0], said
+            finally:
+                c.close()
+    finally:
+        session.close()
