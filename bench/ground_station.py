@@ -1,7 +1,7 @@
 """Ground-station cost and latency in realtime, on real ``tiltswarm sitl`` processes.
 
 For each swarm size N (a ring graph with chords, agent 1 pinned, a circle formation; the
-ground station runs in this process through ``ground_station.up.up``):
+ground station runs in this process through ``ground_station.runtime.up.up``):
 
 * ``latency_ms`` end to end: a vehicle's telemetry timestamp to that vehicle receiving the
   setpoint computed from it (the ground station stamps each setpoint with the telemetry time;
@@ -38,9 +38,9 @@ from tiltswarm.flightlog import read_flight_log
 
 
 def run(n: int, flight_s: float) -> dict:
-    from ground_station import shard as shard_mod
-    from ground_station.station import Stage
-    from ground_station.up import up
+    from ground_station.runtime import shard as shard_mod
+    from ground_station.runtime.station import Stage
+    from ground_station.runtime.up import up
 
     mission = parse_mission(ring_mission(n, flight_s, pinned_for(n)), f"ring{n}")
     cpu = {}

@@ -21,14 +21,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import write_result
-from ground_station.loci import (
+from ground_station.analysis.loci import (
     laplacian_from_adjacency,
     loci,
     pinned_laplacian,
     sigma_star,
 )
-from ground_station.network_sim import Segment, simulate
-from ground_station.paper_case import paper_controller, paper_plant
+from ground_station.analysis.network_sim import Segment, simulate
+from ground_station.analysis.paper_case import paper_controller, paper_plant
 
 
 def random_graph(n: int, seed: int = 1) -> np.ndarray:

@@ -2,16 +2,16 @@
 measured on real processes, against the fixed windows of the stacks this project is compared to.
 
 What is measured (every latency on this process's ``time.monotonic`` clock, failure to the
-moment a real :class:`ground_station.supervisor.Supervisor` declares the agent lost):
+moment a real :class:`ground_station.runtime.supervisor.Supervisor` declares the agent lost):
 
 * **heartbeat, kill -9**: a fresh ``tiltswarm sitl`` process per kill (realtime clock,
-  ``--no-log``), a ground-station :class:`~ground_station.vehicle_link.VehicleLink` to it, its
-  streams set with ``MAV_CMD_SET_MESSAGE_INTERVAL`` as ``Shard._configure`` sets them
+  ``--no-log``), a ground-station :class:`~ground_station.runtime.vehicle_link.VehicleLink` to it,
+  its streams set with ``MAV_CMD_SET_MESSAGE_INTERVAL`` as ``Shard._configure`` sets them
   (HEARTBEAT at the rate, LOCAL_POSITION_NED and ATTITUDE at 50 Hz); the supervisor is built
   from the built-in mission cut down to that one agent with ``[health] heartbeat_rate_hz =
-  RATE, missed_heartbeats = 3`` and is driven as ``ground_station.run.run_realtime`` drives the
-  station: a tick every control period (20 ms) and, in between, the links polled as soon as a
-  datagram arrives and what came in handed over by the real ``Shard.observe`` and the
+  RATE, missed_heartbeats = 3`` and is driven as ``ground_station.runtime.drivers.run_realtime``
+  drives the station: a tick every control period (20 ms) and, in between, the links polled as soon
+  as a datagram arrives and what came in handed over by the real ``Shard.observe`` and the
   coordinator's ``apply_health``, stamped with its arrival time (the supervisor still decides
   only at ticks, as in ``run_realtime``).
   The process is killed (SIGKILL) at a uniformly random phase after a heartbeat arrived.
@@ -41,7 +41,7 @@ moment a real :class:`ground_station.supervisor.Supervisor` declares the agent l
 
 The vehicles sit disarmed on the ground, so the supervisor (:class:`BenchSupervisor`) takes
 their heartbeats with ``mode = OFFBOARD``: only its MAVLink rule (whatever
-``ground_station/supervisor.py`` says at run time - nothing heard for the window, or no
+``ground_station/runtime/supervisor.py`` says at run time - nothing heard for the window, or no
 HEARTBEAT for it; the JSON counts the reasons it gave) or the liveliness token decides. In
 the liveliness case the heartbeat window is 500 s (0.2 Hz, 100 missed) so that only the token
 does.
@@ -79,11 +79,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import read_result, write_result
-from ground_station.coordinator import apply_health
 from ground_station.mission import Mission, default_mission_doc, parse_mission
-from ground_station.shard import Shard, _AgentSeq, health_report
-from ground_station.supervisor import MAV_STATE_ACTIVE, MODE_OFFBOARD, Supervisor
-from ground_station.vehicle_link import VehicleLink
+from ground_station.runtime.coordinator import apply_health
+from ground_station.runtime.shard import Shard, _AgentSeq, health_report
+from ground_station.runtime.supervisor import MAV_STATE_ACTIVE, MODE_OFFBOARD, Supervisor
+from ground_station.runtime.vehicle_link import VehicleLink
 from sitl.launch import free_tcp_port, free_udp_port, sitl_argv
 from tiltswarm.mavlink import mav
 from tiltswarm.swarm_keys import DEFAULT_SWARM, agent_of_key, alive_key
@@ -157,7 +157,7 @@ class Gate:
 
     @classmethod
     def load(cls) -> None:
-        from ground_station.design import design
+        from ground_station.design.gate import design
         from ground_station.mission import default_mission
 
         d = design(default_mission())

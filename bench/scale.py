@@ -11,7 +11,7 @@ scale with (``ratios``).
 Parts (``--parts``, each can run alone; the JSON keeps the other parts' last results, and
 within a part the figures of sizes not measured this time):
 
-* ``gs``: the ground station in this process (``ground_station.up.up``, realtime, 50 Hz;
+* ``gs``: the ground station in this process (``ground_station.runtime.up.up``, realtime, 50 Hz;
   ``ground_station.generate.ring_mission``, ``pinned_for(n)`` pinned) flying N real ``tiltswarm
   sitl`` processes. CPU of this process (getrusage: every thread, zenoh's included) per wall
   second of formation flight, per agent, % of one core (target <= 1 %); the worst vehicle's
@@ -233,7 +233,7 @@ def setpoint_stats(log_dir: Path, sysids, skip_s: float = 1.0) -> dict:
 def realtime_run(n: int, flight_s: float) -> dict:
     """Fly the ring mission of ``n`` agents in realtime, the station in this process."""
     from ground_station.mission import parse_mission
-    from ground_station.up import up
+    from ground_station.runtime.up import up
 
     mission = parse_mission(ring_mission(n, flight_s, pinned_for(n)), f"ring{n}")
     watch = _Watch()
@@ -362,7 +362,7 @@ def part_realtime(counts, flight_s, ref, cache) -> dict:
 # ---------------------------------------------------------------- one vehicle
 def part_vehicle(window_s: float, ref) -> dict:
     from bench.sitl_swarm import Swarm
-    from ground_station.supervisor import MODE_OFFBOARD
+    from ground_station.runtime.supervisor import MODE_OFFBOARD
     from tiltswarm.mavlink import mav
 
     rate_hz, hb_rate_hz = 50.0, 10.0

@@ -4,7 +4,7 @@ A generated ring of N agents (``ground_station.generate.ring_mission``) is "flow
 ``--flight`` simulated seconds at its 50 Hz control rate without vehicles: every control period
 each agent's formation record goes through the coordinator's log path (``/gs/agent<N>`` JSON,
 the reference) - the reference cost, measured in the same run - and, in the second pass, the
-scene recorder too (``ground_station.scene``: tf, scene, slots, reference, fixes at 10 Hz),
+scene recorder too (``ground_station.view.scene``: tf, scene, slots, reference, fixes at 10 Hz),
 into an MCAP file and, in the third pass, also to a live Foxglove server with one viewer
 subscribed to every channel (a protocol client in another process, reading as fast as it can;
 the CPU counted is this process's: the writer, the recorder and the SDK's server threads).
@@ -34,8 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._common import write_result
 from ground_station.generate import ring_mission
 from ground_station.mission import parse_mission
-from ground_station.scene import SceneRecorder, scene_topics
-from ground_station.station import gs_topics
+from ground_station.runtime.station import gs_topics
+from ground_station.view.scene import SceneRecorder, scene_topics
 from tiltswarm.flightlog import FlightLogWriter
 
 
@@ -95,7 +95,7 @@ def one_pass(m, flight_s: float, scene: bool, live: bool, folder: Path) -> dict:
     server = stop = viewer = None
     got = multiprocessing.Value("l", 0)
     if live:
-        from ground_station.live import LiveServer
+        from ground_station.view.live import LiveServer
 
         server = LiveServer(0)
         stop = multiprocessing.Event()

@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._common import cpu_s as _cpu_s
 from bench._common import rss_mb as _rss_mb
 from bench._common import write_result
-from ground_station.vehicle_link import VehicleLink
+from ground_station.runtime.vehicle_link import VehicleLink
 from sitl.launch import free_udp_port, sitl_argv
 from tiltswarm.flightlog import read_flight_log
 from tiltswarm.mavlink import mav

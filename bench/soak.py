@@ -58,8 +58,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import write_result
 from ground_station.generate import pinned_for, ring_mission
-from ground_station.run import STALL_PERIODS
-from ground_station.up import VEHICLE_NICE
+from ground_station.runtime.drivers import STALL_PERIODS
+from ground_station.runtime.up import VEHICLE_NICE
 from sitl.launch import tiltswarm_argv
 
 WINDOW_S = 0.3  # 10 Hz heartbeats, 3 missed
@@ -389,7 +389,7 @@ def main(argv=None) -> int:
 
 
 def run(args, faults: list[Fault], duration: float, log: Path, tmp: Path) -> int:
-    from ground_station.report import build_report, read_logs
+    from ground_station.view.report import build_report, read_logs
 
     print(
         f"soak: {args.agents} agents, {args.minutes:g} min, seed {args.seed}: {len(faults)} faults"

@@ -20,15 +20,80 @@ from tiltswarm.usage import CliError, usage
 
 
 def _cmd_robustness(args: argparse.Namespace) -> int:
-    from ground_station.robustness import main_cli
+    from ground_station.design.robustness import run
 
-    return main_cli(_load_mission(args.mission), args.out, args.cases, not args.no_figures)
+    only = None if args.cases is None else [c for c in args.cases.split(",") if c]
+    doc = run(_load_mission(args.mission), args.out, only, not args.no_figures)
+    bad = [r["name"] for r in doc["cases"] if not r["as_expected"]]
+    print(f"wrote {Path(args.out) / 'robustness.json'}")
+    if bad:
+        print(f"not as expected: {', '.join(bad)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_predict(args: argparse.Namespace) -> int:
+    import json
+
+    from ground_station.design.predict import (
+        compare,
+        lag_model_path,
+        predict_phases,
+        summary_losses,
+        table_lines,
+    )
+    from ground_station.summary import SETTLE_TOLERANCE_M
+
+    try:
+        summary = json.loads(Path(args.summary).read_text())
+    except (OSError, ValueError) as exc:
+        raise CliError(f"summary {args.summary}: {exc}") from None
+    mission = _load_mission(args.mission)
+    sigma = args.sigma if args.sigma is not None else summary.get("design", {}).get("sigma")
+    if sigma is None:
+        raise CliError(f"summary {args.summary} has no design sigma: give --sigma")
+    model = args.model or lag_model_path()
+    pred = predict_phases(
+        mission, model, sigma, losses=summary_losses(summary), clip=not args.no_clip
+    )
+    rows = compare(summary, pred)
+    print(f"model {model}, sigma {sigma:.4g}, band {SETTLE_TOLERANCE_M * 100:g} cm")
+    print("\n".join(table_lines(rows)))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"model": str(model), "rows": rows}, indent=1))
+    return 0 if all(r["within"] for r in rows) else 1
+
+
+def _cmd_lag_model(args: argparse.Namespace) -> int:
+    from ground_station.design.pooled_fit import lag_model_toml
+
+    text = lag_model_toml(args.run, args.prior, args.source)
+    header = (
+        "# The SITL vehicle's closed loop u -> y with the loop's lag (third order, NI):\n"
+        "#   tiltswarm up --clock lockstep --log RUN\n"
+        f"#   tiltswarm lag-model RUN --prior {args.prior} --out {args.out}\n"
+        "# (docs/identification.md, 'A model that predicts the flight')\n"
+    )
+    Path(args.out).write_text(header + text)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_layout(args: argparse.Namespace) -> int:
+    from ground_station.view.layout import DEFAULT_AGENTS, LAYOUT_FILE, write_layout
+
+    n = args.agents or len(DEFAULT_AGENTS)
+    if n < 1:
+        raise CliError(f"--agents must be at least 1, got {n}")
+    out = write_layout(args.out or LAYOUT_FILE, range(1, n + 1))
+    print(f"wrote {out} ({n} agents)")
+    return 0
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
     import json
 
-    from ground_station.paper_case import reproduce
+    from ground_station.analysis.paper_figures import reproduce
 
     doc = reproduce(args.out)
     if args.json is not None:
@@ -65,8 +130,8 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 
 
 def _cmd_excite(args: argparse.Namespace) -> int:
-    from ground_station.excite import fly, start_sitl
-    from ground_station.vehicle_link import VehicleLink
+    from ground_station.runtime.excite import fly, start_sitl
+    from ground_station.runtime.vehicle_link import VehicleLink
     from identification.excite import ExcitationPlan, amplitude_from_text
 
     try:
@@ -206,7 +271,7 @@ def _link_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _foxglove_arg(p: argparse.ArgumentParser) -> None:
-    from ground_station.live import DEFAULT_PORT
+    from ground_station.view.live import DEFAULT_PORT
 
     p.add_argument(
         "--foxglove",
@@ -222,7 +287,7 @@ def _foxglove_arg(p: argparse.ArgumentParser) -> None:
 def _foxglove_port(args: argparse.Namespace) -> int | None:
     """``--foxglove``'s port; ``--foxglove MISSION.toml`` (the optional port took the mission
     file) is the default port and that mission."""
-    from ground_station.live import DEFAULT_PORT
+    from ground_station.view.live import DEFAULT_PORT
 
     v = args.foxglove
     if v is None or isinstance(v, int):
@@ -243,7 +308,7 @@ def _zenoh_auth(args: argparse.Namespace):
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
-    from ground_station.up import up
+    from ground_station.runtime.up import up
     from sitl.process import parse_clock
 
     foxglove = _foxglove_port(args)
@@ -251,8 +316,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
     auth = _zenoh_auth(args)
     mission = _load_mission(args.mission, args.link)
     key = signing_key(args)
-    from ground_station.progress import Progress
-    from ground_station.up import LOG_FIGURES, split_agents
+    from ground_station.runtime.up import LOG_FIGURES, split_agents
+    from ground_station.view.progress import Progress
 
     if args.gs_processes is not None:
         try:
@@ -295,13 +360,13 @@ def _cmd_gs(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from ground_station.coordinator import Coordinator, CoordinatorError, remote_kill
-    from ground_station.design import design
-    from ground_station.progress import Progress
-    from ground_station.run import run_lockstep, run_realtime
-    from ground_station.shard import Shard, ShardLink
+    from ground_station.design.gate import design
+    from ground_station.runtime.coordinator import Coordinator, CoordinatorError, remote_kill
+    from ground_station.runtime.drivers import run_lockstep, run_realtime
+    from ground_station.runtime.shard import Shard, ShardLink
+    from ground_station.runtime.up import preflight, start_live
     from ground_station.summary import station_clock, summarize, table, write_json
-    from ground_station.up import preflight, start_live
+    from ground_station.view.progress import Progress
     from sitl.process import parse_clock
     from tiltswarm.clock_rate import clock_warning
     from tiltswarm.swarm_keys import check_name
@@ -400,8 +465,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from ground_station.live import LiveServer
-    from ground_station.replay import log_files, replay
+    from ground_station.view.live import LiveServer
+    from ground_station.view.replay import log_files, replay
 
     files = log_files(args.logdir)
     server = LiveServer(args.foxglove, name=f"tiltswarm replay: {Path(args.logdir).name}")
@@ -439,7 +504,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     import math
     from dataclasses import replace
 
-    from ground_station.design import design
+    from ground_station.design.gate import design
     from ground_station.mission import load_mission
     from ground_station.summary import clean
 
@@ -481,7 +546,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from ground_station.report import ReportError, report
+    from ground_station.view.report import ReportError, report
 
     mission = None
     if args.mission is not None:
@@ -607,6 +672,43 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rb.add_argument("--no-figures", action="store_true", help="write no PNG figures")
     rb.set_defaults(func=_cmd_robustness)
+    pr = sub.add_parser(
+        "predict",
+        help="a run's phases, flown against the sampled loop's prediction",
+        description="Settling, RMS and peak error of each phase of a run (its --summary-json), "
+        "beside the linear sampled loop's prediction with the lag model (docs/identification.md"
+        ", 'A model that predicts the flight'); exit 1 when a phase is outside the band.",
+    )
+    pr.add_argument("summary", metavar="SUMMARY.json", help="a run's --summary-json")
+    pr.add_argument("--mission", help="the mission flown (default: the built-in mission)")
+    pr.add_argument(
+        "--model", help="MODEL.toml to predict with (default: ground_station/sitl_model_lag.toml)"
+    )
+    pr.add_argument("--sigma", type=float, help="default: the design's (the one flown)")
+    pr.add_argument("--no-clip", action="store_true", help="leave max_increment out")
+    pr.add_argument("--json", help="write the comparison here")
+    pr.set_defaults(func=_cmd_predict)
+    lm = sub.add_parser(
+        "lag-model",
+        help="a third-order NI lag model from a formation flight's gs.mcap",
+        description="Fit every translational channel's closed loop with its lag, pooled over "
+        "the agents of a formation flight (tiltswarm up --log RUN), the attitude channels "
+        "from the prior (docs/identification.md).",
+    )
+    lm.add_argument("run", metavar="RUN", help="run folder (tiltswarm up --log RUN)")
+    lm.add_argument("--prior", required=True, help="MODEL.toml: attitude channels, start")
+    lm.add_argument("--out", required=True, help="the MODEL.toml to write")
+    lm.add_argument("--source", help="what to record as the source")
+    lm.set_defaults(func=_cmd_lag_model)
+    ly = sub.add_parser(
+        "layout",
+        help="write the ready-made Foxglove layout (docs/viewing.md)",
+        description="The Foxglove layout for agents 1..N: the committed "
+        "docs/foxglove/tiltswarm-layout.json is N = 6.",
+    )
+    ly.add_argument("--agents", type=int, metavar="N", help="agents 1..N (default 6)")
+    ly.add_argument("--out", metavar="FILE", help="default: docs/foxglove/tiltswarm-layout.json")
+    ly.set_defaults(func=_cmd_layout)
     add_sitl_parser(sub)
 
     upp = sub.add_parser(
@@ -681,7 +783,7 @@ def build_parser() -> argparse.ArgumentParser:
         "stopped.",
     )
     rpl.add_argument("logdir", metavar="LOGDIR", help="a run's log folder, or one MCAP file")
-    from ground_station.live import DEFAULT_PORT
+    from ground_station.view.live import DEFAULT_PORT
 
     rpl.add_argument(
         "--foxglove",

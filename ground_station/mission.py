@@ -36,7 +36,7 @@ Layout::
                  # latency, jitter, reorder, blackouts; [links.agent.N]; [[links.partition]])
     [[uncertainty]]  agents = [1, 2] | "all";  channels = ["x", ...] | "all"
                  kind = "input" | "output" | "additive";  num = [1.0];  den = [1.0, 1.0, 1.0]
-                 # delta(s) applied on board (ground_station/uncertainty.py); the design
+                 # delta(s) applied on board (ground_station/analysis/uncertainty.py); the design
                  # checks the perturbed loop
     [wind]       steady_ned_m_s = [n, e, d];  gust_m_s = 0;  gust_interval_s = 10
                  gust_duration_s = 2;  turbulence = "none" | "dryden";  turbulence_m_s = 0
@@ -56,9 +56,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ground_station.loci import GraphError, laplacian_from_adjacency, pinned_laplacian
-from ground_station.uncertainty import Uncertainty, UncertaintyError, parse_uncertainty
+from ground_station.analysis.loci import GraphError, laplacian_from_adjacency, pinned_laplacian
+from ground_station.analysis.reconfigure import respaced_offsets
+from ground_station.analysis.uncertainty import Uncertainty, UncertaintyError, parse_uncertainty
 from tiltswarm.impair import LinkPlan, LinkSpecError
+from tiltswarm.swarm_keys import Topology
 
 NO_IMPAIRMENT = LinkPlan()
 
@@ -628,7 +630,7 @@ def default_mission_doc() -> dict:
     formation law brings them in. Controller: the SPR lag k(s) = (s + 3) / (s + 1) on every
     channel, sigma from the SITL model (docs/formation.md).
     """
-    from ground_station.paper_case import GAMMA_M, L_PAPER, offsets
+    from ground_station.analysis.paper_case import GAMMA_M, L_PAPER, offsets
 
     n = L_PAPER.shape[0]
     edges = [[i + 1, j + 1, 1.0] for i in range(n) for j in range(i + 1, n) if L_PAPER[i, j] < 0]
@@ -773,3 +775,15 @@ def mission_hash(m: Mission) -> str:
     for a in doc["agents"]:
         del a["mavlink"]
     return hashlib.sha256(orjson.dumps(doc, option=orjson.OPT_SORT_KEYS)).hexdigest()[:12]
+
+
+def offsets_for(mission: Mission, t_s: float, topology: Topology) -> dict[int, tuple[float, ...]]:
+    """Formation offsets at mission time ``t_s`` for the agents the topology flies (sigma > 0):
+    the mission's own offsets when every agent flies, else re-spaced (reconfigure module)."""
+    template = mission.offsets_at(t_s)
+    flying = [a for a in topology.agents if topology.sigma.get(a, 0.0) > 0]
+    if len(flying) == len(mission.sysids) or not flying:
+        return dict(template)
+    out = dict(template)
+    out.update(respaced_offsets(flying, template))
+    return out

@@ -15,7 +15,7 @@ A loss was *lost* at the first fault injected on that agent since its previous l
 injected before the detection), else when the agent was last heard; ``detect_latency_s`` runs
 from there to the supervisor's decision. The computation works on plain records
 (:func:`formation_summary`): the live summary feeds it from the station, ``tiltswarm report``
-(:mod:`ground_station.report`) from the logs, so both give the same numbers.
+(:mod:`ground_station.view.report`) from the logs, so both give the same numbers.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def attitude_error(y, slot) -> tuple[float, float, float]:
 
 # ---------------------------------------------------------------- the one implementation
 # over plain records (mission time, seconds): the live summary feeds it from the station, the
-# after-the-fact report (ground_station/report.py) from the logs.
+# after-the-fact report (ground_station/view/report.py) from the logs.
 
 
 #: Losses (or rejoins) detected this close together [s of mission time] are one event: one
@@ -514,3 +514,18 @@ def clean(x):
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
+
+
+def agent_records(gs) -> dict[int, list[dict]]:
+    """``/gs/agent<i>`` records of a ground-station log (a :class:`tiltswarm.flightlog.FlightLog`)
+    by agent, in time order."""
+    out: dict[int, list[dict]] = {}
+    for m in gs.messages:
+        if m.topic.startswith("/gs/agent"):
+            try:
+                a = int(m.topic[len("/gs/agent") :])
+            except ValueError:
+                continue
+            if m.data.get("t_mission_s") is not None:
+                out.setdefault(a, []).append(m.data)
+    return dict(sorted(out.items()))

@@ -2,7 +2,7 @@
 
 Pure: consumes the plan's settings and a time since the excitation began, publishes the six
 setpoint offsets (:meth:`ExcitationPlan.offsets`). Flying it is the ground station's job
-(:mod:`ground_station.excite`, ``tiltswarm excite``); fitting its log is
+(:mod:`ground_station.runtime.excite`, ``tiltswarm excite``); fitting its log is
 :mod:`identification.from_log`'s.
 
 The flight: take off to ``hover_m``, hold, then excite the six closed-loop channels one after

@@ -8,7 +8,7 @@ import subprocess
 from collections.abc import Callable
 from pathlib import Path
 
-from ground_station.vehicle_link import VehicleLink
+from ground_station.runtime.vehicle_link import VehicleLink
 from onboard.commander import FlightMode
 from sitl.launch import free_udp_port, tiltswarm_argv
 from tiltswarm.lockstep import VehicleClock

@@ -9,7 +9,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from ground_station.vehicle_link import VehicleLink
+from ground_station.runtime.vehicle_link import VehicleLink
 from sitl.launch import free_tcp_port, free_udp_port, sitl_argv, tiltswarm_argv
 
 __all__ = ["Sitl", "free_tcp_port", "free_udp_port", "tiltswarm_cmd", "wait_until"]

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import tomli_w
 
-from ground_station.vehicle_link import VehicleLink
+from ground_station.runtime.vehicle_link import VehicleLink
 from sitl.launch import free_tcp_port, free_udp_port, sitl_argv, tiltswarm_argv
 from tiltswarm.mavlink import mav
 

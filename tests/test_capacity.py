@@ -1,4 +1,4 @@
-"""Pre-flight capacity checks (ground_station/capacity.py): CPU, open files, memory - pure
+"""Pre-flight capacity checks (ground_station/runtime/capacity.py): CPU, open files, memory - pure
 functions, no processes - and ``tiltswarm up`` refusing to start under too low a file limit."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ import subprocess
 
 import pytest
 
-from ground_station import capacity as cap
-from ground_station.capacity import CapacityError
+from ground_station.runtime import capacity as cap
+from ground_station.runtime.capacity import CapacityError
 
 
 # ------------------------------------------------------------------------------------ CPU

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pytest
 
-from ground_station.figures import mission_figures
-from ground_station.station import gs_topics
+from ground_station.runtime.station import gs_topics
+from ground_station.runtime.up import fresh_log_dir
 from ground_station.summary import formation_summary
-from ground_station.up import fresh_log_dir
+from ground_station.view.figures import mission_figures
 from tests.conftest import phase, settled, up_cmd
 from tests.sitl_helpers import tiltswarm_cmd
 from tiltswarm.clock_rate import RateMeter, clock_summary, clock_warning

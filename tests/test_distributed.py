@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from ground_station.mission import default_mission
-from ground_station.up import up
+from ground_station.runtime.up import up
 from tests.sitl_helpers import Sitl, free_tcp_port, free_udp_port, tiltswarm_cmd
 from tiltswarm.flightlog import log_difference, read_flight_log
 
@@ -243,7 +243,7 @@ def test_a_shard_without_its_coordinator_keeps_its_vehicle_on_the_ground(tmp_pat
 
 
 def test_the_default_split_fits_the_machine():
-    from ground_station.up import default_gs_processes, split_agents
+    from ground_station.runtime.up import default_gs_processes, split_agents
 
     assert default_gs_processes(6, cores=2) == 1
     assert default_gs_processes(100, cores=2) == 1  # two cores: one process is faster

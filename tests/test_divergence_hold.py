@@ -1,6 +1,6 @@
-"""The supervisor's divergence watch (ground_station/supervisor.py): the detector on synthetic
-error series (fast), the supervisor's decision, and - slow, real processes under lockstep - the
-built-in mission flown at 3 x sigma* with ``law.force``: the supervisor sees the formation
+"""The supervisor's divergence watch (ground_station/runtime/supervisor.py): the detector on
+synthetic error series (fast), the supervisor's decision, and - slow, real processes under lockstep
+- the built-in mission flown at 3 x sigma* with ``law.force``: the supervisor sees the formation
 diverge, holds every vehicle, lands them, and the summary says ``diverged``."""
 
 import json
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ground_station.mission import default_mission, default_mission_doc, parse_mission
-from ground_station.supervisor import (
+from ground_station.runtime.supervisor import (
     MODE_OFFBOARD,
     SWING_M,
     SWINGS,
@@ -184,7 +184,7 @@ def test_forced_sigma_above_sigma_star_is_held_and_landed(tmp_path):
     touchdown is a landing (under 1 m/s), and each ends disarmed on the ground."""
     import tomli_w
 
-    from ground_station.design import design
+    from ground_station.design.gate import design
 
     sigma_star = design(default_mission()).sigma_star
     doc = default_mission_doc()

@@ -14,7 +14,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from ground_station.figures import (
+from ground_station.runtime.station import gs_topics
+from ground_station.view.figures import (
     SPREAD_ABOVE,
     mission_figures,
     response_figure,
@@ -23,8 +24,7 @@ from ground_station.figures import (
     timeline_figure,
     trajectory_figure,
 )
-from ground_station.report import report
-from ground_station.station import gs_topics
+from ground_station.view.report import report
 from tiltswarm.flightlog import FlightLogWriter
 
 DT = 0.02  # control period [s]

@@ -4,9 +4,9 @@ import control
 import numpy as np
 import pytest
 
-from ground_station.formation_law import DiscreteController, FormationNode
-from ground_station.loci import laplacian_from_adjacency, pinned_laplacian
-from ground_station.network_sim import Segment, simulate
+from ground_station.analysis.formation_law import DiscreteController, FormationNode
+from ground_station.analysis.loci import laplacian_from_adjacency, pinned_laplacian
+from ground_station.analysis.network_sim import Segment, simulate
 from tiltswarm.lti import diagonal_tf
 from tiltswarm.swarm_keys import (
     AgentOutput,

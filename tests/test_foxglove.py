@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from ground_station.mission import default_mission, load_mission
-from ground_station.scene import SceneRecorder, scene_topics
+from ground_station.view.scene import SceneRecorder, scene_topics
 from tests.foxglove_client import SUBPROTOCOL, FoxgloveClient
 from tests.sitl_helpers import tiltswarm_cmd
 from tiltswarm.flightlog import FlightLogWriter, read_flight_log
@@ -341,8 +341,8 @@ def test_replay_streams_a_recorded_run(default_up_run):
 def test_replay_of_a_damaged_log_streams_what_is_readable(tmp_path):
     """A log cut short mid-chunk and a file of garbage: the readable part streams, and the
     replay says where each file stopped."""
-    from ground_station.live import LiveServer
-    from ground_station.replay import replay
+    from ground_station.view.live import LiveServer
+    from ground_station.view.replay import replay
 
     m = default_mission()
     good = tmp_path / "whole.mcap"
@@ -424,7 +424,7 @@ def test_a_stalled_viewer_is_dropped_for_never_waited_for():
     """A viewer subscribed and not reading: the server queues a backlog for it and drops the
     rest; the writer goes on (5,000 messages of 10 kB, beyond any queue and socket buffer),
     and the viewer, reading again, gets the backlog and then the new messages."""
-    from ground_station.live import BACKLOG, LiveServer
+    from ground_station.view.live import BACKLOG, LiveServer
 
     server = LiveServer(0)
     viewer = None
@@ -479,7 +479,7 @@ def test_frames_and_rotor_discs_point_where_the_airframe_does():
     """The scene's geometry against the project's rotation and airframe code: ``map`` -> ``ned``
     takes north-east-down to east-north-up; a body pose is the attitude's quaternion; each
     propeller disc's axis is its rotor's thrust axis at its tilt (eq. 5), reversed."""
-    from ground_station.scene import GEOMETRY
+    from ground_station.view.scene import GEOMETRY
     from tiltswarm import viewer
     from tiltswarm.airframe import THRUST_AXIS_UNTILTED
     from tiltswarm.rotation import body_to_ned, quat_from_euler
@@ -522,8 +522,8 @@ def test_gs_serves_the_view_only_where_the_coordinator_runs():
 def test_without_a_log_the_scene_goes_to_the_server_alone():
     """``tiltswarm gs --coordinator --foxglove`` without ``--log``: the coordinator's topics go
     to the live server through a writer with no file (LiveLog)."""
-    from ground_station.live import LiveLog, LiveServer
-    from ground_station.station import gs_topics
+    from ground_station.runtime.station import gs_topics
+    from ground_station.view.live import LiveLog, LiveServer
 
     m = default_mission()
     server = LiveServer(0)

@@ -18,8 +18,8 @@ from pymavlink import mavutil
 
 from ground_station.generate import pinned_for, ring_mission
 from ground_station.mission import parse_mission
-from ground_station.up import mavlink_lines
-from ground_station.vehicle_link import VehicleLink
+from ground_station.runtime.up import mavlink_lines
+from ground_station.runtime.vehicle_link import VehicleLink
 from sitl.launch import gcs_url, sitl_argv
 from tests.conftest import up_out
 from tests.sitl_helpers import Sitl, free_udp_port, tiltswarm_cmd, wait_until

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from ground_station.design import builtin_model_path
+from ground_station.design.gate import builtin_model_path
 from sitl.launch import free_udp_port
 from tests.sitl_helpers import tiltswarm_cmd
 

@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from ground_station.report import build_report, read_logs
+from ground_station.view.report import build_report, read_logs
 from onboard.commander import FlightMode
 from onboard.params import vehicle_params
 from tests.swarm_harness import ALT_M, SLOTS, Swarm, stderr_ok

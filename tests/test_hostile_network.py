@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from ground_station.mission import default_mission, load_mission
-from ground_station.report import build_report, read_logs
+from ground_station.view.report import build_report, read_logs
 from tests.conftest import phase, settled, up_out
 from tiltswarm.flightlog import log_difference, read_flight_log
 

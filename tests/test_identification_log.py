@@ -114,7 +114,7 @@ def test_a_log_that_moves_every_channel_from_the_start_gives_models(logs, tmp_pa
 
 @pytest.mark.slow  # several identifications of a whole log: seconds each
 def test_unexcited_channels_come_from_the_prior_and_are_compared(logs, tmp_path):
-    from ground_station.design import builtin_model_path, load_model
+    from ground_station.design.gate import builtin_model_path, load_model
 
     model, summary = tmp_path / "MODEL.toml", tmp_path / "m.json"
     prior = builtin_model_path()

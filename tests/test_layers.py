@@ -7,6 +7,12 @@ command line (:mod:`ground_station.cli`, run through ``python -m tiltswarm`` as 
 top of all of them and nothing imports it. The ground station takes from identification what
 identification is for - the NI classification, fitting a log, the excitation plan - and no LTI
 helper: those have one home below both (:mod:`tiltswarm.lti`).
+
+Inside the ground station, by role, from the bottom up (:data:`GS_LAYERS`): the mathematics
+(``analysis/``), the mission model (``mission``, ``generate``, ``summary``), the design
+(``design/``), what people look at (``view/``), the station that flies (``runtime/``: it shows
+itself live, so it stands on the view), and the command line. A module imports only its own
+layer and those below; and no group of modules imports itself round in a circle.
 """
 
 import ast
@@ -89,3 +95,109 @@ def test_nothing_imports_the_command_line(package):
         if m == "ground_station.cli"
     ]
     assert not wrong, wrong
+
+
+#: The ground station's layers, bottom first: a module's layer is its sub-package, or for a
+#: module at the package's root, the name given here.
+GS_LAYERS = ("analysis", "model", "design", "view", "runtime", "cli")
+GS_ROOT_LAYER = {"mission": "model", "generate": "model", "summary": "model", "cli": "cli"}
+
+
+def gs_module(path: Path) -> str:
+    return ".".join(path.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+
+
+def gs_layer(module: str) -> str | None:
+    """The layer of ``ground_station.X...`` (None: the package itself)."""
+    parts = module.split(".")
+    if len(parts) < 2:
+        return None
+    return parts[1] if parts[1] in GS_LAYERS else GS_ROOT_LAYER[parts[1]]
+
+
+def gs_edges(root: Path = ROOT) -> dict[str, set[str]]:
+    """Module -> the ground-station modules it imports (packages resolved to their modules)."""
+    known = {gs_module(p) for p in modules("ground_station")}
+    out: dict[str, set[str]] = {}
+    for path in modules("ground_station"):
+        here = gs_module(path)
+        deps = set()
+        for m, names in imports(path):
+            if not m.startswith("ground_station"):
+                continue
+            # ``from ground_station.view import live``: the module is the package plus the name
+            deps |= {f"{m}.{n}" for n in names if f"{m}.{n}" in known} or {m}
+        out[here] = {d for d in deps if d != here and d != "ground_station"}
+    return out
+
+
+def upward(edges: dict[str, set[str]]) -> list[str]:
+    rank = {name: k for k, name in enumerate(GS_LAYERS)}
+    wrong = []
+    for mod, deps in sorted(edges.items()):
+        lm = gs_layer(mod)
+        for d in sorted(deps):
+            ld = gs_layer(d)
+            if lm is not None and ld is not None and rank[ld] > rank[lm]:
+                wrong.append(f"{mod} ({lm}) imports {d} ({ld})")
+    return wrong
+
+
+def cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected groups of more than one module (Tarjan)."""
+    index, low, stack, on, found = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in edges.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                group.append(w)
+                if w == v:
+                    break
+            if len(group) > 1:
+                found.append(sorted(group))
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_every_ground_station_module_has_a_layer():
+    for path in modules("ground_station"):
+        mod = gs_module(path)
+        assert mod == "ground_station" or gs_layer(mod) in GS_LAYERS, mod
+
+
+def test_ground_station_roles_import_only_below_them():
+    wrong = upward(gs_edges())
+    assert not wrong, "\n".join(wrong)
+
+
+def test_no_import_cycle_in_the_ground_station():
+    assert cycles(gs_edges()) == []
+
+
+def test_a_planted_upward_import_is_caught():
+    """The rule reads function-level imports too: a design module reaching into the runtime,
+    inside a function, is a breach, and a view module imported back from the analysis closes a
+    circle."""
+    edges = gs_edges()
+    planted = {k: set(v) for k, v in edges.items()}
+    planted["ground_station.design.gate"].add("ground_station.runtime.shard")
+    assert upward(planted) == [
+        "ground_station.design.gate (design) imports ground_station.runtime.shard (runtime)"
+    ]
+    ring = {"a.x": {"a.y"}, "a.y": {"a.z"}, "a.z": {"a.x"}, "a.w": {"a.x"}}
+    assert cycles(ring) == [["a.x", "a.y", "a.z"]]

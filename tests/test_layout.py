@@ -1,5 +1,5 @@
-"""The ready-made Foxglove layout (ground_station/layout.py, docs/viewing.md): the committed file
-is what the code builds, names only topics the ground station writes, and is a layout file the
+"""The ready-made Foxglove layout (ground_station/view/layout.py, docs/viewing.md): the committed
+file is what the code builds, names only topics the ground station writes, and is a layout file the
 Foxglove app and Lichtblick import."""
 
 from __future__ import annotations
@@ -8,10 +8,16 @@ import json
 
 import pytest
 
-from ground_station.layout import DEFAULT_AGENTS, LAYOUT_FILE, layout, layout_text, layout_topics
 from ground_station.mission import default_mission
-from ground_station.scene import scene_topics
-from ground_station.station import gs_topics
+from ground_station.runtime.station import gs_topics
+from ground_station.view.layout import (
+    DEFAULT_AGENTS,
+    LAYOUT_FILE,
+    layout,
+    layout_text,
+    layout_topics,
+)
+from ground_station.view.scene import scene_topics
 
 
 def gs_written(agents) -> set[str]:
@@ -28,7 +34,7 @@ def panel_ids(node) -> list[str]:
 def test_committed_file_is_what_the_code_builds():
     assert tuple(default_mission().sysids) == DEFAULT_AGENTS
     assert LAYOUT_FILE.read_text() == layout_text(list(range(1, 7))), (
-        "docs/foxglove/tiltswarm-layout.json is stale: python3 -m ground_station.layout"
+        "docs/foxglove/tiltswarm-layout.json is stale: tiltswarm layout"
     )
 
 

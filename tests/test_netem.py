@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 
 from ground_station.mission import default_mission
-from ground_station.supervisor import HEARTBEAT_WINDOWS
-from ground_station.vehicle_link import Ack, VehicleLink
+from ground_station.runtime.supervisor import HEARTBEAT_WINDOWS
+from ground_station.runtime.vehicle_link import Ack, VehicleLink
 from onboard.commander import FlightMode
 from sitl import netns
 from sitl.launch import sitl_argv

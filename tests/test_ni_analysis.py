@@ -7,7 +7,7 @@ import control
 import numpy as np
 import pytest
 
-from ground_station.loci import (
+from ground_station.analysis.loci import (
     GraphError,
     closed_loop_stable,
     in_u_class,
@@ -18,8 +18,8 @@ from ground_station.loci import (
     pinned_laplacian,
     sigma_star,
 )
-from ground_station.network_sim import Segment, simulate
-from ground_station.paper_case import (
+from ground_station.analysis.network_sim import Segment, simulate
+from ground_station.analysis.paper_case import (
     G_PAPER,
     L_PAPER,
     paper_controller,

@@ -1,4 +1,5 @@
-"""The flight the model predicts (ground_station/predict.py) against the flight the SITL flies.
+"""The flight the model predicts (ground_station/design/predict.py) against the flight the SITL
+flies.
 
 Pure tests: the prediction of the built-in mission, the lag model's NI property, the
 comparison. The slow test flies the built-in mission once under lockstep (the shared
@@ -10,15 +11,15 @@ import control
 import numpy as np
 import pytest
 
-from ground_station.mission import CHANNELS, default_mission, default_mission_doc, parse_mission
-from ground_station.network_sim import simulate_sampled
-from ground_station.predict import (
+from ground_station.design.predict import (
     TOLERANCE,
     compare,
     lag_model_path,
     predict_phases,
     summary_losses,
 )
+from ground_station.design.sampled import simulate_sampled
+from ground_station.mission import CHANNELS, default_mission, default_mission_doc, parse_mission
 from identification.ni_properties import classify
 
 FLOWN_SIGMA = 0.984  # the built-in design's sigma (sitl_model.toml, gain margin 2)
@@ -49,7 +50,7 @@ def test_the_clip_slows_the_large_step():
 def test_the_model_file_sets_the_loop_delay():
     """The lag model's ``delay_s = 0`` (its lag is in the model) replaces the design's loop
     delay; the design's model, which carries none, keeps the design's ``delay_steps``."""
-    from ground_station.design import design
+    from ground_station.design.gate import design
 
     m = default_mission()
     assert simulate_sampled(m, FLOWN_SIGMA, model=lag_model_path(), end_s=0.1).delay_steps == 0
@@ -139,7 +140,7 @@ def test_the_lag_model_predicts_the_lockstep_flight(default_up_run):
     differ). Asserted with a margin: settle within 35 %, peak within 10 %, RMS within a factor
     3, and the worst settling error of the lag model below that of the second-order model with
     the design's delay (37 % on the diamond)."""
-    from ground_station.design import builtin_model_path
+    from ground_station.design.gate import builtin_model_path
 
     summary, _ = default_up_run
     sigma = summary["design"]["sigma"]

@@ -6,9 +6,9 @@ import control
 import numpy as np
 import pytest
 
-from ground_station.loci import closed_loop_stable, pinned_laplacian
-from ground_station.paper_case import L_PAPER
-from ground_station.reconfigure import components, laplacian_of, reconfigure
+from ground_station.analysis.loci import closed_loop_stable, pinned_laplacian
+from ground_station.analysis.paper_case import L_PAPER
+from ground_station.analysis.reconfigure import components, laplacian_of, reconfigure
 from tiltswarm.lti import diagonal_tf
 
 AGENTS = [1, 2, 3, 4, 5, 6]

@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 from ground_station.cli import main
-from ground_station.report import TOUCHDOWN_WINDOW_S, read_logs, report
-from ground_station.station import gs_topics
+from ground_station.runtime.station import gs_topics
 from ground_station.summary import formation_summary, loss_table
+from ground_station.view.report import TOUCHDOWN_WINDOW_S, read_logs, report
 from tests.sitl_helpers import tiltswarm_cmd
 from tiltswarm.flightlog import VEHICLE_TOPICS, FlightLogWriter, read_flight_log
 

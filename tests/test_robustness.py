@@ -14,8 +14,7 @@ import subprocess
 
 import pytest
 
-from ground_station.mission import default_mission, mission_doc, parse_mission, write_mission
-from ground_station.robustness import (
+from ground_station.design.robustness import (
     PAPER_DELTA,
     TOLERANT_LAW,
     _design_of,
@@ -24,6 +23,7 @@ from ground_station.robustness import (
     sweep_doc,
     verdict,
 )
+from ground_station.mission import default_mission, mission_doc, parse_mission, write_mission
 from sitl.launch import tiltswarm_argv
 
 
@@ -137,7 +137,7 @@ def test_the_predictor_law_flies_the_papers_delta_and_settles(tmp_path, doc):
     never trips the divergence hold, and its worst error per phase stays near the linear
     prediction's. (The first phase also walks every setpoint from y to y/2: it is the whole
     mission's ``delta-predictor`` case, ``docs/robustness.md``, that shows it settle later.)"""
-    from ground_station.predict import predict_phases
+    from ground_station.design.predict import predict_phases
     from tests.conftest import up_out
 
     (case,) = build_cases(doc, ["delta-predictor"])

@@ -32,8 +32,8 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from ground_station.report import build_report, read_logs
-from ground_station.vehicle_link import GCS_SYSID, VehicleLink
+from ground_station.runtime.vehicle_link import GCS_SYSID, VehicleLink
+from ground_station.view.report import build_report, read_logs
 from onboard.commander import FlightMode
 from tests.sitl_helpers import Sitl
 from tests.swarm_harness import ALT_M, SLOTS, Swarm, stderr_ok

@@ -86,7 +86,7 @@ def test_signing_rejects_unsigned_and_wrongly_signed_accepts_signed(tmp_path):
     s = Sitl(tmp_path, signing_key=key)
     try:
         s.gcs.close()
-        from ground_station.vehicle_link import VehicleLink
+        from ground_station.runtime.vehicle_link import VehicleLink
 
         url = f"udpout:127.0.0.1:{s.port}"
         stranger = VehicleLink(url, 1)  # unsigned

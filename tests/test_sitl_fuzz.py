@@ -6,7 +6,7 @@ import socket
 
 import pytest
 
-from ground_station.report import build_report, read_logs
+from ground_station.view.report import build_report, read_logs
 from onboard.commander import FlightMode
 from tests.fuzz_frames import fuzz_frames
 from tests.sitl_helpers import Sitl

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from ground_station.vehicle_link import VehicleLink
+from ground_station.runtime.vehicle_link import VehicleLink
 from onboard.commander import FlightMode
 from onboard.params import onboard_params
 from tests.sitl_helpers import Sitl

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from ground_station.vehicle_link import VehicleLink
+from ground_station.runtime.vehicle_link import VehicleLink
 from tests.sitl_helpers import Sitl
 
 pytestmark = pytest.mark.slow

@@ -10,17 +10,17 @@ import time
 
 import pytest
 
-from ground_station.design import design
+from ground_station.design.gate import design
 from ground_station.mission import default_mission
-from ground_station.summary import formation_summary, grouped, phase_starts
-from ground_station.supervisor import (
+from ground_station.runtime.supervisor import (
     MODE_OFFBOARD,
     STALL_MODE_GRACE_S,
     Supervisor,
     merge_interval,
     overlap,
 )
-from ground_station.vehicle_link import VehicleLink
+from ground_station.runtime.vehicle_link import VehicleLink
+from ground_station.summary import formation_summary, grouped, phase_starts
 from tiltswarm.mavlink import MavLink, mav
 
 
@@ -197,7 +197,7 @@ def test_a_window_the_station_cannot_keep_is_warned_before_take_off(mission_desi
     is said before take-off, with the numbers; a window with room is not."""
     from dataclasses import replace
 
-    from ground_station.coordinator import Coordinator
+    from ground_station.runtime.coordinator import Coordinator
     from sitl.launch import free_tcp_port
     from tiltswarm.zenoh_util import open_session
 

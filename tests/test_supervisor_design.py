@@ -9,10 +9,16 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from ground_station.design import DesignError, design, load_model
-from ground_station.mission import MissionError, default_mission, default_mission_doc, parse_mission
-from ground_station.reconfigure import components
-from ground_station.supervisor import Supervisor, offsets_for
+from ground_station.analysis.reconfigure import components
+from ground_station.design.gate import DesignError, design, load_model
+from ground_station.mission import (
+    MissionError,
+    default_mission,
+    default_mission_doc,
+    offsets_for,
+    parse_mission,
+)
+from ground_station.runtime.supervisor import Supervisor
 from tiltswarm.swarm_keys import Topology
 
 
@@ -174,8 +180,8 @@ def test_bad_faults_are_named(fault, needle):
 
 # ------------------------------------------------------------------------- zenoh liveliness
 def test_supervisor_sees_a_node_process_go(mission_design, tmp_path):
-    from ground_station.coordinator import Coordinator
-    from ground_station.shard import Shard
+    from ground_station.runtime.coordinator import Coordinator
+    from ground_station.runtime.shard import Shard
     from sitl.launch import free_tcp_port, free_udp_port
     from tiltswarm.zenoh_util import open_session
 

@@ -9,7 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from ground_station.design import (
+from ground_station.analysis.formation_law import FormationNode
+from ground_station.analysis.uncertainty import class_u, perturb
+from ground_station.design.gate import (
     DesignError,
     ModeLoop,
     _zoh,
@@ -21,7 +23,6 @@ from ground_station.design import (
     load_model,
     network_matrix,
 )
-from ground_station.formation_law import FormationNode
 from ground_station.mission import (
     MissionError,
     check_clock,
@@ -31,7 +32,6 @@ from ground_station.mission import (
     parse_mission,
     write_mission,
 )
-from ground_station.uncertainty import class_u, perturb
 
 PAPER_DELTA = {"agents": "all", "channels": "all", "kind": "input", "num": [1.0], "den": [1, 1, 1]}
 
@@ -99,7 +99,7 @@ def test_turbulence_without_seed_under_lockstep():
 
 
 def test_up_refuses_unseeded_gusts_before_anything_starts(tmp_path):
-    from ground_station.up import up
+    from ground_station.runtime.up import up
 
     doc = mission()
     doc["wind"] = {"gust_m_s": 3.0}
@@ -246,7 +246,7 @@ def test_setpoint_forms_start_from_the_measured_output_and_reset():
 
 # ------------------------------------------------------------------------------ vehicle argv
 def test_vehicle_arguments_carry_params_wind_and_uncertainty():
-    from ground_station.up import vehicle_args
+    from ground_station.runtime.up import vehicle_args
 
     doc = with_delta(
         mission(form="predictor"), {**PAPER_DELTA, "agents": [2], "channels": ["x", "psi"]}
@@ -316,7 +316,7 @@ def small_mission(form: str, delta=None) -> dict:
     ("num", "den", "dc"), [([0.5], [0.5, 1.0], 1.5), ([-0.3], [1.0, 1.0], 0.7)]
 )
 def test_predictor_law_has_zero_steady_error_with_a_dc_gain_error(num, den, dc):
-    from ground_station.network_sim import simulate_sampled
+    from ground_station.design.sampled import simulate_sampled
 
     delta = {"agents": "all", "channels": "all", "kind": "input", "num": num, "den": den}
     m = parse_mission(small_mission("predictor", delta))
@@ -333,8 +333,8 @@ def test_predictor_law_has_zero_steady_error_with_a_dc_gain_error(num, den, dc):
 
 
 def test_predict_gives_the_summary_phase_table():
-    from ground_station.network_sim import simulate_sampled
-    from ground_station.predict import predict_phases
+    from ground_station.design.predict import predict_phases
+    from ground_station.design.sampled import simulate_sampled
 
     m = parse_mission(small_mission("predictor"))
     (ph,) = predict_phases(m, channels=True)

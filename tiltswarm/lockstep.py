@@ -29,9 +29,10 @@ wall-clock deadline is dead: the ground station goes on without it (and logs it)
 heartbeats stop in flight. A vehicle that hears nothing from its ground station for
 ``GRANT_TIMEOUT_S`` stops (simulation time cannot go on).
 
-**Ground-station processes follow the mission's coordinator** (:mod:`ground_station.coordinator`,
-:mod:`ground_station.run`): its mission states on ``S/gs/mission`` grant the steps, the shards'
-reports acknowledge them; a shard of the coordinator's own process is called directly.
+**Ground-station processes follow the mission's coordinator**
+(:mod:`ground_station.runtime.coordinator`, :mod:`ground_station.runtime.drivers`): its mission
+states on ``S/gs/mission`` grant the steps, the shards' reports acknowledge them; a shard of the
+coordinator's own process is called directly.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ Under a swarm name ``S`` (default ``tiltswarm``):
 ``S/supervisor/topology``       :class:`Topology` - graph, pinning gains, sigma_i
 =============================== ===================================================
 
-One mission over several ground-station processes (:mod:`ground_station.coordinator`) adds,
+One mission over several ground-station processes (:mod:`ground_station.runtime.coordinator`) adds,
 beside the contract keys:
 
 =============================== ===================================================
@@ -236,7 +236,7 @@ def _obj_of(data: bytes, what: str) -> dict:
 class MissionState:
     """The coordinator's word to its shards (``S/gs/mission``), put every control period.
 
-    ``stage``: the mission's stage (``connect`` ... ``done``: ground_station.station.Stage);
+    ``stage``: the mission's stage (``connect`` ... ``done``: ground_station.runtime.station.Stage);
     ``t0_s``: the coordinator time of mission t = 0 (None before the formation flight) and
     ``t_mission_s`` the mission time when this was put [s]; ``topology``: the supervisor's
     decision in force; ``failure``: why the mission cannot go on (every shard lands, or stays on

@@ -1,4 +1,4 @@
-"""The report's figures: the mission figures of :mod:`ground_station.figures` and the chart of
+"""The report's figures: the mission figures of :mod:`ground_station.view.figures` and the chart of
 the simulated link impairment per link."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ground_station.report.gs import LOST_KINDS
-from ground_station.report.logs import RunLogs
 from ground_station.summary import clean
+from ground_station.view.report.gs import LOST_KINDS
+from ground_station.view.report.logs import RunLogs
 
 
 def link_figure(links: dict, out_dir: Path) -> list[Path]:
@@ -63,14 +63,14 @@ def link_figure(links: dict, out_dir: Path) -> list[Path]:
 
 
 def report_figures(logs: RunLogs, doc: dict, out_dir: Path | str) -> list[Path]:
-    """The mission figures (:func:`ground_station.figures.mission_figures`, from gs.mcap and the
-    report's phases, losses and fault windows: the figures of ``tiltswarm up``, drawn by the same
-    code, the spread form above eight agents included) and, with ``/gs/links``, the link
+    """The mission figures (:func:`ground_station.view.figures.mission_figures`, from gs.mcap and
+    the report's phases, losses and fault windows: the figures of ``tiltswarm up``, drawn by the
+    same code, the spread form above eight agents included) and, with ``/gs/links``, the link
     chart."""
     out_dir = Path(out_dir)
     written: list[Path] = []
     if logs.gs is not None and any(m.topic.startswith("/gs/agent") for m in logs.gs.messages):
-        from ground_station.figures import mission_figures
+        from ground_station.view.figures import mission_figures
 
         windows = (doc.get("formation") or {}).get("fault_windows", [])
         written += mission_figures(

@@ -30,7 +30,7 @@ away, and the station takes it back.
 On a loss: ``sigma_i = 0`` at once (Proposition 1: the agent is open-loop and drops out), then,
 at the next update (one control period later, so that agents lost in the same or adjacent
 ticks make one change), a new topology over the healthy agents from
-:func:`ground_station.reconfigure.reconfigure` -
+:func:`ground_station.analysis.reconfigure.reconfigure` -
 connected, pinned, re-checked by the design's sigma* gate before it is applied. If the gate
 refuses, every healthy agent is pinned and the gate asked again; if it still refuses, the
 sigma_i = 0 topology stays and the refusal is logged. An agent whose vehicle again beats,
@@ -53,8 +53,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from itertools import pairwise
 
+from ground_station.analysis.reconfigure import reconfigure
 from ground_station.mission import Mission
-from ground_station.reconfigure import reconfigure, respaced_offsets
 from tiltswarm.swarm_keys import Topology
 
 MAV_STATE_ACTIVE, MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY = 4, 5, 6
@@ -592,15 +592,3 @@ class Supervisor:
                 Topology(t.version, t.agents, t.edges, t.pinning, t.sigma, reason), now_s
             )
         return None
-
-
-def offsets_for(mission: Mission, t_s: float, topology: Topology) -> dict[int, tuple[float, ...]]:
-    """Formation offsets at mission time ``t_s`` for the agents the topology flies (sigma > 0):
-    the mission's own offsets when every agent flies, else re-spaced (reconfigure module)."""
-    template = mission.offsets_at(t_s)
-    flying = [a for a in topology.agents if topology.sigma.get(a, 0.0) > 0]
-    if len(flying) == len(mission.sysids) or not flying:
-        return dict(template)
-    out = dict(template)
-    out.update(respaced_offsets(flying, template))
-    return out

@@ -11,7 +11,7 @@ Publishes, in ``--out DIR``:
   certified sigma* (the discrete design's and the continuous loci's), the flown sigma, whether
   the gate refused it (and why), completed / diverged / settled, per phase the settling time
   (5 cm band), RMS and peak error flown, and the linear network simulation's prediction beside
-  them (``ground_station.predict``) when the case flies;
+  them (``ground_station.design.predict``) when the case flies;
 - ``robustness_sweep.png``: settling and peak error against sigma / sigma*, flown and
   predicted, for the nominal model and for the uncertainty; divergence marked;
 - ``robustness_cases.png``: the cases' errors beside the nominal one;
@@ -48,7 +48,6 @@ import copy
 import json
 import math
 import subprocess
-import sys
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -202,7 +201,7 @@ def stretched(doc: dict) -> dict:
 
 def _design_of(doc: dict):
     """(Design or None, the gate's reason when it refuses)."""
-    from ground_station.design import DesignError, design
+    from ground_station.design.gate import DesignError, design
 
     try:
         return design(parse_mission(doc, "robustness case")), None
@@ -372,7 +371,7 @@ def _phases(summary: dict) -> list[dict]:
 
 def _predicted(mission: Mission, sigma: float | None) -> list[dict] | None:
     try:
-        from ground_station.predict import predict_phases
+        from ground_station.design.predict import predict_phases
     except ImportError:
         return None
     try:
@@ -506,7 +505,7 @@ def run(
         (out / "robustness.json").write_text(json.dumps(_doc(mission, rows), indent=1))
     doc = _doc(mission, rows)
     if figures:
-        from ground_station.robustness_figures import write_figures
+        from ground_station.design.robustness_figures import write_figures
 
         doc["figures"] = [str(p) for p in write_figures(doc, out)]
     (out / "robustness.json").write_text(json.dumps(doc, indent=1))
@@ -536,13 +535,3 @@ def row_line(row: dict) -> str:
     )
     tail = "" if row["as_expected"] else f"  (expected: {row['expect']})"
     return f"{row['verdict']}: {sig}, {err}{tail}"
-
-
-def main_cli(mission: Mission, out: str, only: str | None, figures: bool) -> int:
-    doc = run(mission, out, None if only is None else [c for c in only.split(",") if c], figures)
-    bad = [r["name"] for r in doc["cases"] if not r["as_expected"]]
-    print(f"wrote {Path(out) / 'robustness.json'}")
-    if bad:
-        print(f"not as expected: {', '.join(bad)}", file=sys.stderr)
-        return 1
-    return 0

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from ground_station.report.vehicles import TOUCHDOWN_WINDOW_S
 from ground_station.summary import formation_lines
+from ground_station.view.report.vehicles import TOUCHDOWN_WINDOW_S
 
 #: Text report: at most this many events of one kind are listed (the JSON holds them all).
 MAX_EVENTS_PER_KIND = 12

@@ -3,13 +3,13 @@ agents (all of them, in a single process), following the mission's coordinator.
 
 Consumes: MAVLink telemetry of its vehicles (one :class:`VehicleLink` each), the zenoh outputs
 of the agents other processes run, and the coordinator's :class:`MissionState` (stage, mission
-clock, topology; from :mod:`ground_station.coordinator`, in-process or over zenoh).
+clock, topology; from :mod:`ground_station.runtime.coordinator`, in-process or over zenoh).
 Publishes: setpoints and commands to its vehicles, its agents' outputs and liveliness tokens,
 and a :class:`ShardReport` a control period (its vehicles' health and readiness, the formation
 record, its events) for the coordinator, which decides and logs for the whole mission.
 
-A shard sequences its own vehicles (:mod:`ground_station.station`): it connects them and sets
-their streams on its own, arms and takes off when the coordinator says (every shard ready),
+A shard sequences its own vehicles (:mod:`ground_station.runtime.station`): it connects them and
+sets their streams on its own, arms and takes off when the coordinator says (every shard ready),
 flies the formation from the coordinator's mission time t = 0, lands when it says. Without a
 coordinator it keeps its vehicles on the ground and says so; if the coordinator goes silent in
 flight (realtime) its vehicles hold where they are for :data:`COORDINATOR_HOLD_S`, then land.
@@ -25,10 +25,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from ground_station.design import Design
+from ground_station.design.gate import Design
 from ground_station.mission import Fault, Mission, mission_hash
-from ground_station.node import AgentNode, Inbox, controller_tf
-from ground_station.station import (
+from ground_station.runtime.node import AgentNode, Inbox, controller_tf
+from ground_station.runtime.station import (
     ACTUATOR_STREAM_S,
     ALT_TOLERANCE_M,
     CONFIGURE_RETRY_S,
@@ -46,7 +46,7 @@ from ground_station.station import (
     Stage,
     StartError,
 )
-from ground_station.vehicle_link import VehicleLink
+from ground_station.runtime.vehicle_link import VehicleLink
 from sitl.launch import SIGNING_KEY_ENV
 from tiltswarm.clock_rate import RateMeter
 from tiltswarm.mavlink import mav
@@ -296,7 +296,7 @@ class Shard:
                     "on the ground (tiltswarm gs --coordinator, or tiltswarm up)",
                 )
             if waited > self.mission.connect_timeout_s:
-                from ground_station.coordinator import coordinators_seen
+                from ground_station.runtime.coordinator import coordinators_seen
 
                 swarms = {w for w, _ in coordinators_seen(self.session)}
                 seen = sorted(swarms - {self.mission.swarm})

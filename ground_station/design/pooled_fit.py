@@ -6,7 +6,7 @@ Consumes: a run folder's ``gs.mcap`` (the setpoint ``u`` each node sent and the 
 read, every control period, per agent) and a prior MODEL.toml (its attitude channels are kept,
 its position channels start the fit).
 Publishes: :func:`fit_pooled` (the output-error fit), :func:`formation_records` and
-:func:`lag_model_toml`; ``python3 -m ground_station.pooled_fit RUN --out MODEL.toml``.
+:func:`lag_model_toml`; ``tiltswarm lag-model RUN --prior P --out MODEL.toml``.
 
 The model per channel is
 
@@ -24,7 +24,6 @@ delay in series would not do: its all-pass phase takes any strictly proper M bey
 
 from __future__ import annotations
 
-import sys
 import warnings
 from pathlib import Path
 
@@ -94,7 +93,7 @@ def formation_records(
     (default: the first fault injected, when the run's events say one; else the whole
     flight)."""
     from ground_station.mission import CHANNELS
-    from ground_station.report.gs import agent_records
+    from ground_station.summary import agent_records
     from tiltswarm.flightlog import read_flight_log
 
     gs = read_flight_log(Path(run_dir) / "gs.mcap")
@@ -170,31 +169,3 @@ def lag_model_toml(run_dir: Path | str, prior: Path | str, source: str | None = 
     for ch in ATTITUDE:
         doc["channels"][ch] = {**pdoc["channels"][ch], "from_prior": str(prior)}
     return tomli_w.dumps(doc)
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    ap = argparse.ArgumentParser(
-        prog="python3 -m ground_station.pooled_fit",
-        description="a third-order NI lag model from a formation flight's gs.mcap",
-    )
-    ap.add_argument("run", help="run folder (tiltswarm up --log RUN)")
-    ap.add_argument("--prior", required=True, help="MODEL.toml: attitude channels, start")
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--source", help="what to record as the source")
-    a = ap.parse_args(argv)
-    text = lag_model_toml(a.run, a.prior, a.source)
-    header = (
-        "# The SITL vehicle's closed loop u -> y with the loop's lag (third order, NI):\n"
-        "#   tiltswarm up --clock lockstep --log RUN\n"
-        f"#   python3 -m ground_station.pooled_fit RUN --prior {a.prior} --out {a.out}\n"
-        "# (docs/identification.md, 'A model that predicts the flight')\n"
-    )
-    Path(a.out).write_text(header + text)
-    print(f"wrote {a.out}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -26,11 +26,9 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ground_station.design import Design
-from ground_station.live import LiveLog
-from ground_station.mission import Mission, mission_hash
-from ground_station.scene import SceneRecorder, scene_topics
-from ground_station.station import (
+from ground_station.design.gate import Design
+from ground_station.mission import Mission, mission_hash, offsets_for
+from ground_station.runtime.station import (
     CONFIGURE_TIMEOUT_S,
     LAND_TIMEOUT_S,
     TAKEOFF_TIMEOUT_S,
@@ -38,8 +36,10 @@ from ground_station.station import (
     Stage,
     gs_topics,
 )
+from ground_station.runtime.supervisor import DivergenceDetector, Supervisor
 from ground_station.summary import attitude_error
-from ground_station.supervisor import DivergenceDetector, Supervisor, offsets_for
+from ground_station.view.live import LiveLog
+from ground_station.view.scene import SceneRecorder, scene_topics
 from tiltswarm.clock_rate import RateMeter
 from tiltswarm.flightlog import FlightLogWriter
 from tiltswarm.swarm_keys import (
@@ -231,7 +231,7 @@ class Coordinator:
             if log_path is not None
             else (LiveLog(live, topics) if live is not None else None)
         )
-        #: the 3D scene (ground_station.scene), into the log and the live view
+        #: the 3D scene (ground_station.view.scene), into the log and the live view
         self._scene = SceneRecorder(m, self._log) if self._log is not None else None
         self._reference: tuple[float, ...] | None = None
         self._last_links_log = -math.inf

@@ -144,7 +144,7 @@ class FormationNode:
         largest ``|u_i - y_hat_i|`` of the predictor law, the largest step ``|u_i[k] -
         u_i[k-1]|`` of the setpoint law (None: no limit); see :meth:`setpoint`. ``predictor``
         (predictor law): per channel the discrete ``(num, den)`` in z of ``z^-d M_d``
-        (:attr:`ground_station.design.Design.predictors`)."""
+        (:attr:`ground_station.design.gate.Design.predictors`)."""
         if law not in LAWS:
             raise ValueError(f"law {law!r}: one of {', '.join(LAWS)}")
         self.agent = agent

@@ -10,7 +10,7 @@ import re
 
 import numpy as np
 
-from ground_station.summary import HELD_PHASE, attitude_error, formation_summary
+from ground_station.summary import HELD_PHASE, agent_records, attitude_error, formation_summary
 from tiltswarm.flightlog import FlightLog
 
 #: Logged event times are rounded to this [s]: a phase start within it of a sample is that sample.
@@ -53,20 +53,6 @@ def gs_events(gs: FlightLog, t0: float | None) -> list[dict]:
             }
         )
     return out
-
-
-def agent_records(gs: FlightLog) -> dict[int, list[dict]]:
-    """``/gs/agent<i>`` records by agent, in time order."""
-    out: dict[int, list[dict]] = {}
-    for m in gs.messages:
-        if m.topic.startswith("/gs/agent"):
-            try:
-                a = int(m.topic[len("/gs/agent") :])
-            except ValueError:
-                continue
-            if m.data.get("t_mission_s") is not None:
-                out.setdefault(a, []).append(m.data)
-    return dict(sorted(out.items()))
 
 
 def _snap(t: float, times: np.ndarray, tol: float = EVENT_ROUNDING_S) -> float:

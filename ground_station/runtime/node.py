@@ -1,7 +1,7 @@
 """One agent's formation node: the distributed law of eq. (35) / (37) wired to zenoh and MAVLink.
 
 Consumes: its own vehicle's telemetry (``LOCAL_POSITION_NED`` + ``ATTITUDE`` from the
-:class:`~ground_station.vehicle_link.VehicleLink` it owns); its neighbours' outputs on
+:class:`~ground_station.runtime.vehicle_link.VehicleLink` it owns); its neighbours' outputs on
 ``S/agent/<j>/output``; the supervisor's decisions on ``S/supervisor/topology``.
 Publishes: its own output ``y_i`` and offset ``h_i`` on ``S/agent/<i>/output``, its liveliness
 token ``S/agent/<i>/alive``, and the 6-DOF setpoint ``u_i`` to its vehicle over MAVLink.
@@ -19,11 +19,10 @@ import threading
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from ground_station.design import Design
-from ground_station.formation_law import FormationNode
-from ground_station.mission import CHANNELS, Mission
-from ground_station.supervisor import offsets_for
-from ground_station.vehicle_link import VehicleLink
+from ground_station.analysis.formation_law import FormationNode
+from ground_station.design.gate import Design
+from ground_station.mission import CHANNELS, Mission, offsets_for
+from ground_station.runtime.vehicle_link import VehicleLink
 from tiltswarm.swarm_keys import AgentOutput, Topology, alive_key, output_key
 
 #: A neighbour output older than this (ground-station time since it was delivered) is

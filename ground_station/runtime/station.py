@@ -1,9 +1,9 @@
 """The ground station's mission sequence, shared by its two roles, and its log topics.
 
-A mission's ground station is a coordinator (:mod:`ground_station.coordinator`: the mission
+A mission's ground station is a coordinator (:mod:`ground_station.runtime.coordinator`: the mission
 clock, the supervisor, the topology and the mission's log) and one or more shards
-(:mod:`ground_station.shard`: vehicle links and formation nodes for a subset of the agents), in
-one process (``tiltswarm up``, ``tiltswarm gs``) or several (``tiltswarm up --gs-processes K``,
+(:mod:`ground_station.runtime.shard`: vehicle links and formation nodes for a subset of the agents),
+in one process (``tiltswarm up``, ``tiltswarm gs``) or several (``tiltswarm up --gs-processes K``,
 ``tiltswarm gs --coordinator`` / ``--agents``, on one host or many). The mission sequence:
 
 CONNECT   every vehicle's HEARTBEAT (else: "vehicle N unreachable", nothing takes off); the
@@ -31,7 +31,7 @@ from tiltswarm.flightlog import _num, _obj, _vec
 from tiltswarm.mavlink import mav
 
 #: ACTUATOR_OUTPUT_STATUS (the rotors' tilt angles, for the 3D scene) is asked for this often
-#: [s]: the scene's rate (ground_station.scene).
+#: [s]: the scene's rate (ground_station.view.scene).
 ACTUATOR_STREAM_S = 0.1
 #: Command retry period [s of ground-station time].
 RETRY_S = 0.5

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ground_station.vehicle_link import VehicleLink
+from ground_station.runtime.vehicle_link import VehicleLink
 from identification.excite import CHANNELS, ExcitationPlan, mls
 
 

@@ -24,11 +24,12 @@ the lag the identified model leaves out. For an eigenvalue ``mu`` of
 lies inside the unit circle. ``sigma*`` is the largest sigma for which every sigma in
 (0, sigma*] is stable; ``auto`` takes ``sigma*/gain_margin``.
 
-The model may be perturbed: the mission's ``[[uncertainty]]`` (``ground_station/uncertainty.py``)
-turns ``M`` into ``M (1 + delta)`` or ``M + delta`` per agent and channel. When every agent
-carries the same delta on a channel (or none) the per-eigenvalue decomposition above holds;
-when agents differ, the channel is checked on the whole network's sampled closed loop (the
-state space of all agents, :func:`network_matrix`), and the continuous loci are not reported.
+The model may be perturbed: the mission's ``[[uncertainty]]``
+(``ground_station/analysis/uncertainty.py``) turns ``M`` into ``M (1 + delta)`` or ``M + delta`` per
+agent and channel. When every agent carries the same delta on a channel (or none) the per-eigenvalue
+decomposition above holds; when agents differ, the channel is checked on the whole network's sampled
+closed loop (the state space of all agents, :func:`network_matrix`), and the continuous loci are not
+reported.
 
 The incremental law relies on the vehicle's DC gain being 1: with ``M(0) (1 + delta(0)) = 2``
 (the paper's ``delta = 1/(s^2 + s + 1)``) the loop ``y -> u = y + ... -> y`` has a gain of 2 at
@@ -42,7 +43,7 @@ DC gain keeps zero steady error (``docs/formation.md``).
 The continuous-time certificate of ``docs/formation.md`` is reported beside it: the
 incremental law sees the plant ``P = M / (1 - M)``, which has a pole at the origin when
 ``M(0) = 1``; its characteristic loci ``lambda_i k_j P_j`` are computed with the contour
-indented around that pole (:func:`ground_station.loci.sigma_star`).
+indented around that pole (:func:`ground_station.analysis.loci.sigma_star`).
 """
 
 from __future__ import annotations
@@ -56,8 +57,8 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import cont2discrete
 
+from ground_station.analysis.uncertainty import dc_gain, perturbed_models
 from ground_station.mission import CHANNELS, Mission, read_toml
-from ground_station.uncertainty import dc_gain, perturbed_models
 from tiltswarm.swarm_keys import Topology
 
 #: How far an identified DC gain may be from 1 before the model is refused: the inner loop
@@ -389,7 +390,7 @@ class Design:
     def check(self, topology: Topology) -> bool:
         """The stability re-check of a topology over its agents with sigma_i > 0 (a forced
         design accepts every connected, pinned topology: its pilot overrode the gate)."""
-        from ground_station.reconfigure import laplacian_of
+        from ground_station.analysis.reconfigure import laplacian_of
 
         members = [a for a in topology.agents if topology.sigma.get(a, 0.0) > 0]
         if not members:
@@ -447,7 +448,7 @@ def _classify(num, den) -> str:
 def _continuous_sigma_star(L_G, k, plant) -> tuple[float | None, str]:
     import control
 
-    from ground_station.loci import PropertyError, sigma_star
+    from ground_station.analysis.loci import PropertyError, sigma_star
 
     pn, pd = plant
     try:

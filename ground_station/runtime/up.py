@@ -22,15 +22,15 @@ from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from ground_station.coordinator import Coordinator, serve_kills
-from ground_station.design import Design, design
-from ground_station.live import LiveServer
+from ground_station.design.gate import Design, design
 from ground_station.mission import Mission, check_clock, write_mission
-from ground_station.progress import Progress
-from ground_station.run import run_lockstep, run_realtime
-from ground_station.shard import Shard
-from ground_station.station import Stage
+from ground_station.runtime.coordinator import Coordinator, serve_kills
+from ground_station.runtime.drivers import run_lockstep, run_realtime
+from ground_station.runtime.shard import Shard
+from ground_station.runtime.station import Stage
 from ground_station.summary import station_clock, summarize, table, write_json
+from ground_station.view.live import LiveServer
+from ground_station.view.progress import Progress
 from sitl.launch import SIGNING_KEY_ENV, free_tcp_port, free_udp_port, sitl_argv, tiltswarm_argv
 from sitl.process import parse_clock
 from tiltswarm.clock_rate import clock_warning
@@ -68,8 +68,8 @@ def start_live(port: int | None, mission: Mission, tell=print) -> LiveServer | N
 def preflight(mission: Mission, d: Design, echo=print, clock: str | None = None) -> None:
     """What the pilot hears before take-off: the design, its warnings, the link impairment.
     With ``clock`` (``up``: the vehicles start here), whether the machine carries the swarm
-    (``ground_station.capacity``: may raise the open-file limit, warn, or refuse with a
-    :class:`~ground_station.capacity.CapacityError` before anything starts)."""
+    (``ground_station.runtime.capacity``: may raise the open-file limit, warn, or refuse with a
+    :class:`~ground_station.runtime.capacity.CapacityError` before anything starts)."""
     echo(
         f"design: sigma {d.sigma:.3f} = sigma* {d.sigma_star:.3f} / {d.gain_margin:g} "
         f"(limiting channel {d.limiting_channel}), slowest linear mode 2 % in "
@@ -80,7 +80,7 @@ def preflight(mission: Mission, d: Design, echo=print, clock: str | None = None)
     if mission.links.active:
         echo(f"simulated link impairment: {mission.links.describe()}")
     if clock is not None:
-        from ground_station.capacity import check
+        from ground_station.runtime.capacity import check
 
         check(len(mission.agents), clock, echo)
 
@@ -88,8 +88,8 @@ def preflight(mission: Mission, d: Design, echo=print, clock: str | None = None)
 def vehicle_args(mission: Mission, sysid: int) -> list[str]:
     """The mission's part of agent ``sysid``'s ``tiltswarm sitl`` command line: ``--param
     NAME=VALUE`` for its airframe / sensor parameters and the wind, ``--uncertainty
-    CHANNEL:KIND:NUM:DEN`` for its deltas (``ground_station/uncertainty.py``)."""
-    from ground_station.uncertainty import sitl_args
+    CHANNEL:KIND:NUM:DEN`` for its deltas (``ground_station/analysis/uncertainty.py``)."""
+    from ground_station.analysis.uncertainty import sitl_args
 
     agent = next(a for a in mission.agents if a.sysid == sysid)
     params = list(agent.params)
@@ -253,7 +253,7 @@ def default_gs_processes(n_agents: int, cores: int | None = None) -> int:
     """Ground-station processes for ``n_agents``: one up to :data:`AGENTS_PER_GS_PROCESS`,
     then one more a block of that many, at most one a :data:`CORES_PER_GS_PROCESS` cores (one
     on a 2-core machine)."""
-    from ground_station.capacity import available_cores
+    from ground_station.runtime.capacity import available_cores
 
     cores = available_cores() if cores is None else cores
     by_agents = math.ceil(n_agents / AGENTS_PER_GS_PROCESS)
@@ -344,7 +344,7 @@ def up(
     ``figures``: a folder, :data:`LOG_FIGURES` (the run's log folder's ``figures/``) or None.
     ``gs_processes``: ground-station shard processes (None: :func:`default_gs_processes`).
     ``foxglove``: serve the ground station's topics live on this port of 127.0.0.1 (0: a free
-    one; None: no server; :mod:`ground_station.live`)."""
+    one; None: no server; :mod:`ground_station.view.live`)."""
     kind, speed = parse_clock(clock)
     check_clock(mission, kind)
     k = default_gs_processes(len(mission.agents)) if gs_processes is None else gs_processes
@@ -455,7 +455,7 @@ def up(
     if summary_json is not None:
         write_json(summary, summary_json)
     if figures is not None:
-        from ground_station.figures import mission_figures
+        from ground_station.view.figures import mission_figures
 
         written = mission_figures(log_dir / "gs.mcap", Path(figures), summary)
         echo(f"figures: {', '.join(str(p) for p in written)}")

@@ -12,16 +12,15 @@ Layouts -> "Import from file..." reads, the form the app exports). The two diffe
 without ``configById``, ``globalVariables`` and ``playbackConfig.speed``.
 
 Every topic named is one the ground station writes to ``gs.mcap`` and serves live
-(:func:`ground_station.scene.scene_topics`, :func:`ground_station.station.gs_topics`);
+(:func:`ground_station.view.scene.scene_topics`, :func:`ground_station.runtime.station.gs_topics`);
 :func:`layout_topics` lists them. The committed file ``docs/foxglove/tiltswarm-layout.json`` is
 :func:`layout` of the built-in mission's six agents, written by :func:`write_layout`
-(``python3 -m ground_station.layout``); tests/test_layout.py holds the two equal.
+(``tiltswarm layout``); tests/test_layout.py holds the two equal.
 """
 
 from __future__ import annotations
 
 import json
-import sys
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -30,7 +29,7 @@ import foxglove.layouts as fl
 #: The built-in mission's agents (ground_station.mission.default_mission).
 DEFAULT_AGENTS = (1, 2, 3, 4, 5, 6)
 #: The committed layout file.
-LAYOUT_FILE = Path(__file__).resolve().parent.parent / "docs" / "foxglove" / "tiltswarm-layout.json"
+LAYOUT_FILE = Path(__file__).resolve().parents[2] / "docs" / "foxglove" / "tiltswarm-layout.json"
 
 #: Where the 3D camera looks [m, frame ``map``: east, north, up]: the middle of the built-in
 #: mission's slots (north -3..2 m, east -2..4 m, 2-3 m up), and from how far [m]: a swarm
@@ -290,10 +289,3 @@ def layout_topics(doc: dict) -> set[str]:
     for config in doc["configById"].values():
         visit(config)
     return topics
-
-
-if __name__ == "__main__":
-    # python3 -m ground_station.layout [N_AGENTS [OUT.json]]
-    n = int(sys.argv[1]) if len(sys.argv) > 1 else len(DEFAULT_AGENTS)
-    out = write_layout(sys.argv[2] if len(sys.argv) > 2 else LAYOUT_FILE, range(1, n + 1))
-    print(f"wrote {out} ({n} agents)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ground_station.report.logs import log_integrity
+from ground_station.view.report.logs import log_integrity
 from tiltswarm.flightlog import FlightLog
 
 #: The touchdown speed is the largest |v_down| this long before the touchdown [s].

@@ -42,11 +42,11 @@ formation flight began), else the log's own clock (``t_s``). A vehicle's log run
 simulation clock, which under the lockstep clock (its ``clock`` metadata) is the ground
 station's: its events then also get mission times.
 
-The parts: :mod:`~ground_station.report.logs` reads the folder,
-:mod:`~ground_station.report.gs` and :mod:`~ground_station.report.vehicles` say what the ground
-station's and each vehicle's log hold, :mod:`~ground_station.report.document` puts them in one
-document, :mod:`~ground_station.report.text` prints it and :mod:`~ground_station.report.figures`
-draws it.
+The parts: :mod:`~ground_station.view.report.logs` reads the folder,
+:mod:`~ground_station.view.report.gs` and :mod:`~ground_station.view.report.vehicles` say what the
+ground station's and each vehicle's log hold, :mod:`~ground_station.view.report.document` puts them
+in one document, :mod:`~ground_station.view.report.text` prints it and
+:mod:`~ground_station.view.report.figures` draws it.
 """
 
 from __future__ import annotations
@@ -54,12 +54,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ground_station.report.document import build_report
-from ground_station.report.figures import report_figures
-from ground_station.report.logs import ReportError, RunLogs, read_logs
-from ground_station.report.text import format_report
-from ground_station.report.vehicles import TOUCHDOWN_WINDOW_S
 from ground_station.summary import clean
+from ground_station.view.report.document import build_report
+from ground_station.view.report.figures import report_figures
+from ground_station.view.report.logs import ReportError, RunLogs, read_logs
+from ground_station.view.report.text import format_report
+from ground_station.view.report.vehicles import TOUCHDOWN_WINDOW_S
 
 __all__ = [
     "TOUCHDOWN_WINDOW_S",

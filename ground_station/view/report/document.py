@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-from ground_station.report.gs import (
+from ground_station.summary import agent_records, clean
+from ground_station.view.report.gs import (
     DONE_TEXT,
-    agent_records,
     formation_report,
     gs_events,
     gs_links,
     mission_start_s,
 )
-from ground_station.report.logs import RunLogs, log_integrity
-from ground_station.report.vehicles import vehicle_report
-from ground_station.summary import clean
+from ground_station.view.report.logs import RunLogs, log_integrity
+from ground_station.view.report.vehicles import vehicle_report
 
 
 def build_report(logs: RunLogs, mission=None) -> dict:

@@ -1,5 +1,5 @@
-"""Drivers of a ground-station process: a :class:`~ground_station.shard.Shard`, a
-:class:`~ground_station.coordinator.Coordinator`, or both. They own time; the shard and the
+"""Drivers of a ground-station process: a :class:`~ground_station.runtime.shard.Shard`, a
+:class:`~ground_station.runtime.coordinator.Coordinator`, or both. They own time; the shard and the
 coordinator own what happens in it.
 
 Realtime (and speed-up): the tick runs every control period of wall time (scaled by the
@@ -12,8 +12,8 @@ are in), ticks, runs every node (outputs first, then each law once the outputs o
 are in, its own shard's and the others'), sends each vehicle its setpoints and the marker that
 grants the next step in one datagram, and reports; once every shard has reported, the
 coordinator decides and grants the next step. A shard in another process gets the grants and
-puts its reports over zenoh (:class:`~ground_station.shard.ShardLink`); one in the same process
-is called directly, with the same result.
+puts its reports over zenoh (:class:`~ground_station.runtime.shard.ShardLink`); one in the same
+process is called directly, with the same result.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ import selectors
 import time
 from collections.abc import Callable
 
-from ground_station.coordinator import Coordinator
-from ground_station.shard import Shard, ShardLink
-from ground_station.station import NEIGHBOUR_WAIT_S, Stage
+from ground_station.runtime.coordinator import Coordinator
+from ground_station.runtime.shard import Shard, ShardLink
+from ground_station.runtime.station import NEIGHBOUR_WAIT_S, Stage
 from tiltswarm.lockstep import VehicleClock
 from tiltswarm.mavlink import batched
 
@@ -65,7 +65,7 @@ PACE_UPDATE_S = 0.1
 class StationClock:
     """Ground-station time for the realtime driver: wall time x ``speed``, but never faster
     than the slowest vehicle being heard. A speed-up the machine cannot hold then slows the
-    whole mission alike (the pilot is told, :mod:`ground_station.progress`) instead of the
+    whole mission alike (the pilot is told, :mod:`ground_station.view.progress`) instead of the
     station's loss windows and timeouts running ahead of the vehicles' time."""
 
     def __init__(self, speed: float, links, wall_s: float) -> None:
@@ -171,7 +171,7 @@ def run_realtime(
     the ones missed are skipped. Each look at the sockets more than :data:`STALL_PERIODS`
     control periods after the last one is a stall - the station was not listening - and is
     said to the shard (or the coordinator, without one), whose supervisor leaves that silence
-    out (:meth:`~ground_station.supervisor.Supervisor.deaf`)."""
+    out (:meth:`~ground_station.runtime.supervisor.Supervisor.deaf`)."""
     station = coordinator if coordinator is not None else shard
     _freeze_start_up()
     dt = station.mission.control_period_s
@@ -380,7 +380,7 @@ def _follow_lockstep(shard, link, vclock, by_sysid, on_tick, should_stop) -> Non
     state = None
     while state is None:
         if time.monotonic() > deadline or should_stop():
-            from ground_station.coordinator import coordinators_seen
+            from ground_station.runtime.coordinator import coordinators_seen
 
             swarms = {w for w, _ in coordinators_seen(shard.session)}
             seen = sorted(swarms - {shard.mission.swarm})

@@ -10,17 +10,17 @@ Publishes: :func:`predict_phases` - the summary's phase table (``name``, ``t_sta
 :func:`ground_station.summary.phase_table` on a simulated flight - and :func:`compare`, the
 flown-versus-predicted table.
 
-The simulated flight is :func:`ground_station.network_sim.simulate_sampled`, the one
+The simulated flight is :func:`ground_station.design.sampled.simulate_sampled`, the one
 simulation of the discrete loop the ground station runs (the law of
-:class:`ground_station.formation_law.FormationNode` in every form, the clip, the loop delay,
-the perturbed plants, the losses and the re-formation; its doc). This module turns it into the
-summary's terms: the error of an agent is its distance from its slot in x, y, z, from the
+:class:`ground_station.analysis.formation_law.FormationNode` in every form, the clip, the loop
+delay, the perturbed plants, the losses and the re-formation; its doc). This module turns it into
+the summary's terms: the error of an agent is its distance from its slot in x, y, z, from the
 output its node read, sampled from one control period in (the ground station's first sample);
 the phases start at the formation steps and at the losses' detection / rejoin times, the
 faulty agent's samples inside its fault window are left out (as in the summary). With
 ``losses`` (a summary's ``losses``, :func:`summary_losses`) the flown detection and rejoin
 times are used instead of the predicted ones (a detected fault one heartbeat window after it
-is injected, :func:`ground_station.network_sim.losses_from_faults`).
+is injected, :func:`ground_station.design.sampled.losses_from_faults`).
 
 Model delay. A MODEL.toml may carry a top-level ``delay_s``: the loop delay its identification
 found beyond the model (``ground_station/sitl_model_lag.toml``: the model was identified from
@@ -31,22 +31,20 @@ the link latency) stand for the lag the model leaves out.
 
 from __future__ import annotations
 
-import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from ground_station.design import builtin_model_path
-from ground_station.mission import CHANNELS, Mission
-from ground_station.network_sim import (
+from ground_station.design.gate import builtin_model_path
+from ground_station.design.sampled import (
     DETECTED_FAULTS,
     losses_from_faults,
     model_delay_s,
     simulate_sampled,
 )
-from ground_station.summary import SETTLE_TOLERANCE_M, fault_windows, phase_starts, phase_table
+from ground_station.mission import CHANNELS, Mission
+from ground_station.summary import fault_windows, phase_starts, phase_table
 
 __all__ = [
     "DETECTED_FAULTS",
@@ -54,7 +52,6 @@ __all__ = [
     "compare",
     "lag_model_path",
     "losses_from_faults",
-    "main",
     "model_delay_s",
     "predict_phases",
     "summary_losses",
@@ -176,36 +173,3 @@ def table_lines(rows: list[dict]) -> list[str]:
             f"{'yes' if r['within'] else 'NO'}"
         )
     return lines
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    from ground_station.mission import default_mission, load_mission
-
-    ap = argparse.ArgumentParser(
-        prog="python3 -m ground_station.predict",
-        description="flown versus predicted phases of a run (its summary JSON)",
-    )
-    ap.add_argument("summary", help="a run's --summary-json")
-    ap.add_argument("--mission", help="the mission flown (default: the built-in mission)")
-    ap.add_argument("--model", help=f"MODEL.toml to predict with (default: {LAG_MODEL})")
-    ap.add_argument("--sigma", type=float, help="default: the design's (the one flown)")
-    ap.add_argument("--no-clip", action="store_true", help="leave max_increment out")
-    ap.add_argument("--json", help="write the comparison here")
-    a = ap.parse_args(argv)
-    summary = json.loads(Path(a.summary).read_text())
-    mission = load_mission(a.mission) if a.mission else default_mission()
-    sigma = a.sigma if a.sigma is not None else summary.get("design", {}).get("sigma")
-    model = a.model or lag_model_path()
-    pred = predict_phases(mission, model, sigma, losses=summary_losses(summary), clip=not a.no_clip)
-    rows = compare(summary, pred)
-    print(f"model {model}, sigma {sigma:.4g}, band {SETTLE_TOLERANCE_M * 100:g} cm")
-    print("\n".join(table_lines(rows)))
-    if a.json:
-        Path(a.json).write_text(json.dumps({"model": str(model), "rows": rows}, indent=1))
-    return 0 if all(r["within"] for r in rows) else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -3,7 +3,7 @@
 Consumes: a run's log folder (``gs.mcap`` and ``vehicle<N>.mcap``, any of them missing, cut
 short or partly corrupt) or one MCAP file.
 Publishes: every channel of those files, with its schema and encoding as recorded, on the live
-server of :mod:`ground_station.live`, each message at its log time and paced by it (``speed``
+server of :mod:`ground_station.view.live`, each message at its log time and paced by it (``speed``
 times real time). A vehicle log's topics are renamed ``/vehicle<N>/...`` so that the
 vehicles' channels stay apart (their frames are already ``vehicle<N>``); the ground station's
 keep their names, as in ``tiltswarm up --foxglove``.
@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ground_station.live import LiveServer
+from ground_station.view.live import LiveServer
 from tiltswarm.flightlog import stream_problem
 
 
