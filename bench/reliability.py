@@ -80,8 +80,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import read_result, write_result
 from ground_station.mission import Mission, default_mission_doc, parse_mission
-from ground_station.runtime.coordinator import apply_health
-from ground_station.runtime.shard import Shard, _AgentSeq, health_report
+from ground_station.runtime.coordinator_intake import apply_health
+from ground_station.runtime.shard import Shard
+from ground_station.runtime.shard_vehicles import _AgentSeq, health_report
 from ground_station.runtime.supervisor import MAV_STATE_ACTIVE, MODE_OFFBOARD, Supervisor
 from ground_station.runtime.vehicle_link import VehicleLink
 from sitl.launch import free_tcp_port, free_udp_port, sitl_argv

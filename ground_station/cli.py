@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -357,23 +358,15 @@ def _agent_list(text: str, flag: str) -> list[int]:
 
 
 def _cmd_gs(args: argparse.Namespace) -> int:
-    import signal
     import threading
 
-    from ground_station.design.gate import design
-    from ground_station.runtime.coordinator import Coordinator, CoordinatorError, remote_kill
-    from ground_station.runtime.drivers import run_lockstep, run_realtime
-    from ground_station.runtime.shard import Shard, ShardLink
-    from ground_station.runtime.up import preflight, start_live
-    from ground_station.summary import station_clock, summarize, table, write_json
+    from ground_station.runtime.coordinator import CoordinatorError, remote_kill
+    from ground_station.runtime.fly import conclude, fly, prepare, start_live, stop_requests
     from ground_station.view.progress import Progress
-    from sitl.process import parse_clock
-    from tiltswarm.clock_rate import clock_warning
     from tiltswarm.swarm_keys import check_name
     from tiltswarm.zenoh_util import open_session
 
     foxglove = _foxglove_port(args)
-    kind, speed = parse_clock(args.clock)
     auth = _zenoh_auth(args)
     mission = _load_mission(args.mission, args.link)
     agents = _agent_list(args.agents, "--agents") if args.agents else None
@@ -391,71 +384,47 @@ def _cmd_gs(args: argparse.Namespace) -> int:
     if foxglove is not None and not run_coordinator:
         raise CliError("--foxglove: the coordinator serves the live view (add --coordinator)")
     progress = Progress("quiet" if args.quiet else "auto", clock=args.clock)
-    d = design(mission)
-    preflight(mission, d, progress.say)
+    kind, speed, d = prepare(mission, args.clock, progress.say)
     live = start_live(foxglove, mission, progress.announce)
-    lockstep = kind == "lockstep"
     session = open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_mode, auth)
-    coordinator = shard = link = None
+    roles = {}
+    if run_coordinator:
+        roles["coordinator"] = {"log_path": Path(args.log) / "gs.mcap" if args.log else None}
+    if agents:
+        roles["shard"] = {
+            "agents": agents,
+            "name": name,
+            "signing_key": signing_key(args),
+            "kill_hook": remote_kill(session, mission.swarm),
+        }
     try:
-        if run_coordinator:
-            try:
-                coordinator = Coordinator(
-                    mission,
-                    d,
-                    session,
-                    log_path=Path(args.log) / "gs.mcap" if args.log else None,
-                    lockstep=lockstep,
-                    live=live,
-                )
-            except CoordinatorError as exc:
-                raise CliError(str(exc)) from None
-        if agents:
-            try:
-                shard = Shard(
-                    mission,
-                    d,
-                    session,
-                    agents,
-                    name=name,
-                    lockstep=lockstep,
-                    signing_key=signing_key(args),
-                    kill_hook=remote_kill(session, mission.swarm),
-                )
-            except ValueError as exc:
-                raise CliError(str(exc)) from None
-            if coordinator is None:
-                link = ShardLink(session, mission.swarm, name, lockstep)
-        stop = threading.Event()
-        signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
-        signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
-        try:
-            if lockstep:
-                run_lockstep(shard, coordinator, link, progress.update, stop.is_set)
-            else:
-                run_realtime(shard, coordinator, link, speed, stop.is_set, progress.update)
-        finally:
-            progress.close()
+        with stop_requests(threading.Event(), signals=(signal.SIGINT, signal.SIGTERM)) as stop:
+            flight = fly(
+                mission,
+                d,
+                session,
+                kind,
+                speed,
+                live=live,
+                on_tick=progress.update,
+                should_stop=stop.is_set,
+                ending=lambda flight: progress.close(),
+                **roles,
+            )
+    except CoordinatorError as exc:
+        raise CliError(str(exc)) from None
     finally:
-        for x in (link, shard, coordinator, live):
-            if x is not None:
-                x.close()
+        if live is not None:
+            live.close()
         session.close()
-    station = coordinator if coordinator is not None else shard
-    summary = summarize(station, {"clock": station_clock(station, args.clock)})
-    if coordinator is not None:
-        print(table(summary))
-        warn = clock_warning(summary["clock"])
-        if warn:
-            print(f"warning: {warn}")
-    else:
+    station, shard = flight.station, flight.shard
+    summary = conclude(station, args.clock, None, print, args.summary_json)
+    if flight.coordinator is None:
         print(f"shard {name}: agents {agents}: {shard.stage.value}")
-    if args.summary_json:
-        write_json(summary, args.summary_json)
     failure = station.failure or station.aborted
-    if coordinator is None and failure is None and not shard.completed:
+    if flight.coordinator is None and failure is None and not shard.completed:
         failure = f"shard {name} stopped in stage {shard.stage.value}"
-    if failure or (coordinator is not None and not summary["completed"]):
+    if failure or (flight.coordinator is not None and not summary["completed"]):
         print(f"tiltswarm: mission not completed: {failure or summary['failure']}", file=sys.stderr)
         return 1
     return 0

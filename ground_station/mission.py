@@ -5,43 +5,10 @@ formation that puts two agents at one point is a :class:`MissionError` naming th
 before anything takes off. :func:`default_mission` is the built-in mission: the paper's
 six-agent case study adapted to the SITL (``docs/formation.md`` will say how).
 
-Layout::
-
-    name = "..."            # optional
-    swarm = "tiltswarm"     # zenoh key prefix
-    control_rate_hz = 50
-    duration_s = 40.0       # formation flight after the mission clock starts, then land
-    [law]        form = "incremental" | "printed" | "setpoint" | "predictor"
-                 sigma = number | "auto";  gain_margin = 2.0
-                 max_increment = [0.4, 0.4, 0.4, 0.2, 0.2, 0.2]   # incremental: clip of u_i - y_i
-                              # predictor: of u_i - y_hat_i; setpoint: of the step u_k - u_(k-1)
-                              # per control period (default 1 m/s, 0.5 rad/s times the period)
-                 delay_s = 0.06   # loop delay the design allows for beyond the model
-                 model = "MODEL.toml"   # for sigma = "auto" (default: the built-in SITL model)
-                 force = false    # fly a sigma the design gate refuses (loud warning)
-    [controller] x = { num = [...], den = [...] }   # one per channel: x y z phi theta psi
-    [[agents]]   sysid = 1;  mavlink = "udpout:127.0.0.1:14541";  start = [north, east]
-                 params = { SIM_MASS = 1.2, SENS_POS_NSE = 0.01 }   # this vehicle's airframe
-                 # and sensors: any SIM_ / SENS_ parameter of sitl/params.py, in its range
-    [graph]      edges = [[1, 2, 1.0], ...];  pinning = { "1" = 1.0 }
-    [[reference]]  t = 0.0;  r = [x, y, z, phi, theta, psi]          # leader r_0(t), steps
-    [[formation]]  t = 0.0;  name = "diamond";  offsets = { "1" = [six numbers], ... }
-    [health]     heartbeat_rate_hz = 10;  missed_heartbeats = 3   # loss window = 3 / 10 s
-                 connect_timeout_s = 20   # silent this long (wall s) at start: unreachable
-    [[faults]]   t = 25.0;  agent = 4;  kind = "tilt";  instance = 1;  duration_s = 0
-                 # kind: kill (SIGKILL of the SITL), link (its MAVLink cut for duration_s),
-                 # rotor / tilt / sensor (MAV_CMD_INJECT_FAILURE)
-    [links]      seed = 7;  mavlink = { loss_pct = 20 };  zenoh = { latency_ms = 50 }
-                 # simulated impairment of every link (tiltswarm.impair: loss, burst,
-                 # latency, jitter, reorder, blackouts; [links.agent.N]; [[links.partition]])
-    [[uncertainty]]  agents = [1, 2] | "all";  channels = ["x", ...] | "all"
-                 kind = "input" | "output" | "additive";  num = [1.0];  den = [1.0, 1.0, 1.0]
-                 # delta(s) applied on board (ground_station/analysis/uncertainty.py); the design
-                 # checks the perturbed loop
-    [wind]       steady_ned_m_s = [n, e, d];  gust_m_s = 0;  gust_interval_s = 10
-                 gust_duration_s = 2;  turbulence = "none" | "dryden";  turbulence_m_s = 0
-                 turbulence_length_m = 20;  seed = 1   # every vehicle; seed required for
-                 # gusts or turbulence under --clock lockstep (check_clock)
+Every key - name, type, range, unit, default, meaning - is declared once, in
+:data:`ground_station.mission_keys.KEYS`: the parser takes the keys each table allows, the
+defaults and the checks of plain values from there, the writer (:func:`mission_doc`) the keys
+that map to one attribute, and ``docs/mission-file.md`` is written from it.
 
 Times are mission time: simulation seconds since the formation flight started (after every
 vehicle has taken off).
@@ -59,31 +26,23 @@ import numpy as np
 from ground_station.analysis.loci import GraphError, laplacian_from_adjacency, pinned_laplacian
 from ground_station.analysis.reconfigure import respaced_offsets
 from ground_station.analysis.uncertainty import Uncertainty, UncertaintyError, parse_uncertainty
+from ground_station.mission_keys import (
+    KEYS,
+    TURBULENCE_MODELS,
+    WIND_SEED_MAX,
+    children,
+    default,
+    get,
+    param_range,
+    value,
+)
 from tiltswarm.impair import LinkPlan, LinkSpecError
 from tiltswarm.swarm_keys import Topology
 
 NO_IMPAIRMENT = LinkPlan()
 
 CHANNELS = ("x", "y", "z", "phi", "theta", "psi")
-TOP_KEYS = {
-    "name",
-    "swarm",
-    "control_rate_hz",
-    "law",
-    "controller",
-    "agents",
-    "graph",
-    "reference",
-    "formation",
-    "health",
-    "faults",
-    "duration_s",
-    "links",
-    "uncertainty",
-    "wind",
-}
-LAW_FORMS = ("incremental", "printed", "setpoint", "predictor")
-FAULT_KINDS = ("kill", "link", "rotor", "tilt", "sensor")
+TOP_KEYS = children("")
 MIN_SEPARATION_M = 0.5
 #: Largest step of the incremental law ahead of the measurement (m, m, m, rad, rad, rad):
 #: inside the SITL's near-linear range (DESIGN.md: errors well under k / lambda^2 = 0.5 m).
@@ -91,23 +50,16 @@ DEFAULT_MAX_INCREMENT = (0.4, 0.4, 0.4, 0.2, 0.2, 0.2)
 #: Loop delay the design allows for beyond the identified model [s]: one control period of
 #: telemetry / link latency plus the lag the second-order model leaves out (rotor and servo
 #: lag, estimator); measured on the SITL in docs/formation.md.
-DEFAULT_DESIGN_DELAY_S = 0.06
+DEFAULT_DESIGN_DELAY_S = default("law.delay_s")
 #: The setpoint law's default step clip, as a rate (m/s, m/s, m/s, rad/s, rad/s, rad/s): above
 #: the SMC's terminal speed (0.71 m/s), so the clip binds only where the vehicle cannot follow.
 DEFAULT_SETPOINT_RATE = (1.0, 1.0, 1.0, 0.5, 0.5, 0.5)
 #: ``[wind]``: the vehicle parameter each key goes to, and its range when sitl/params.py does
-#: not declare one (``(min, max, unit)``).
+#: not declare one (``(min, max, unit)``), from the key table
 WIND_PARAMS = {
-    "gust_m_s": ("SIM_WIND_GUST", 0.0, 20.0, "m/s"),
-    "gust_interval_s": ("SIM_WIND_GUST_T", 0.5, 3600.0, "s"),
-    "gust_duration_s": ("SIM_WIND_GUST_DUR", 0.1, 60.0, "s"),
-    "turbulence_m_s": ("SIM_WIND_TURB", 0.0, 10.0, "m/s"),
-    "turbulence_length_m": ("SIM_WIND_TURB_L", 1.0, 1000.0, "m"),
+    k.leaf: (k.param, k.range[0], k.range[1], k.unit) for k in KEYS if k.param is not None
 }
 WIND_STEADY = ("SIM_WIND_N", "SIM_WIND_E", "SIM_WIND_D")
-TURBULENCE_MODELS = ("none", "dryden")
-#: ``wind.seed`` range: agent i gets ``seed * 1000 + sysid`` (a 32-bit signed integer)
-WIND_SEED_MAX = 2_000_000
 
 
 class MissionError(ValueError):
@@ -159,20 +111,6 @@ class Wind:
             out.append(("SIM_WIND_SEED", self.seed * 1000 + sysid))
         return out
 
-    def to_doc(self) -> dict:
-        d = {
-            "steady_ned_m_s": list(self.steady_ned_m_s),
-            "gust_m_s": self.gust_m_s,
-            "gust_interval_s": self.gust_interval_s,
-            "gust_duration_s": self.gust_duration_s,
-            "turbulence": self.turbulence,
-            "turbulence_m_s": self.turbulence_m_s,
-            "turbulence_length_m": self.turbulence_length_m,
-        }
-        if self.seed is not None:
-            d["seed"] = self.seed
-        return d
-
 
 @dataclass(frozen=True)
 class Fault:
@@ -197,19 +135,19 @@ class Mission:
     pinning: dict[int, float]
     reference: tuple[tuple[float, tuple[float, ...]], ...]
     formation: tuple[tuple[float, dict[int, tuple[float, ...]]], ...]
-    heartbeat_rate_hz: float = 10.0
-    missed_heartbeats: int = 3
+    heartbeat_rate_hz: float = default("health.heartbeat_rate_hz")
+    missed_heartbeats: int = default("health.missed_heartbeats")
     faults: tuple[Fault, ...] = ()
     duration_s: float = 40.0
     model: str | None = None
     max_increment: tuple[float, ...] = DEFAULT_MAX_INCREMENT
     delay_s: float = DEFAULT_DESIGN_DELAY_S
-    connect_timeout_s: float = 20.0
+    connect_timeout_s: float = default("health.connect_timeout_s")
     formation_names: tuple[str, ...] = ()
     links: LinkPlan = NO_IMPAIRMENT
     uncertainty: tuple[Uncertainty, ...] = ()
     wind: Wind | None = None
-    force: bool = False  # fly a sigma the design gate refuses (design.py warns)
+    force: bool = default("law.force")  # fly a sigma the design gate refuses (gate.py warns)
 
     @property
     def heartbeat_window_s(self) -> float:
@@ -333,18 +271,15 @@ def _agent_params(raw, where: str, specs: dict) -> tuple[tuple[str, float], ...]
 
 
 def _wind(raw, specs: dict) -> Wind:
-    allowed = {"steady_ned_m_s", "seed", "turbulence", *WIND_PARAMS}
-    w = _table(raw, "wind", allowed)
+    w = _table(raw, "wind", children("wind"))
 
-    def ranged(key: str, name: str, lo: float, hi: float, unit: str, default: float) -> float:
-        spec = specs.get(name) or specs.get(_aliases().get(name, ""))
-        if spec is not None:
-            lo, hi, unit = spec.minimum, spec.maximum, spec.unit
-        v = w.get(key, default)
+    def ranged(k, dflt: float) -> float:
+        lo, hi, unit = param_range(k)
+        v = w.get(k.leaf, dflt)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise MissionError(f"wind.{key}: {_range_text(lo, hi, unit)}, got {v!r}")
+            raise MissionError(f"{k.name}: {_range_text(lo, hi, unit)}, got {v!r}")
         if not lo <= v <= hi:
-            raise MissionError(f"wind.{key}: {_range_text(lo, hi, unit)}, got {v:g}")
+            raise MissionError(f"{k.name}: {_range_text(lo, hi, unit)}, got {v:g}")
         return float(v)
 
     steady = w.get("steady_ned_m_s", [0.0, 0.0, 0.0])
@@ -362,10 +297,7 @@ def _wind(raw, specs: dict) -> Wind:
             raise MissionError(f"wind.steady_ned_m_s[{k}]: {rng}, got {v:g}")
         ned.append(float(v))
     dflt = Wind()
-    vals = {
-        key: ranged(key, name, lo, hi, unit, getattr(dflt, key))
-        for key, (name, lo, hi, unit) in WIND_PARAMS.items()
-    }
+    vals = {k.leaf: ranged(k, getattr(dflt, k.leaf)) for k in KEYS if k.param is not None}
     turb = w.get("turbulence", "none")
     if turb not in TURBULENCE_MODELS:
         raise MissionError(f"wind.turbulence: one of {', '.join(TURBULENCE_MODELS)}, got {turb!r}")
@@ -397,45 +329,47 @@ def check_clock(mission: Mission, clock: str) -> None:
         )
 
 
-def parse_mission(doc: dict, source: str = "mission") -> Mission:
-    """Validate a decoded TOML document (see the module docstring)."""
-    _table(doc, source, TOP_KEYS)
-    law_t = _table(
-        doc.get("law", {}),
-        "law",
-        {"form", "sigma", "gain_margin", "model", "max_increment", "delay_s", "force"},
-    )
-    delay_s = _num(law_t.get("delay_s", DEFAULT_DESIGN_DELAY_S), "law.delay_s")
-    if not 0.0 <= delay_s <= 1.0:
-        raise MissionError(f"law.delay_s: 0..1 s, got {delay_s}")
-    form = law_t.get("form", "incremental")
-    if form not in LAW_FORMS:
-        raise MissionError(f"law.form: one of {', '.join(LAW_FORMS)}, got {form!r}")
-    rate = _num(doc.get("control_rate_hz", 50.0), "control_rate_hz", positive=True)
+def _law(doc: dict) -> dict:
+    """``[law]`` and the control rate, as the :class:`Mission` fields they fill."""
+    E = MissionError
+    law_t = _table(doc.get("law", {}), "law", children("law"))
+    delay_s = get(law_t, "law.delay_s", error=E)
+    form = get(law_t, "law.form", error=E)
+    rate = get(doc, "control_rate_hz", error=E)
     default_inc = (
         [v / rate for v in DEFAULT_SETPOINT_RATE]
         if form == "setpoint"
         else list(DEFAULT_MAX_INCREMENT)
     )
-    max_inc = _vec(law_t.get("max_increment", default_inc), 6, "law.max_increment")
+    max_inc = value("law.max_increment", law_t.get("max_increment", default_inc), error=E)
     if not all(v > 0 for v in max_inc):
         raise MissionError("law.max_increment: every entry must be positive")
-    force = law_t.get("force", False)
-    if not isinstance(force, bool):
-        raise MissionError(f"law.force: true or false, got {force!r}")
+    force = get(law_t, "law.force", error=E)
     model = law_t.get("model")
     if model is not None and (not isinstance(model, str) or not model):
         raise MissionError(f"law.model: expected a MODEL.toml path, got {model!r}")
-    sigma = law_t.get("sigma", "auto")
-    if sigma != "auto":
-        sigma = _num(sigma, "law.sigma", positive=True)
-    margin = _num(law_t.get("gain_margin", 2.0), "law.gain_margin", positive=True)
-    ctl = _table(doc.get("controller", {}), "controller", set(CHANNELS))
+    sigma = get(law_t, "law.sigma", error=E)
+    margin = get(law_t, "law.gain_margin", error=E)
+    return dict(
+        control_rate_hz=rate,
+        law=form,
+        sigma=sigma,
+        gain_margin=margin,
+        model=model,
+        max_increment=max_inc,
+        delay_s=delay_s,
+        force=force,
+    )
+
+
+def _controller(doc: dict) -> dict:
+    """``[controller]``: every channel's K(s), proper and stable."""
+    ctl = _table(doc.get("controller", {}), "controller", set(CHANNELS))  # controller.<channel>
     controller = {}
     for ch in CHANNELS:
         if ch not in ctl:
             raise MissionError(f"controller.{ch}: missing (need num and den for every channel)")
-        k = _table(ctl[ch], f"controller.{ch}", {"num", "den"})
+        k = _table(ctl[ch], f"controller.{ch}", children("controller.<channel>"))
         for key in ("num", "den"):
             if not isinstance(k.get(key), list) or not k[key]:
                 raise MissionError(f"controller.{ch}.{key}: expected a non-empty list of numbers")
@@ -446,19 +380,21 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
         if np.any(np.roots(den).real >= 0) if len(den) > 1 else den[0] == 0:
             raise MissionError(f"controller.{ch}: not stable (den roots {np.roots(den).tolist()})")
         controller[ch] = (num, den)
+    return controller
+
+
+def _agents(doc: dict, specs: dict) -> list[Agent]:
+    """``[[agents]]``: at least one, no two with one sysid."""
+    E = MissionError
     agents_raw = doc.get("agents")
     if not isinstance(agents_raw, list) or not agents_raw:
         raise MissionError("agents: expected at least one [[agents]] entry")
     agents = []
-    specs = _param_specs()
     for k, a in enumerate(agents_raw):
-        a = _table(a, f"agents[{k}]", {"sysid", "mavlink", "start", "params"})
-        sid = a.get("sysid")
-        if isinstance(sid, bool) or not isinstance(sid, int) or not 1 <= sid <= 254:
-            raise MissionError(f"agents[{k}].sysid: an integer 1..254, got {sid!r}")
+        a = _table(a, f"agents[{k}]", children("agents[]"))
+        sid = value("agents[].sysid", a.get("sysid"), f"agents[{k}].sysid", E)
         url = a.get("mavlink", f"udpout:127.0.0.1:{14540 + sid}")
-        if not isinstance(url, str):
-            raise MissionError(f"agents[{k}].mavlink: expected a string")
+        url = value("agents[].mavlink", url, f"agents[{k}].mavlink", E)
         params = _agent_params(a.get("params", {}), f"agents[{k}] (sysid {sid}).params", specs)
         if "wind" in doc:
             taken = [n for n, _ in params if n.startswith("SIM_WIND")]
@@ -466,12 +402,18 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
                 raise MissionError(
                     f"agents[{k}] (sysid {sid}).params.{taken[0]}: set by [wind] for every agent"
                 )
-        start = _vec(a.get("start", [0.0, 0.0]), 2, f"agents[{k}].start")
+        start = get(a, "agents[].start", f"agents[{k}].start", E)
+        start = tuple(start) if start is not None else (0.0, 0.0)
         agents.append(Agent(sid, url, start, params))
     ids = [a.sysid for a in agents]
     if len(set(ids)) != len(ids):
         raise MissionError("agents: two agents share a sysid")
-    graph = _table(doc.get("graph", {}), "graph", {"edges", "pinning"})
+    return agents
+
+
+def _graph(doc: dict, ids: list[int]) -> tuple[list, dict]:
+    """``[graph]``: edges between mission agents, and the pinning gains."""
+    graph = _table(doc.get("graph", {}), "graph", children("graph"))
     edges = []
     for k, e in enumerate(graph.get("edges", [])):
         if not isinstance(e, list) or len(e) != 3:
@@ -483,17 +425,33 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
     pins = {}
     for key, g in _table(graph.get("pinning", {}), "graph.pinning", {str(i) for i in ids}).items():
         pins[int(key)] = _num(g, f"graph.pinning.{key}")
+    return edges, pins
+
+
+def _reference(doc: dict) -> list:
+    """``[[reference]]``: at least one step."""
+    E = MissionError
     ref = []
     for k, r in enumerate(doc.get("reference", [])):
-        r = _table(r, f"reference[{k}]", {"t", "r"})
+        r = _table(r, f"reference[{k}]", children("reference[]"))
         ref.append(
-            (_num(r.get("t"), f"reference[{k}].t"), _vec(r.get("r"), 6, f"reference[{k}].r"))
+            (
+                value("reference[].t", r.get("t"), f"reference[{k}].t", E),
+                value("reference[].r", r.get("r"), f"reference[{k}].r", E),
+            )
         )
     if not ref:
         raise MissionError("reference: at least one [[reference]] step")
+    return ref
+
+
+def _formations(doc: dict, ids: list[int]) -> list:
+    """``[[formation]]``: at least one step, every agent an offset, none two within
+    :data:`MIN_SEPARATION_M`; in time order."""
+    E = MissionError
     forms = []
     for k, f in enumerate(doc.get("formation", [])):
-        f = _table(f, f"formation[{k}]", {"t", "offsets", "name"})
+        f = _table(f, f"formation[{k}]", children("formation[]"))
         offs = _table(f.get("offsets"), f"formation[{k}].offsets", {str(i) for i in ids})
         h = {int(a): _vec(v, 6, f"formation[{k}].offsets.{a}") for a, v in offs.items()}
         missing = [a for a in ids if a not in h]
@@ -508,43 +466,61 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
                         f"{np.linalg.norm(pts[p] - pts[q]):.2f} m apart "
                         f"(< {MIN_SEPARATION_M} m)"
                     )
-        name = f.get("name", f"formation {k}")
-        if not isinstance(name, str):
-            raise MissionError(f"formation[{k}].name: expected a string")
-        forms.append((_num(f.get("t"), f"formation[{k}].t"), h, name))
+        name = value("formation[].name", f.get("name", f"formation {k}"), f"formation[{k}].name", E)
+        forms.append((value("formation[].t", f.get("t"), f"formation[{k}].t", E), h, name))
     if not forms:
         raise MissionError("formation: at least one [[formation]] step")
     forms.sort(key=lambda x: x[0])
-    health = _table(
-        doc.get("health", {}),
-        "health",
-        {"heartbeat_rate_hz", "missed_heartbeats", "connect_timeout_s"},
-    )
-    connect_s = _num(health.get("connect_timeout_s", 20.0), "health.connect_timeout_s", True)
-    hb_rate = _num(health.get("heartbeat_rate_hz", 10.0), "health.heartbeat_rate_hz", True)
-    if not 0.2 <= hb_rate <= 50.0:
-        raise MissionError(f"health.heartbeat_rate_hz: 0.2..50 Hz, got {hb_rate}")
-    missed = health.get("missed_heartbeats", 3)
-    if isinstance(missed, bool) or not isinstance(missed, int) or not 1 <= missed <= 100:
-        raise MissionError(f"health.missed_heartbeats: an integer 1..100, got {missed!r}")
+    return forms
+
+
+def _health(doc: dict) -> dict:
+    """``[health]``, as the :class:`Mission` fields it fills."""
+    E = MissionError
+    health = _table(doc.get("health", {}), "health", children("health"))
+    connect_s = get(health, "health.connect_timeout_s", error=E)
+    hb_rate = get(health, "health.heartbeat_rate_hz", error=E)
+    missed = get(health, "health.missed_heartbeats", error=E)
+    return dict(connect_timeout_s=connect_s, heartbeat_rate_hz=hb_rate, missed_heartbeats=missed)
+
+
+def _faults(doc: dict, ids: list[int]) -> list[Fault]:
+    """``[[faults]]``: on mission agents, a link cut with a duration."""
+    E = MissionError
     faults = []
     for k, f in enumerate(doc.get("faults", [])):
-        f = _table(f, f"faults[{k}]", {"t", "agent", "kind", "instance", "duration_s"})
-        if f.get("agent") not in ids:
-            raise MissionError(f"faults[{k}].agent: {f.get('agent')!r} is not a mission agent")
-        if f.get("kind") not in FAULT_KINDS:
-            raise MissionError(f"faults[{k}].kind: one of {', '.join(FAULT_KINDS)}")
-        inst = f.get("instance", 1)
-        if isinstance(inst, bool) or inst not in (1, 2, 3):
-            raise MissionError(f"faults[{k}].instance: 1, 2 or 3, got {inst!r}")
-        dur = _num(f.get("duration_s", 0.0), f"faults[{k}].duration_s")
-        if dur < 0 or (f["kind"] == "link" and dur <= 0):
-            raise MissionError(f"faults[{k}].duration_s: must be positive for a link cut")
-        t_f = _num(f.get("t"), f"faults[{k}].t")
-        faults.append(Fault(t_f, int(f["agent"]), f["kind"], int(inst), dur))
+        w = f"faults[{k}]"
+        f = _table(f, w, children("faults[]"))
+        if isinstance(f.get("agent"), bool) or f.get("agent") not in ids:
+            raise MissionError(f"{w}.agent: {f.get('agent')!r} is not a mission agent")
+        kind = value("faults[].kind", f.get("kind"), f"{w}.kind", E)
+        inst = get(f, "faults[].instance", f"{w}.instance", E)
+        dur = get(f, "faults[].duration_s", f"{w}.duration_s", E)
+        if dur < 0 or (kind == "link" and dur <= 0):
+            raise MissionError(f"{w}.duration_s: must be positive for a link cut")
+        t_f = value("faults[].t", f.get("t"), f"{w}.t", E)
+        faults.append(Fault(t_f, int(f["agent"]), kind, int(inst), dur))
+    return faults
+
+
+def parse_mission(doc: dict, source: str = "mission") -> Mission:
+    """Validate a decoded TOML document (the keys: :mod:`ground_station.mission_keys`); the
+    first thing wrong is a :class:`MissionError` naming its key."""
+    E = MissionError
+    _table(doc, source, TOP_KEYS)
+    law = _law(doc)
+    controller = _controller(doc)
+    specs = _param_specs()
+    agents = _agents(doc, specs)
+    ids = [a.sysid for a in agents]
+    edges, pins = _graph(doc, ids)
+    ref = _reference(doc)
+    forms = _formations(doc, ids)
+    health = _health(doc)
+    faults = _faults(doc, ids)
     last = max([forms[-1][0], *(t for t, _ in ref), *(f.t_s for f in faults)])
-    duration = _num(doc.get("duration_s", last + 20.0), "duration_s", positive=True)
-    swarm = doc.get("swarm", "tiltswarm")
+    duration = value("duration_s", doc.get("duration_s", last + 20.0), error=E)
+    swarm = doc.get("swarm", default("swarm"))
     if not isinstance(swarm, str) or not swarm or "/" in swarm:
         raise MissionError(f"swarm: a non-empty name without '/', got {swarm!r}")
     links = doc.get("links", {})
@@ -555,36 +531,27 @@ def parse_mission(doc: dict, source: str = "mission") -> Mission:
     except LinkSpecError as exc:
         raise MissionError(str(exc)) from None
     try:
-        unc = parse_uncertainty(doc.get("uncertainty", []), ids)
+        unc = parse_uncertainty(doc.get("uncertainty", []), ids, children("uncertainty[]"))
     except UncertaintyError as exc:
         raise MissionError(str(exc)) from None
     wind = _wind(doc["wind"], specs) if "wind" in doc else None
     m = Mission(
         name=str(doc.get("name", source)),
         swarm=swarm,
-        control_rate_hz=rate,
-        law=form,
-        sigma=sigma,
-        gain_margin=margin,
         controller=controller,
         agents=tuple(agents),
         edges=tuple(edges),
         pinning=pins,
         reference=tuple(sorted(ref)),
         formation=tuple((t, h) for t, h, _ in forms),
-        heartbeat_rate_hz=hb_rate,
-        missed_heartbeats=missed,
         faults=tuple(sorted(faults, key=lambda f: f.t_s)),
         duration_s=duration,
-        model=model,
-        max_increment=max_inc,
-        delay_s=delay_s,
-        connect_timeout_s=connect_s,
         formation_names=tuple(n for _, _, n in forms),
         links=plan,
         uncertainty=unc,
         wind=wind,
-        force=force,
+        **law,
+        **health,
     )
     try:
         m.pinned_laplacian()
@@ -686,33 +653,35 @@ def _spec_doc(spec) -> dict:
     return d
 
 
+def _toml_value(v):
+    if isinstance(v, tuple) and v and all(isinstance(x, tuple) and len(x) == 2 for x in v):
+        return dict(v)  # (name, value) pairs: a table
+    return list(v) if isinstance(v, tuple) else v
+
+
+def keyed_doc(obj, parent: str) -> dict:
+    """The keys of table ``parent`` that hold one attribute of ``obj`` (the mission, or an item
+    of an array of tables), from the key table; None and an empty table are left out."""
+    out = {}
+    for k in KEYS:
+        if k.parent != parent or k.attr is None or k.type == "tables":
+            continue
+        v = _toml_value(getattr(obj, k.attr))
+        if v is None or (k.type == "table" and not v):
+            continue
+        out[k.leaf] = v
+    return out
+
+
 def mission_doc(m: Mission) -> dict:
     """The mission file of ``m`` (a TOML document :func:`parse_mission` reads back into an
-    equal mission): what ``tiltswarm up`` hands the ground-station processes it starts."""
+    equal mission): what ``tiltswarm up`` hands the ground-station processes it starts. The
+    keys that are one attribute each come from the key table; the rest are built here."""
     doc = {
-        "name": m.name,
-        "swarm": m.swarm,
-        "control_rate_hz": m.control_rate_hz,
-        "duration_s": m.duration_s,
-        "law": {
-            "form": m.law,
-            "sigma": m.sigma,
-            "gain_margin": m.gain_margin,
-            "max_increment": list(m.max_increment),
-            "delay_s": m.delay_s,
-            "force": m.force,
-            **({"model": m.model} if m.model is not None else {}),
-        },
+        **keyed_doc(m, ""),
+        "law": keyed_doc(m, "law"),
         "controller": {c: {"num": list(n), "den": list(d)} for c, (n, d) in m.controller.items()},
-        "agents": [
-            {
-                "sysid": a.sysid,
-                "mavlink": a.mavlink,
-                "start": list(a.start),
-                **({"params": dict(a.params)} if a.params else {}),
-            }
-            for a in m.agents
-        ],
+        "agents": [keyed_doc(a, "agents[]") for a in m.agents],
         "graph": {
             "edges": [[i, j, w] for i, j, w in m.edges],
             "pinning": {str(a): g for a, g in m.pinning.items()},
@@ -722,21 +691,8 @@ def mission_doc(m: Mission) -> dict:
             {"t": t, "name": name, "offsets": {str(a): list(h) for a, h in offs.items()}}
             for (t, offs), name in zip(m.formation, m.formation_names, strict=True)
         ],
-        "health": {
-            "heartbeat_rate_hz": m.heartbeat_rate_hz,
-            "missed_heartbeats": m.missed_heartbeats,
-            "connect_timeout_s": m.connect_timeout_s,
-        },
-        "faults": [
-            {
-                "t": f.t_s,
-                "agent": f.agent,
-                "kind": f.kind,
-                "instance": f.instance,
-                "duration_s": f.duration_s,
-            }
-            for f in m.faults
-        ],
+        "health": keyed_doc(m, "health"),
+        "faults": [keyed_doc(f, "faults[]") for f in m.faults],
         "links": {
             "seed": m.links.seed,
             "mavlink": _spec_doc(m.links.mavlink),
@@ -749,9 +705,9 @@ def mission_doc(m: Mission) -> dict:
         },
     }
     if m.uncertainty:
-        doc["uncertainty"] = [u.to_doc() for u in m.uncertainty]
+        doc["uncertainty"] = [keyed_doc(u, "uncertainty[]") for u in m.uncertainty]
     if m.wind is not None:
-        doc["wind"] = m.wind.to_doc()
+        doc["wind"] = keyed_doc(m.wind, "wind")
     return doc
 
 

@@ -284,7 +284,7 @@ def _events(summary: dict, kind: str) -> list[dict]:
 
 # ---------------------------------------------------------------- A: a host leaves, returns
 def test_a_host_cut_off_is_lost_the_rest_reform_and_it_is_readmitted(lan, swarm, tmp_path):
-    from ground_station.runtime.shard import COORDINATOR_HOLD_S, COORDINATOR_LOST_S
+    from ground_station.runtime.shard_follow import COORDINATOR_HOLD_S, COORDINATOR_LOST_S
 
     s = swarm(write_mission(tmp_path / "m.toml", "three hosts, one leaves", 28.0))
     c, h3 = s.coordinator, lan.hosts[2]
@@ -350,7 +350,7 @@ def test_a_host_cut_off_is_lost_the_rest_reform_and_it_is_readmitted(lan, swarm,
 
 # ---------------------------------------------------------------- B: the coordinator's host
 def test_the_coordinators_host_cut_off_the_shards_hold_then_land(lan, swarm, tmp_path):
-    from ground_station.runtime.shard import COORDINATOR_HOLD_S, COORDINATOR_LOST_S
+    from ground_station.runtime.shard_follow import COORDINATOR_HOLD_S, COORDINATOR_LOST_S
 
     s = swarm(write_mission(tmp_path / "m.toml", "three hosts, coordinator cut", 40.0))
     _formation_flies(s)

@@ -9,10 +9,11 @@ identification is for - the NI classification, fitting a log, the excitation pla
 helper: those have one home below both (:mod:`tiltswarm.lti`).
 
 Inside the ground station, by role, from the bottom up (:data:`GS_LAYERS`): the mathematics
-(``analysis/``), the mission model (``mission``, ``generate``, ``summary``), the design
-(``design/``), what people look at (``view/``), the station that flies (``runtime/``: it shows
-itself live, so it stands on the view), and the command line. A module imports only its own
-layer and those below; and no group of modules imports itself round in a circle.
+(``analysis/``), the mission model (``mission``, ``mission_keys``, ``generate``, ``summary``),
+the design (``design/``), what people look at (``view/``), the station that flies
+(``runtime/``: it shows itself live, so it stands on the view), and the command line. A module
+imports only its own layer and those below; and no group of modules imports itself round in a
+circle.
 """
 
 import ast
@@ -100,7 +101,13 @@ def test_nothing_imports_the_command_line(package):
 #: The ground station's layers, bottom first: a module's layer is its sub-package, or for a
 #: module at the package's root, the name given here.
 GS_LAYERS = ("analysis", "model", "design", "view", "runtime", "cli")
-GS_ROOT_LAYER = {"mission": "model", "generate": "model", "summary": "model", "cli": "cli"}
+GS_ROOT_LAYER = {
+    "mission": "model",
+    "mission_keys": "model",
+    "generate": "model",
+    "summary": "model",
+    "cli": "cli",
+}
 
 
 def gs_module(path: Path) -> str:

@@ -85,15 +85,6 @@ class Uncertainty:
     def class_u(self) -> ClassU:
         return class_u(self.num, self.den)
 
-    def to_doc(self) -> dict:
-        return {
-            "agents": self.agents if self.agents == ALL else list(self.agents),
-            "channels": self.channels if self.channels == ALL else list(self.channels),
-            "kind": self.kind,
-            "num": list(self.num),
-            "den": list(self.den),
-        }
-
 
 def _coeffs(v, where: str) -> tuple[float, ...]:
     if not isinstance(v, list) or not v:
@@ -180,14 +171,16 @@ def class_u(num, den, n_grid: int = 4000) -> ClassU:
     )
 
 
-def parse_uncertainty(entries, sysids, where: str = "uncertainty") -> tuple[Uncertainty, ...]:
+def parse_uncertainty(
+    entries, sysids, allowed: set[str], where: str = "uncertainty"
+) -> tuple[Uncertainty, ...]:
     """Check the mission's ``[[uncertainty]]`` list (module doc); one entry per agent and
-    channel at most."""
+    channel at most. ``allowed``: the keys of an entry (the mission's key table declares
+    them)."""
     if not isinstance(entries, list):
         raise UncertaintyError(f"{where}: expected a list of [[uncertainty]] tables")
     ids = list(sysids)
     out, seen = [], {}
-    allowed = {"agents", "channels", "kind", "num", "den"}
     for k, e in enumerate(entries):
         w = f"{where}[{k}]"
         if not isinstance(e, dict):

@@ -58,7 +58,7 @@ import numpy as np
 from scipy.signal import cont2discrete
 
 from ground_station.analysis.uncertainty import dc_gain, perturbed_models
-from ground_station.mission import CHANNELS, Mission, read_toml
+from ground_station.mission import CHANNELS, Mission, keyed_doc, read_toml
 from tiltswarm.swarm_keys import Topology
 
 #: How far an identified DC gain may be from 1 before the model is refused: the inner loop
@@ -598,7 +598,10 @@ def design(mission: Mission, delay_steps: int | None = None) -> Design:
             raise DesignError(refusal + " (law.force = true flies it anyway)")
     radii = {ch: radius_fns[ch](sigma) for ch in CHANNELS}
     chans = {ch: ChannelDesign(ch, slowest_radius=radii[ch], **found[ch]) for ch in CHANNELS}
-    unc = tuple({**u.to_doc(), "class_u": u.class_u.to_dict()} for u in mission.uncertainty)
+    unc = tuple(
+        {**keyed_doc(u, "uncertainty[]"), "class_u": u.class_u.to_dict()}
+        for u in mission.uncertainty
+    )
     d = Design(
         law,
         dt,

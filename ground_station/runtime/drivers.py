@@ -25,7 +25,8 @@ import time
 from collections.abc import Callable
 
 from ground_station.runtime.coordinator import Coordinator
-from ground_station.runtime.shard import Shard, ShardLink
+from ground_station.runtime.shard import Shard
+from ground_station.runtime.shard_follow import ShardLink
 from ground_station.runtime.station import NEIGHBOUR_WAIT_S, Stage
 from tiltswarm.lockstep import VehicleClock
 from tiltswarm.mavlink import batched
@@ -380,7 +381,7 @@ def _follow_lockstep(shard, link, vclock, by_sysid, on_tick, should_stop) -> Non
     state = None
     while state is None:
         if time.monotonic() > deadline or should_stop():
-            from ground_station.runtime.coordinator import coordinators_seen
+            from ground_station.runtime.coordinator_intake import coordinators_seen
 
             swarms = {w for w, _ in coordinators_seen(shard.session)}
             seen = sorted(swarms - {shard.mission.swarm})

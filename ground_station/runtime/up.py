@@ -19,21 +19,16 @@ import subprocess
 import threading
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from ground_station.design.gate import Design, design
-from ground_station.mission import Mission, check_clock, write_mission
-from ground_station.runtime.coordinator import Coordinator, serve_kills
-from ground_station.runtime.drivers import run_lockstep, run_realtime
-from ground_station.runtime.shard import Shard
+from ground_station.design.gate import Design
+from ground_station.mission import Mission, write_mission
+from ground_station.runtime.coordinator import serve_kills
+from ground_station.runtime.fly import Flight, conclude, fly, prepare, start_live, stop_requests
 from ground_station.runtime.station import Stage
-from ground_station.summary import station_clock, summarize, table, write_json
-from ground_station.view.live import LiveServer
 from ground_station.view.progress import Progress
 from sitl.launch import SIGNING_KEY_ENV, free_tcp_port, free_udp_port, sitl_argv, tiltswarm_argv
-from sitl.process import parse_clock
-from tiltswarm.clock_rate import clock_warning
 from tiltswarm.zenoh_util import ZenohAuth, open_session
 
 STOP_TIMEOUT_S = 10.0
@@ -54,35 +49,6 @@ class UpResult:
     summary: dict
     log_dir: Path
     returncodes: dict[int, int | None]
-
-
-def start_live(port: int | None, mission: Mission, tell=print) -> LiveServer | None:
-    """The live view's server on ``port`` (None: none), and where to point a viewer."""
-    if port is None:
-        return None
-    live = LiveServer(port, name=f"tiltswarm: {mission.name}")
-    tell(f"foxglove: live view at {live.hint}")
-    return live
-
-
-def preflight(mission: Mission, d: Design, echo=print, clock: str | None = None) -> None:
-    """What the pilot hears before take-off: the design, its warnings, the link impairment.
-    With ``clock`` (``up``: the vehicles start here), whether the machine carries the swarm
-    (``ground_station.runtime.capacity``: may raise the open-file limit, warn, or refuse with a
-    :class:`~ground_station.runtime.capacity.CapacityError` before anything starts)."""
-    echo(
-        f"design: sigma {d.sigma:.3f} = sigma* {d.sigma_star:.3f} / {d.gain_margin:g} "
-        f"(limiting channel {d.limiting_channel}), slowest linear mode 2 % in "
-        f"{d.settle_estimate_s:.2f} s"
-    )
-    for w in d.warnings:
-        echo(f"design warning: {w}")
-    if mission.links.active:
-        echo(f"simulated link impairment: {mission.links.describe()}")
-    if clock is not None:
-        from ground_station.runtime.capacity import check
-
-        check(len(mission.agents), clock, echo)
 
 
 def vehicle_args(mission: Mission, sysid: int) -> list[str]:
@@ -249,6 +215,53 @@ def _stop(procs, ending: Iterable[int] = ()) -> dict[int, int | None]:
     return codes
 
 
+@dataclass
+class _Processes:
+    """The processes ``up`` starts beside its own: the vehicles (``procs``: sysid -> (process,
+    output file)) and, with more than one ground-station process, the shards and the kill
+    service they ask."""
+
+    procs: dict
+    shards: dict = field(default_factory=dict)
+    kills: object = None
+    codes: dict = field(default_factory=dict)
+    shard_codes: dict = field(default_factory=dict)
+
+    def kill(self, a: int) -> None:
+        self.procs[a][0].kill()
+
+    def running(self, a: int) -> bool:
+        return self.procs[a][0].poll() is None
+
+    def start_check(self) -> str | None:
+        return _first_exit(self.procs) or _first_exit(self.shards, "ground-station shard {}")
+
+    def stop(self, flight, lockstep: bool) -> None:
+        """Every process stopped once the flight is over (:func:`_stop`): under lockstep a
+        vehicle (and a shard process) the clock still paced ends by itself after the last
+        step."""
+        c = flight.coordinator
+        done = lockstep and c is not None and c.stage is Stage.DONE
+        dead = flight.vclock.dead if flight.vclock is not None else set()
+        self.shard_codes = _stop(self.shards, list(self.shards) if c is not None else ())
+        self.codes = _stop(self.procs, [a for a in self.procs if a not in dead] if done else ())
+        if self.kills is not None:
+            self.kills.undeclare()
+
+    def extra(self, flight, log_dir: Path, k: int) -> dict:
+        """The summary's fields of ``up``'s own: the log folder, the exit codes."""
+        out = {
+            "log_dir": str(log_dir),
+            "vehicle_exit_codes": {str(a): v for a, v in self.codes.items()},
+            "gs_processes": k,
+        }
+        if self.shard_codes:
+            out["gs_exit_codes"] = self.shard_codes
+        if flight.vclock is not None:
+            out["clock_dead"] = [f"vehicle/{a}" for a in sorted(flight.vclock.dead)]
+        return out
+
+
 def default_gs_processes(n_agents: int, cores: int | None = None) -> int:
     """Ground-station processes for ``n_agents``: one up to :data:`AGENTS_PER_GS_PROCESS`,
     then one more a block of that many, at most one a :data:`CORES_PER_GS_PROCESS` cores (one
@@ -337,127 +350,74 @@ def up(
     gs_processes: int | None = None,
     foxglove: int | None = None,
 ) -> UpResult:
-    """Fly ``mission`` (module doc). ``progress``: the pilot's display before and during the
-    flight (None: those lines go to ``echo``); the final summary goes to ``echo``.
-    ``gcs``: ``udpout:`` URLs every vehicle also streams to and obeys (``--gcs``); where each
-    vehicle listens is said first (:func:`mavlink_lines`; not in the quiet display).
-    ``figures``: a folder, :data:`LOG_FIGURES` (the run's log folder's ``figures/``) or None.
-    ``gs_processes``: ground-station shard processes (None: :func:`default_gs_processes`).
-    ``foxglove``: serve the ground station's topics live on this port of 127.0.0.1 (0: a free
-    one; None: no server; :mod:`ground_station.view.live`)."""
-    kind, speed = parse_clock(clock)
-    check_clock(mission, kind)
+    """Fly ``mission`` (module doc; :mod:`ground_station.runtime.fly` flies it). ``progress``:
+    the pilot's display (None: its lines go to ``echo``, as the final summary does). ``gcs``:
+    ``udpout:`` URLs every vehicle also streams to and obeys (``--gcs``; where each vehicle
+    listens is said first, :func:`mavlink_lines`). ``figures``: a folder, :data:`LOG_FIGURES`
+    (the log folder's ``figures/``) or None. ``gs_processes``: shard processes (None:
+    :func:`default_gs_processes`). ``foxglove``: serve the station's topics live on this port
+    of 127.0.0.1 (0: a free one; None: no server; :mod:`ground_station.view.live`)."""
     k = default_gs_processes(len(mission.agents)) if gs_processes is None else gs_processes
     groups = split_agents(list(mission.sysids), k)
     say = progress.say if progress is not None else echo
+    kind, speed, d = prepare(mission, clock, say, the_design, vehicles_here=True)
     log_dir = fresh_log_dir(Path(log_dir), say)
     if figures == LOG_FIGURES:
         figures = log_dir / "figures"
-    d = the_design or design(mission)
-    preflight(mission, d, say, clock=clock)
-    live = None
-    if foxglove is not None:
-        live = start_live(foxglove, mission, progress.announce if progress is not None else echo)
+    live = start_live(foxglove, mission, progress.announce if progress is not None else echo)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     session = open_session(listen=[endpoint], auth=zenoh_auth)
     procs, flown = _start_vehicles(mission, clock, log_dir, seed, signing_key, gcs)
     for line in mavlink_lines(flown, gcs):
         say(line)
-    stop_flag = threading.Event()
-    old = signal.getsignal(signal.SIGINT)
+    fleet = _Processes(procs)
 
-    def on_sigint(signum, frame):
-        if stop_flag.is_set():
-            raise KeyboardInterrupt
-        stop_flag.set()
-        say("interrupted: landing every vehicle (Ctrl-C again to stop at once)")
+    def started(flight: Flight) -> None:
+        if k > 1:
+            fleet.kills = serve_kills(session, flown.swarm, fleet.kill)
+            fleet.shards = _start_shards(
+                flown, groups, clock, log_dir, endpoint, signing_key, zenoh_auth
+            )
+            flight.coordinator.start_check = fleet.start_check
 
-    with contextlib.suppress(ValueError):  # not in the main thread: no handler
-        signal.signal(signal.SIGINT, on_sigint)
-    coordinator = shard = vclock = None
-    shard_procs: dict = {}
-    kills = None
+    def ending(flight: Flight) -> None:
+        if progress is not None:
+            progress.close()
+        fleet.stop(flight, kind == "lockstep")
 
-    def kill(a: int) -> None:
-        procs[a][0].kill()
-
-    on_tick = progress.update if progress is not None else None
-    lockstep = kind == "lockstep"
+    shard = dict(name="gs-1", kill_hook=fleet.kill, start_check=fleet.start_check)
     try:
-        coordinator = Coordinator(
-            flown, d, session, log_path=log_dir / "gs.mcap", lockstep=lockstep, live=live
-        )
-        if k == 1:
-            shard = Shard(
+        with stop_requests(threading.Event(), say) as stop:
+            flight = fly(
                 flown,
                 d,
                 session,
-                name="gs-1",
-                lockstep=lockstep,
-                kill_hook=kill,
-                start_check=lambda: _first_exit(procs),
-                signing_key=signing_key,
+                kind,
+                speed,
+                coordinator={"log_path": log_dir / "gs.mcap"},
+                shard={**shard, "signing_key": signing_key} if k == 1 else None,
+                live=live,
+                on_tick=progress.update if progress is not None else None,
+                should_stop=stop.is_set,
+                started=started,
+                ending=ending,
+                lockstep_options={"running": fleet.running, "shards": None if k == 1 else k},
             )
-        else:
-            kills = serve_kills(session, flown.swarm, kill)
-            shard_procs = _start_shards(
-                flown, groups, clock, log_dir, endpoint, signing_key, zenoh_auth
-            )
-            coordinator.start_check = lambda: (
-                _first_exit(procs) or _first_exit(shard_procs, "ground-station shard {}")
-            )
-        if lockstep:
-            vclock = run_lockstep(
-                shard,
-                coordinator,
-                on_tick=on_tick,
-                should_stop=stop_flag.is_set,
-                running=lambda a: procs[a][0].poll() is None,
-                shards=None if k == 1 else k,
-            )
-        else:
-            run_realtime(shard, coordinator, None, speed, stop_flag.is_set, on_tick)
     finally:
-        if progress is not None:
-            progress.close()
-        # lockstep: a vehicle (and a shard process) the clock still paced ends by itself after
-        # the last step
-        done = lockstep and coordinator is not None and coordinator.stage is Stage.DONE
-        dead = vclock.dead if vclock is not None else set()
-        shard_codes = _stop(shard_procs, list(shard_procs) if coordinator is not None else ())
-        codes = _stop(procs, [a for a in procs if a not in dead] if done else ())
-        if kills is not None:
-            kills.undeclare()
-        if shard is not None:
-            shard.close()
-        if coordinator is not None:
-            coordinator.close()
         if live is not None:
             live.close()
         session.close()
-        with contextlib.suppress(ValueError):
-            signal.signal(signal.SIGINT, old)
-    extra = {
-        "clock": station_clock(coordinator, clock),
-        "log_dir": str(log_dir),
-        "vehicle_exit_codes": {str(a): v for a, v in codes.items()},
-        "gs_processes": k,
-    }
-    if shard_codes:
-        extra["gs_exit_codes"] = shard_codes
-    if vclock is not None:
-        extra["clock_dead"] = [f"vehicle/{a}" for a in sorted(vclock.dead)]
-    summary = summarize(coordinator, extra)
-    echo(table(summary))
-    warn = clock_warning(summary["clock"])
-    if warn:
-        echo(f"warning: {warn}")
-    if summary_json is not None:
-        write_json(summary, summary_json)
+    summary = conclude(
+        flight.coordinator, clock, fleet.extra(flight, log_dir, k), echo, summary_json
+    )
     if figures is not None:
-        from ground_station.view.figures import mission_figures
-
-        written = mission_figures(log_dir / "gs.mcap", Path(figures), summary)
-        echo(f"figures: {', '.join(str(p) for p in written)}")
+        _figures(log_dir, Path(figures), summary, echo)
     echo(f"logs: {log_dir}/")
-    return UpResult(summary, log_dir, codes)
+    return UpResult(summary, log_dir, fleet.codes)
+
+
+def _figures(log_dir: Path, folder: Path, summary: dict, echo) -> None:
+    from ground_station.view.figures import mission_figures
+
+    written = mission_figures(log_dir / "gs.mcap", folder, summary)
+    echo(f"figures: {', '.join(str(p) for p in written)}")
