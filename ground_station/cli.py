@@ -573,6 +573,7 @@ def _quiet_arg(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """Kept in one piece: every command and option declared in the order --help lists them."""
     parser = argparse.ArgumentParser(
         prog="tiltswarm",
         description="Flight-stack software for swarms of multi-tilt tricopters.",

@@ -85,6 +85,8 @@ def identify_channel(
 
 
 def _identify_channel(rec, pole, order, form, initial_condition) -> dict:
+    """Kept in one piece: one channel's fit, validation and verdict, step after step as
+    docs/identification.md tells them."""
     t, u, y = rec.t_s, rec.u, rec.y
     val, kind = holdout_block(u, y, rec.dt_s, pole, share=1.0 - ESTIMATION_SHARE)
     est = ~val

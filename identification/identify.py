@@ -421,6 +421,8 @@ def identify(
     with the model) or ``"lead-in"`` (the trim of a quiet lead-in, from rest).
     ``rows``: boolean mask (N,) of the samples to fit (default all); the model is simulated
     over all of them, so the others can validate it (``IdentifiedModel.predict``).
+    Kept in one piece: the steps of Section 4 in the paper's order, each a few lines on the data of
+    the one before.
     """
     from identification.ni_properties import siso_properties
 

@@ -110,6 +110,7 @@ def laguerre_subspace(
     observability estimate alone (its part beyond the window is in the column space of the
     observability matrix anyway). ``columns``: a boolean mask of the samples whose filtered
     values form the data matrices (the filters run over all of them), to hold some out.
+    Kept in one piece: the algorithm's equations one after another, on the same matrices.
     """
     if form not in ("po-moesp", "eiv"):
         raise IdentificationError(f"subspace form {form!r}: po-moesp or eiv")

@@ -281,7 +281,9 @@ class Commander:
         tilt_meas: tuple[float, ...],
         battery_pct: float,
     ) -> Setpoint6 | None:
-        """Advance to ``time_s``; returns the setpoint to fly, or None for motors off."""
+        """Advance to ``time_s``; returns the setpoint to fly, or None for motors off.
+        Kept in one piece: the order of its checks is the failsafes' priority, read top to
+        bottom."""
         p = self.params
         self.time_s = time_s
         self.battery_pct = battery_pct

@@ -127,6 +127,8 @@ class MavlinkServer:
     ``inject_failure(unit, type, instance, duration_s) -> Reply`` is the simulator's hook for
     ``MAV_CMD_INJECT_FAILURE`` (faults belong to the simulated hardware, not to the flight
     software).
+    Kept in one piece: it is the vehicle's whole MAVLink surface (the DESIGN.md contract), one
+    handler a message beside the state they share.
     """
 
     def __init__(
@@ -503,6 +505,8 @@ class MavlinkServer:
         return mav.MAV_LANDED_STATE_IN_AIR
 
     def _build(self, mid: int):
+        """One telemetry message of id ``mid``. Kept in one piece: every message of a telemetry
+        tick is built here, one branch each, in the order they go out."""
         t = self.telemetry
         ms = int(t.time_s * 1000.0 + 1e-6)
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:

@@ -214,7 +214,9 @@ def split_params(
 
 
 class SitlVehicle:
-    """The vehicle: simulated hardware, flight software, MAVLink links and flight log."""
+    """The vehicle: simulated hardware, flight software, MAVLink links and flight log.
+    Kept in one piece: one vehicle process's clock, sockets, world and log share its step; split,
+    each part would reach into the others every step."""
 
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg

@@ -35,7 +35,8 @@ def reproduce(out_dir: Path | str) -> dict:
 
 def write_figures(out: Path, M, K, LG, runs) -> None:
     """The characteristic loci (nominal, with the paper's delta), the Bode plots of M and K with
-    the NI phase band, and each case's channels and 3D formation, as PNGs in ``out``."""
+    the NI phase band, and each case's channels and 3D formation, as PNGs in ``out``.
+    Kept in one piece: figure after figure, each a few lines of matplotlib."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -499,6 +499,8 @@ def design(mission: Mission, delay_steps: int | None = None) -> Design:
 
     Raises :class:`DesignError` when no sigma stabilizes the loop or a given sigma is not
     below sigma* (unless ``law.force``: then the design is returned ``forced``).
+    Kept in one piece: the gate's checks in the order it makes them, each on the loop the ones
+    before built.
     """
     link_delay_s = mission.links.loop_delay_s(mission.sysids)
     if delay_steps is None:

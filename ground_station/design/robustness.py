@@ -248,7 +248,8 @@ def _sweep(doc: dict, group: str, claim: str, settle_from: int = 0) -> list[Case
 def build_cases(doc: dict, only: Iterable[str] | None = None) -> list[Case]:
     """The cases of the module doc from a mission document (:func:`mission_doc`); ``only``
     keeps the named ones (``sweep-nominal`` / ``sweep-delta`` name a whole sweep). A case is
-    built only when kept (each needs a design: about half a second)."""
+    built only when kept (each needs a design: about half a second).
+    Kept in one piece: the cases of docs/robustness.md declared one after another."""
     keep = None if only is None else set(only)
 
     def wanted(name: str) -> bool:

@@ -24,6 +24,7 @@ def _x(row: dict) -> float | None:
 
 
 def write_figures(doc: dict, out: Path) -> list[Path]:
+    """Kept in one piece: figure after figure, each a few lines of matplotlib."""
     import matplotlib
 
     matplotlib.use("Agg")

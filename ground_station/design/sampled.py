@@ -137,7 +137,8 @@ def simulate_sampled(
     lost agent holds the position it had when it was excluded, level (the shard's hold); its law
     restarts from the measured output when it rejoins.
     ``sigma``: the gain (default the design's). The design is computed only when it is needed
-    (default sigma, default delay, the predictor law)."""
+    (default sigma, default delay, the predictor law).
+    Kept in one piece: one simulation loop whose plant, law and topology state every step shares."""
     import control
 
     from ground_station.analysis.formation_law import FormationNode

@@ -84,6 +84,7 @@ class Coordinator(ReportIntake, MissionRecord, StationPart):
         supervise: bool = True,
         live=None,
     ) -> None:
+        """Kept in one piece: the coordinator's state, declared where it is read from."""
         import zenoh
 
         from tiltswarm.lockstep import _reliable_publisher

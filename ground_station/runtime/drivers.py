@@ -172,7 +172,9 @@ def run_realtime(
     the ones missed are skipped. Each look at the sockets more than :data:`STALL_PERIODS`
     control periods after the last one is a stall - the station was not listening - and is
     said to the shard (or the coordinator, without one), whose supervisor leaves that silence
-    out (:meth:`~ground_station.runtime.supervisor.Supervisor.deaf`)."""
+    out (:meth:`~ground_station.runtime.supervisor.Supervisor.deaf`).
+    Kept in one piece: the order of reading, ticking and counting stalls is what makes the loop
+    right, and reads best in one place."""
     station = coordinator if coordinator is not None else shard
     _freeze_start_up()
     dt = station.mission.control_period_s

@@ -82,6 +82,7 @@ class Shard(VehicleSequence, CoordinatorFollower, NodeSchedule, ShardReporting, 
     t0_s: float | None = None  # ground-station time of mission t = 0
 
     def __post_init__(self) -> None:
+        """Kept in one piece: the shard's state, declared where it is read from."""
         import zenoh
 
         m = self.mission

@@ -74,6 +74,8 @@ class StartError(RuntimeError):
 
 
 def gs_topics(agents) -> dict[str, tuple[str, dict]]:
+    """Kept in one piece: the log's topics and their schemas, one entry each (the DESIGN.md
+    contract)."""
     v6 = {
         "y": _vec("m, rad", "measured output x y z roll pitch yaw", 6),
         "h": _vec("m, rad", "formation offset", 6),

@@ -78,7 +78,8 @@ def _event_rows(events: list[dict], per_kind: int = MAX_EVENTS_PER_KIND) -> tupl
 
 
 def format_report(doc: dict) -> str:
-    """The readable text of a report document."""
+    """The readable text of a report document.
+    Kept in one piece: the report's sections in the order they print."""
     L: list[str] = []
     head = f"run {doc['log_dir']}"
     if doc.get("mission"):
