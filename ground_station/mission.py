@@ -329,37 +329,40 @@ def check_clock(mission: Mission, clock: str) -> None:
         )
 
 
+def _plain_keys(table: dict, parent: str, skip: tuple[str, ...] = ()) -> dict:
+    """Every key of ``parent`` that is one plain value of the mission (its attribute, from the
+    key table), checked and with its default: ``{attribute: value}``."""
+    return {
+        k.attr: get(table, k.name, error=MissionError)
+        for k in KEYS
+        if k.parent == parent
+        and k.attr is not None
+        and k.type not in ("table", "tables")
+        and k.leaf not in skip
+    }
+
+
 def _law(doc: dict) -> dict:
-    """``[law]`` and the control rate, as the :class:`Mission` fields they fill."""
-    E = MissionError
+    """``[law]`` and the control rate, as the :class:`Mission` fields they fill: the plain keys
+    from the key table, the clip's default (it depends on the form and the rate) and the model
+    path here."""
     law_t = _table(doc.get("law", {}), "law", children("law"))
-    delay_s = get(law_t, "law.delay_s", error=E)
-    form = get(law_t, "law.form", error=E)
-    rate = get(doc, "control_rate_hz", error=E)
+    out = _plain_keys(law_t, "law", skip=("max_increment", "model"))
+    rate = get(doc, "control_rate_hz", error=MissionError)
     default_inc = (
         [v / rate for v in DEFAULT_SETPOINT_RATE]
-        if form == "setpoint"
+        if out["law"] == "setpoint"
         else list(DEFAULT_MAX_INCREMENT)
     )
-    max_inc = value("law.max_increment", law_t.get("max_increment", default_inc), error=E)
+    max_inc = value(
+        "law.max_increment", law_t.get("max_increment", default_inc), error=MissionError
+    )
     if not all(v > 0 for v in max_inc):
         raise MissionError("law.max_increment: every entry must be positive")
-    force = get(law_t, "law.force", error=E)
     model = law_t.get("model")
     if model is not None and (not isinstance(model, str) or not model):
         raise MissionError(f"law.model: expected a MODEL.toml path, got {model!r}")
-    sigma = get(law_t, "law.sigma", error=E)
-    margin = get(law_t, "law.gain_margin", error=E)
-    return dict(
-        control_rate_hz=rate,
-        law=form,
-        sigma=sigma,
-        gain_margin=margin,
-        model=model,
-        max_increment=max_inc,
-        delay_s=delay_s,
-        force=force,
-    )
+    return {**out, "control_rate_hz": rate, "model": model, "max_increment": max_inc}
 
 
 def _controller(doc: dict) -> dict:
@@ -475,13 +478,8 @@ def _formations(doc: dict, ids: list[int]) -> list:
 
 
 def _health(doc: dict) -> dict:
-    """``[health]``, as the :class:`Mission` fields it fills."""
-    E = MissionError
-    health = _table(doc.get("health", {}), "health", children("health"))
-    connect_s = get(health, "health.connect_timeout_s", error=E)
-    hb_rate = get(health, "health.heartbeat_rate_hz", error=E)
-    missed = get(health, "health.missed_heartbeats", error=E)
-    return dict(connect_timeout_s=connect_s, heartbeat_rate_hz=hb_rate, missed_heartbeats=missed)
+    """``[health]``, as the :class:`Mission` fields it fills (all plain keys)."""
+    return _plain_keys(_table(doc.get("health", {}), "health", children("health")), "health")
 
 
 def _faults(doc: dict, ids: list[int]) -> list[Fault]:
