@@ -143,6 +143,11 @@ def schedule(minutes: float, agents: int, seed: int) -> tuple[list[Fault], float
 
 def mission_doc(agents: int, duration_s: float, faults: list[Fault]) -> dict:
     doc = ring_mission(agents, duration_s, pinned_for(agents), formations=2, name="chaos soak")
+    # a battery for the whole soak: the SITL's 3300 mAh reaches its 15 % landing after about
+    # 700 s of flight (a 30-minute soak's first run landed every vehicle at mission time 670 s)
+    cap = SIM_BAT_CAP_MAH * max(1.0, (duration_s + BATTERY_MARGIN_S) / BATTERY_FLIGHT_S)
+    for a in doc["agents"]:
+        a["params"] = {**a.get("params", {}), "SIM_BAT_CAP": math.ceil(cap)}
     doc["health"] = {**doc.get("health", {}), "heartbeat_rate_hz": 10.0, "missed_heartbeats": 3}
     links: dict = {}
     for f in faults:
@@ -154,6 +159,13 @@ def mission_doc(agents: int, duration_s: float, faults: list[Fault]) -> dict:
     if links:
         doc["links"] = links
     return doc
+
+
+#: The SITL's battery and how long it flies a ring (to the 15 % landing), and the margin a
+#: soak's battery leaves beyond the flight (take-off, landing) [mAh, s].
+SIM_BAT_CAP_MAH = 3300.0
+BATTERY_FLIGHT_S = 600.0
+BATTERY_MARGIN_S = 180.0
 
 
 class MissionClock:
@@ -199,6 +211,23 @@ class MissionClock:
             time.sleep(left)
         return False
 
+    def at(self, wall: float) -> float | None:
+        """Mission time at wall time ``wall``, once the run is over: interpolated between the
+        lines read before and after it (the station's clock may run slower than the wall
+        clock: it follows the slowest vehicle heard, and a vehicle resumed after a pause is
+        behind), at 1x past the last line."""
+        with self._cv:
+            pairs = list(self.pairs)
+        before = [(w, t) for w, t in pairs if w <= wall]
+        after = [(w, t) for w, t in pairs if w > wall]
+        if not before:
+            return None
+        w0, t0 = before[-1]
+        if not after:
+            return t0 + (wall - w0)
+        w1, t1 = after[0]
+        return t0 + (t1 - t0) * (wall - w0) / (w1 - w0)
+
     def join(self) -> None:
         self._thread.join(30)
 
@@ -208,6 +237,7 @@ def _pids(log_dir: Path, what: str) -> dict[int, int]:
     process whose command line names the log folder (``what == "any"``)."""
     out = {}
     key = str(log_dir).encode()
+    mine = _ancestors()  # this soak and what started it (a shell, timeout) name the folder too
     for d in os.listdir("/proc"):
         if not d.isdigit():
             continue
@@ -216,12 +246,24 @@ def _pids(log_dir: Path, what: str) -> dict[int, int]:
             state = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[0]
         except OSError:
             continue
-        if state == "Z" or int(d) == os.getpid() or not any(key in a for a in argv):
+        if state == "Z" or int(d) in mine or not any(key in a for a in argv):
             continue
         if what == "any":
             out[int(d)] = int(d)
         elif b"sitl" in argv and b"--sysid" in argv:
             out[int(argv[argv.index(b"--sysid") + 1])] = int(d)
+    return out
+
+
+def _ancestors() -> set[int]:
+    """This process and its parents, up to init."""
+    out, pid = set(), os.getpid()
+    while pid > 1 and pid not in out:
+        out.add(pid)
+        try:
+            pid = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            break
     return out
 
 
@@ -424,6 +466,11 @@ def run(args, faults: list[Fault], duration: float, log: Path, tmp: Path) -> int
             up.kill()
             up.wait(30)
         clock.join()
+    for f in faults:  # the mission time of each injection, now that the lines after it are in
+        if f.t_wall is not None:
+            # a link blackout is the mission file's own, at its mission time exactly
+            link = f.kind in ("mavlink_blackout", "zenoh_blackout")
+            f.t_mission_s = f.t_s if link else clock.at(f.t_wall)
     wall = time.monotonic() - t_start
     if rc != 0:
         print("\n".join(clock.lines[-30:]))
