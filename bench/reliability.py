@@ -201,6 +201,14 @@ class StationView:
         }
         self._seen = {a: s.heartbeats_seen for a, s in self.seq.items()}
         self.now_s = 0.0
+        #: the bench's station time is the monotonic clock itself: each message counts at its
+        #: arrival stamp, as in the station (``Shard.station_time``)
+        self.station_time = lambda wall_s: wall_s
+        self._stamps_said = False
+        self.events: list[tuple[str, str]] = []
+
+    def _event(self, kind: str, text: str, agent=None, forward: bool = True) -> None:
+        self.events.append((kind, text))
 
 
 class Loop:

@@ -167,7 +167,8 @@ def test_two_agents_lost_at_the_same_instant(losses_run):
     final = topo[-1]
     assert "lost [3, 5]" in final["reason"]  # one decision for both
     assert {a for a, s in final["sigma"].items() if s > 0} == {"2", "6"}
-    settled(phase(summary, "without 5"))
+    assert not any(p["name"] in ("without 3", "without 5") for p in summary["phases"])
+    settled(phase(summary, "without 3, 5"))  # one phase for both
 
 
 def test_zenoh_partition_for_five_seconds_then_healed(tmp_path):

@@ -296,8 +296,9 @@ def test_a_host_cut_off_is_lost_the_rest_reform_and_it_is_readmitted(lan, swarm,
         line, _t = c.wait_line(r"LOST agent [56]: ", 5.0)
         lost.add(int(re.search(r"LOST agent (\d+)", line).group(1)))
     assert lost == {5, 6}, lost
-    # the four re-form without 5 and 6 (the phase of the later loss; in one tick: 'without 6')
-    _, t_settled = c.wait_line(r"phase without [56]: every agent within 5 cm", 25.0)
+    # the four re-form without 5 and 6: one phase when both are declared in the same or adjacent
+    # ticks ('without 5, 6'), else the phase of the later loss
+    _, t_settled = c.wait_line(r"phase without (5, 6|[56]): every agent within 5 cm", 25.0)
     hold_left = t_cut + COORDINATOR_LOST_S + COORDINATOR_HOLD_S - time.monotonic()
     assert hold_left > 2.0, f"re-formed with {hold_left:.1f} s of the hold left"
     t_restore = time.monotonic()
@@ -323,7 +324,7 @@ def test_a_host_cut_off_is_lost_the_rest_reform_and_it_is_readmitted(lan, swarm,
     topo = [e["text"] for e in _events(sm, "topology")]
     assert any("rejoined [5, 6]" in t and "graph over [1, 2, 3, 4, 5, 6]" in t for t in topo), topo
     phases = {p["name"]: p for p in sm["phases"]}
-    without = f"without {last['agent']}"
+    without = "without 5, 6" if "without 5, 6" in phases else f"without {last['agent']}"
     rejoined = [p["name"] for p in sm["phases"] if p["name"].endswith("rejoined")][-1]
     for name in (without, rejoined):
         assert phases[name]["settle_s"] is not None, phases[name]
