@@ -283,6 +283,20 @@ def _events(summary: dict, kind: str) -> list[dict]:
 
 
 # ---------------------------------------------------------------- A: a host leaves, returns
+def _agents_said(proc, label: str, expected: set[int], timeout_s: float) -> set[int]:
+    """The agents of ``label`` lines (``LOST agent 5: ...``, or ``LOST agents 5, 6: ...`` for
+    agents declared in the same or adjacent ticks) until ``expected`` are all said (or as many
+    lines as agents): either may come first, alone or together."""
+    said: set[int] = set()
+    for _ in expected:
+        if expected <= said:
+            break
+        line, _t = proc.wait_line(rf"{label} agents? [\d, ]+: ", timeout_s)
+        got = re.search(rf"{label} agents? ([\d, ]+):", line).group(1)
+        said |= {int(a) for a in got.split(", ")}
+    return said
+
+
 def test_a_host_cut_off_is_lost_the_rest_reform_and_it_is_readmitted(lan, swarm, tmp_path):
     from ground_station.runtime.shard_follow import COORDINATOR_HOLD_S, COORDINATOR_LOST_S
 
@@ -291,10 +305,7 @@ def test_a_host_cut_off_is_lost_the_rest_reform_and_it_is_readmitted(lan, swarm,
     _formation_flies(s)
     t_cut = time.monotonic()
     h3.cut()
-    lost = set()
-    for _ in range(2):  # either may be declared first (they are heard from the same shard)
-        line, _t = c.wait_line(r"LOST agent [56]: ", 5.0)
-        lost.add(int(re.search(r"LOST agent (\d+)", line).group(1)))
+    lost = _agents_said(c, "LOST", {5, 6}, 5.0)
     assert lost == {5, 6}, lost
     # the four re-form without 5 and 6: one phase when both are declared in the same or adjacent
     # ticks ('without 5, 6'), else the phase of the later loss
@@ -303,12 +314,9 @@ def test_a_host_cut_off_is_lost_the_rest_reform_and_it_is_readmitted(lan, swarm,
     assert hold_left > 2.0, f"re-formed with {hold_left:.1f} s of the hold left"
     t_restore = time.monotonic()
     h3.restore()
-    back = set()
-    for _ in range(2):  # in either order
-        line, _t = c.wait_line(r"rejoined agent [56]: ", 10.0)
-        back.add(int(re.search(r"rejoined agent (\d+)", line).group(1)))
+    back = _agents_said(c, "rejoined", {5, 6}, 10.0)
     assert back == {5, 6}, back
-    c.wait_line(r"phase \d rejoined: every agent within 5 cm", 30.0)
+    c.wait_line(r"phase [\d, ]+ rejoined: every agent within 5 cm", 30.0)
     assert c.wait(60.0) == 0, c.stderr()[-2000:]
     sm = s.summary("coordinator")
     assert sm["completed"], sm["failure"]
