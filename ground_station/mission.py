@@ -27,6 +27,7 @@ from ground_station.analysis.loci import GraphError, laplacian_from_adjacency, p
 from ground_station.analysis.reconfigure import respaced_offsets
 from ground_station.analysis.uncertainty import Uncertainty, UncertaintyError, parse_uncertainty
 from ground_station.mission_keys import (
+    BY_NAME,
     KEYS,
     TURBULENCE_MODELS,
     WIND_SEED_MAX,
@@ -34,7 +35,9 @@ from ground_station.mission_keys import (
     default,
     get,
     param_range,
+    range_text,
     value,
+    value_number,
 )
 from tiltswarm.impair import LinkPlan, LinkSpecError
 from tiltswarm.swarm_keys import Topology
@@ -54,11 +57,6 @@ DEFAULT_DESIGN_DELAY_S = default("law.delay_s")
 #: The setpoint law's default step clip, as a rate (m/s, m/s, m/s, rad/s, rad/s, rad/s): above
 #: the SMC's terminal speed (0.71 m/s), so the clip binds only where the vehicle cannot follow.
 DEFAULT_SETPOINT_RATE = (1.0, 1.0, 1.0, 0.5, 0.5, 0.5)
-#: ``[wind]``: the vehicle parameter each key goes to, and its range when sitl/params.py does
-#: not declare one (``(min, max, unit)``), from the key table
-WIND_PARAMS = {
-    k.leaf: (k.param, k.range[0], k.range[1], k.unit) for k in KEYS if k.param is not None
-}
 WIND_STEADY = ("SIM_WIND_N", "SIM_WIND_E", "SIM_WIND_D")
 
 
@@ -204,11 +202,7 @@ class Mission:
 
 
 def _num(v, where: str, positive: bool = False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise MissionError(f"{where}: expected a finite number, got {v!r}")
-    if positive and not v > 0:
-        raise MissionError(f"{where}: must be positive, got {v!r}")
-    return float(v)
+    return value_number(v, where, MissionError, positive)
 
 
 def _vec(v, n: int, where: str) -> tuple[float, ...]:
@@ -236,17 +230,6 @@ def _param_specs() -> dict:
     return {s.name: s for s in (*SIM_SPECS, *SENS_SPECS, *smc)}
 
 
-def _aliases() -> dict[str, str]:
-    """Long parameter names the vehicle accepts for its 16-character ones."""
-    import sitl.params
-
-    return getattr(sitl.params, "SIM_ALIASES", {})
-
-
-def _range_text(lo: float, hi: float, unit: str) -> str:
-    return f"{lo:g}..{hi:g}" + (f" {unit}" if unit else "")
-
-
 def _agent_params(raw, where: str, specs: dict) -> tuple[tuple[str, float], ...]:
     """An agent's ``params`` table checked against sitl/params.py (names, ranges, integers)."""
     if not isinstance(raw, dict):
@@ -259,7 +242,7 @@ def _agent_params(raw, where: str, specs: dict) -> tuple[tuple[str, float], ...]
                 f"{where}.{name}: not a SIM_ / SENS_ / SMC_ parameter of the vehicle"
                 " (sitl/params.py, onboard/params.py)"
             )
-        rng = _range_text(spec.minimum, spec.maximum, spec.unit)
+        rng = range_text(spec.minimum, spec.maximum, spec.unit)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise MissionError(f"{where}.{name}: {rng}, got {v!r}")
         if not spec.minimum <= v <= spec.maximum:
@@ -277,9 +260,9 @@ def _wind(raw, specs: dict) -> Wind:
         lo, hi, unit = param_range(k)
         v = w.get(k.leaf, dflt)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise MissionError(f"{k.name}: {_range_text(lo, hi, unit)}, got {v!r}")
+            raise MissionError(f"{k.name}: {range_text(lo, hi, unit)}, got {v!r}")
         if not lo <= v <= hi:
-            raise MissionError(f"{k.name}: {_range_text(lo, hi, unit)}, got {v:g}")
+            raise MissionError(f"{k.name}: {range_text(lo, hi, unit)}, got {v:g}")
         return float(v)
 
     steady = w.get("steady_ned_m_s", [0.0, 0.0, 0.0])
@@ -290,7 +273,7 @@ def _wind(raw, specs: dict) -> Wind:
     ned = []
     for k, (name, v) in enumerate(zip(WIND_STEADY, steady, strict=True)):
         spec = specs[name]
-        rng = _range_text(spec.minimum, spec.maximum, spec.unit)
+        rng = range_text(spec.minimum, spec.maximum, spec.unit)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise MissionError(f"wind.steady_ned_m_s[{k}]: {rng}, got {v!r}")
         if not spec.minimum <= v <= spec.maximum:
@@ -304,10 +287,10 @@ def _wind(raw, specs: dict) -> Wind:
     if turb == "none" and vals["turbulence_m_s"] > 0:
         raise MissionError('wind.turbulence_m_s: 0 with turbulence = "none" (name the model)')
     if turb != "none" and not vals["turbulence_m_s"] > 0:
+        hi = param_range(BY_NAME["wind.turbulence_m_s"])[1]
         raise MissionError(
             "wind.turbulence_m_s: the intensity (1 sigma), "
-            f">0..{WIND_PARAMS['turbulence_m_s'][2]:g} m/s with turbulence = {turb!r}, "
-            f"got {vals['turbulence_m_s']:g}"
+            f">0..{hi:g} m/s with turbulence = {turb!r}, got {vals['turbulence_m_s']:g}"
         )
     seed = w.get("seed")
     if seed is not None and (

@@ -469,7 +469,7 @@ def param_range(k: Key) -> tuple[float, float, str]:
     return k.range[0], k.range[1], k.unit
 
 
-def _range_text(lo: float, hi: float, unit: str) -> str:
+def range_text(lo: float, hi: float, unit: str) -> str:
     return f"{lo:g}..{hi:g}" + (f" {unit}" if unit else "")
 
 
@@ -481,12 +481,9 @@ def value(name: str, v, where: str | None = None, error: type[Exception] = Value
     if k.type in ("number", "sigma"):
         if k.type == "sigma" and v == "auto":
             return v
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise error(f"{w}: expected a finite number, got {v!r}")
-        if k.positive and not v > 0:
-            raise error(f"{w}: must be positive, got {v!r}")
+        v = value_number(v, w, error, k.positive)
         if k.range is not None and not k.range[0] <= v <= k.range[1]:
-            raise error(f"{w}: {_range_text(*k.range, k.unit)}, got {v}")
+            raise error(f"{w}: {range_text(*k.range, k.unit)}, got {v}")
         return float(v)
     if k.type == "integer":
         lo, hi = k.range if k.range is not None else (-math.inf, math.inf)
@@ -512,9 +509,14 @@ def value(name: str, v, where: str | None = None, error: type[Exception] = Value
     return v
 
 
-def value_number(v, where: str, error: type[Exception] = ValueError) -> float:
+def value_number(
+    v, where: str, error: type[Exception] = ValueError, positive: bool = False
+) -> float:
+    """``v`` as a finite number (> 0 with ``positive``), else ``error`` naming ``where``."""
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise error(f"{where}: expected a finite number, got {v!r}")
+    if positive and not v > 0:
+        raise error(f"{where}: must be positive, got {v!r}")
     return float(v)
 
 

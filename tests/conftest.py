@@ -66,3 +66,13 @@ def default_up_run(tmp_path_factory) -> tuple[dict, Path]:
     about 30 s): (the summary dict, the log folder with the MCAP logs and ``figures/``).
     Shared by every module that needs a real run; the tests using it are ``slow``."""
     return up_run(tmp_path_factory.mktemp("up-default"))
+
+
+@pytest.fixture(scope="module")
+def mission_design():
+    """The built-in mission and its design."""
+    from ground_station.design.gate import design
+    from ground_station.mission import default_mission
+
+    m = default_mission()
+    return m, design(m)

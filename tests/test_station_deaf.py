@@ -10,8 +10,6 @@ import time
 
 import pytest
 
-from ground_station.design.gate import design
-from ground_station.mission import default_mission
 from ground_station.runtime.supervisor import (
     MODE_OFFBOARD,
     STALL_MODE_GRACE_S,
@@ -22,12 +20,6 @@ from ground_station.runtime.supervisor import (
 from ground_station.runtime.vehicle_link import VehicleLink
 from ground_station.summary import formation_summary, grouped, phase_starts
 from tiltswarm.mavlink import MavLink, mav
-
-
-@pytest.fixture(scope="module")
-def mission_design():
-    m = default_mission()
-    return m, design(m)
 
 
 def _beat(sup, agents, t, mode=MODE_OFFBOARD):

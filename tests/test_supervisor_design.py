@@ -13,19 +13,12 @@ from ground_station.analysis.reconfigure import components
 from ground_station.design.gate import DesignError, design, load_model
 from ground_station.mission import (
     MissionError,
-    default_mission,
     default_mission_doc,
     offsets_for,
     parse_mission,
 )
 from ground_station.runtime.supervisor import Supervisor
 from tiltswarm.swarm_keys import Topology
-
-
-@pytest.fixture(scope="module")
-def mission_design():
-    m = default_mission()
-    return m, design(m)
 
 
 def test_auto_sigma_is_sigma_star_over_the_margin(mission_design):

@@ -233,6 +233,13 @@ class _Processes:
     def running(self, a: int) -> bool:
         return self.procs[a][0].poll() is None
 
+    def local_shard(self, signing_key: bytes | None) -> dict:
+        """The arguments of the shard ``up`` runs in its own process (one ground-station
+        process): it kills and watches these vehicles."""
+        return dict(
+            name="gs-1", kill_hook=self.kill, start_check=self.start_check, signing_key=signing_key
+        )
+
     def start_check(self) -> str | None:
         return _first_exit(self.procs) or _first_exit(self.shards, "ground-station shard {}")
 
@@ -385,7 +392,6 @@ def up(
             progress.close()
         fleet.stop(flight, kind == "lockstep")
 
-    shard = dict(name="gs-1", kill_hook=fleet.kill, start_check=fleet.start_check)
     try:
         with stop_requests(threading.Event(), say) as stop:
             flight = fly(
@@ -395,7 +401,7 @@ def up(
                 kind,
                 speed,
                 coordinator={"log_path": log_dir / "gs.mcap"},
-                shard={**shard, "signing_key": signing_key} if k == 1 else None,
+                shard=fleet.local_shard(signing_key) if k == 1 else None,
                 live=live,
                 on_tick=progress.update if progress is not None else None,
                 should_stop=stop.is_set,
