@@ -302,6 +302,16 @@ def _foxglove_port(args: argparse.Namespace) -> int | None:
         raise CliError(f"--foxglove {v!r}: expected a TCP port number") from None
 
 
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{v}: must be at least 1")
+    return v
+
+
 def _zenoh_auth(args: argparse.Namespace):
     from tiltswarm.zenoh_util import zenoh_auth_from
 
@@ -340,6 +350,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
             progress=progress,
             gs_processes=args.gs_processes,
             foxglove=foxglove,
+            vehicles_per_process=args.vehicles_per_process,
         )
     if not res.summary["completed"]:
         print(f"tiltswarm: mission not completed: {res.summary['failure']}", file=sys.stderr)
@@ -706,6 +717,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K",
         help="ground-station shard processes (default: 1 up to 48 agents, then one more a "
         "48, at most one per 2 cores: 1 on a 2-core machine)",
+    )
+    upp.add_argument(
+        "--vehicles-per-process",
+        type=_positive_int,
+        metavar="K",
+        help="vehicles one tiltswarm sitl process flies (default: under lockstep one process a "
+        "core; in real time a process each up to 30 vehicles, packed beyond); each is to the "
+        "outside what a vehicle alone in its process is",
     )
     _quiet_arg(upp)
     _zenoh_auth_arg(upp)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 from pathlib import Path
 
 from tiltswarm.usage import CliError, usage
@@ -111,52 +112,114 @@ def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
     return vals
 
 
-def _sitl_config(args: argparse.Namespace):
+#: ``SYSID:VALUE``: an option's value for one vehicle of a process that hosts several.
+_FOR_VEHICLE = re.compile(r"^(\d+):(.*)$", re.DOTALL)
+
+
+def _per_vehicle(values, sysids: list[int], what: str) -> tuple[list[str], dict[int, list[str]]]:
+    """Split an option's values into those for every vehicle and those for one (``N:VALUE``);
+    a value for a vehicle the process does not host is an error naming it."""
+    common: list[str] = []
+    own: dict[int, list[str]] = {s: [] for s in sysids}
+    for v in values:
+        m = _FOR_VEHICLE.match(v)
+        if m is None:
+            common.append(v)
+            continue
+        sysid = int(m.group(1))
+        if sysid not in own:
+            raise CliError(
+                f"{what} {v!r}: vehicle {sysid} is not one of this process's ({_ids(sysids)})"
+            )
+        own[sysid].append(m.group(2))
+    return common, own
+
+
+def _ids(sysids: list[int]) -> str:
+    return ", ".join(map(str, sysids))
+
+
+def _one(values, sysids, what: str, default: str) -> dict[int, str]:
+    """A single-valued option: the last value for every vehicle, then each vehicle's own."""
+    common, own = _per_vehicle(values, sysids, what)
+    base = common[-1] if common else default
+    return {s: (own[s][-1] if own[s] else base) for s in sysids}
+
+
+def _sitl_configs(args: argparse.Namespace) -> list:
+    """The :class:`~sitl.process.VehicleConfig` of every vehicle ``--sysid`` names, each
+    option's value for every vehicle or, as ``SYSID:VALUE``, for one."""
+    from sitl.host import HostError, parse_sysids
+
+    try:
+        sysids = parse_sysids(args.sysid)
+    except HostError as exc:
+        raise CliError(str(exc)) from None
     from sitl.uncertainty import parse_specs
 
+    common_u, own_u = _per_vehicle(args.uncertainty, sysids, "--uncertainty")
     try:  # before the vehicle's modules load: a bad delta costs nothing
-        uncertainty = parse_specs(args.uncertainty)
+        uncertainty = {s: parse_specs([*common_u, *own_u[s]]) for s in sysids}
     except ValueError as exc:
         raise CliError(str(exc)) from None
     from sitl.process import FaultSpec, VehicleConfig, parse_clock
 
-    if not 1 <= args.sysid <= 255:
-        raise CliError(f"--sysid {args.sysid}: must be 1..255")
-    urls = args.mavlink or [f"udpin:127.0.0.1:{14540 + args.sysid}"]
-    urls = list(dict.fromkeys([*urls, *args.gcs]))  # --gcs: links after the first (link_for)
     parse_clock(args.clock)
     home = _floats(args.home, (3,), "--home")
     if not (-90 <= home[0] <= 90 and -180 <= home[1] <= 180):
         raise CliError(f"--home {args.home!r}: latitude or longitude out of range")
-    start = _floats(args.start, (2, 3), "--start")
-    start = (start[0], start[1], start[2] if len(start) == 3 else 0.0)
+    common_m, own_m = _per_vehicle(args.mavlink, sysids, "--mavlink")
+    if common_m and len(sysids) > 1:
+        raise CliError(
+            f"--mavlink {common_m[0]!r}: with several vehicles in a process each link is one "
+            "vehicle's: give it as SYSID:URL (a ground station every vehicle sends to: --gcs)"
+        )
+    starts = _one(args.start, sysids, "--start", "0,0")
+    yaws = _one(args.yaw_deg, sysids, "--yaw-deg", "0")
+    seeds = _one(args.seed, sysids, "--seed", "0")
+    common_p, own_p = _per_vehicle(args.param, sysids, "--param")
+    common_f, own_f = _per_vehicle(args.fault, sysids, "--fault")
     key = signing_key(args)
-    params = {}
-    for item in args.param:
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise CliError(f"--param {item!r}: expected NAME=VALUE")
-        try:
-            params[name.strip()] = float(value)
-        except ValueError:
-            raise CliError(f"--param {item!r}: value is not a number") from None
     if args.duration is not None and not args.duration > 0:
         raise CliError(f"--duration must be positive, got {args.duration}")
-    return VehicleConfig(
-        sysid=args.sysid,
-        mavlink_urls=urls,
-        clock=args.clock,
-        log_dir=None if args.no_log else Path(args.log),
-        home=home,
-        start_ned=start,
-        start_yaw_rad=math.radians(args.yaw_deg),
-        seed=args.seed,
-        signing_key=key,
-        params=params,
-        faults=[FaultSpec.parse(f) for f in args.fault],
-        duration_s=args.duration if args.duration is not None else math.inf,
-        uncertainty=uncertainty,
-    )
+    configs = []
+    for s in sysids:
+        urls = [*common_m, *own_m[s]] or [f"udpin:127.0.0.1:{14540 + s}"]
+        urls = list(dict.fromkeys([*urls, *args.gcs]))  # --gcs: links after the first (link_for)
+        start = _floats(starts[s], (2, 3), "--start")
+        start = (start[0], start[1], start[2] if len(start) == 3 else 0.0)
+        params = {}
+        for item in [*common_p, *own_p[s]]:
+            name, sep, value = item.partition("=")
+            if not sep:
+                raise CliError(f"--param {item!r}: expected NAME=VALUE")
+            try:
+                params[name.strip()] = float(value)
+            except ValueError:
+                raise CliError(f"--param {item!r}: value is not a number") from None
+        try:
+            seed = int(seeds[s])
+        except ValueError:
+            raise CliError(f"--seed {seeds[s]!r}: not a whole number") from None
+        yaw = _floats(yaws[s], (1,), "--yaw-deg")[0]
+        configs.append(
+            VehicleConfig(
+                sysid=s,
+                mavlink_urls=urls,
+                clock=args.clock,
+                log_dir=None if args.no_log else Path(args.log),
+                home=home,
+                start_ned=start,
+                start_yaw_rad=math.radians(yaw),
+                seed=seed,
+                signing_key=key,
+                params=params,
+                faults=[FaultSpec.parse(f) for f in [*common_f, *own_f[s]]],
+                duration_s=args.duration if args.duration is not None else math.inf,
+                uncertainty=uncertainty[s],
+            )
+        )
+    return configs
 
 
 def _cmd_sitl(args: argparse.Namespace) -> int:
@@ -165,9 +228,14 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     # before numpy loads: a vehicle's matrices are 6x6, and OpenBLAS's thread pool only costs
     # start-up (about 0.1 s of CPU a process, which 30 vehicles started at once feel)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    from sitl.process import main as sitl_main
+    configs = _sitl_configs(args)
+    from sitl.host import HostError
+    from sitl.host import main as host_main
 
-    return sitl_main(_sitl_config(args))
+    try:
+        return host_main(configs, control_stdin=args.control_stdin)
+    except HostError as exc:
+        raise CliError(str(exc)) from None
 
 
 def add_demo_parser(sub: argparse._SubParsersAction) -> None:
@@ -188,35 +256,9 @@ def add_demo_parser(sub: argparse._SubParsersAction) -> None:
     demo.set_defaults(func=lambda a: usage(demo))
 
 
-def add_sitl_parser(sub: argparse._SubParsersAction) -> None:
-    """``tiltswarm sitl``: one vehicle process."""
-    st = sub.add_parser(
-        "sitl",
-        help="one simulated vehicle speaking MAVLink 2",
-        description="One software-in-the-loop tricopter: physics, onboard flight software, "
-        "MAVLink 2 links and an MCAP flight log. Faults: KIND[:INSTANCE]@T[:DURATION] with "
-        "KIND rotor, tilt, sensor or link (e.g. rotor:2@10, link@12:3).",
-    )
-    st.add_argument("--sysid", type=int, required=True, help="MAVLink system id (1..255)")
-    st.add_argument(
-        "--mavlink",
-        action="append",
-        metavar="URL",
-        default=[],
-        help="udpin:HOST:PORT or udpout:HOST:PORT (repeatable); "
-        "default udpin:127.0.0.1:<14540+sysid>",
-    )
-    gcs_arg(
-        st,
-        "a ground station the vehicle also streams its telemetry to and obeys commands from, "
-        "besides its --mavlink links",
-    )
-    st.add_argument(
-        "--clock",
-        default="realtime",
-        help="realtime | speedup:F | lockstep (lockstep: the vehicle steps when its ground "
-        "station, sysid 255, grants a step over MAVLink)",
-    )
+def _sitl_vehicle_args(st: argparse.ArgumentParser) -> None:
+    """The options of the vehicles themselves: log, home and start, seed, parameters,
+    faults, uncertainty, run length, control."""
     st.add_argument("--log", default="logs", metavar="DIR", help="flight-log folder")
     st.add_argument("--no-log", action="store_true", help="write no flight log")
     st.add_argument(
@@ -226,10 +268,18 @@ def add_sitl_parser(sub: argparse._SubParsersAction) -> None:
         help="home (origin of local NED) in degrees and metres AMSL",
     )
     st.add_argument(
-        "--start", default="0,0", metavar="N,E[,D]", help="start position in the home frame [m]"
+        "--start",
+        action="append",
+        default=[],
+        metavar="N,E[,D]",
+        help="start position in the home frame [m] (default 0,0)",
     )
-    st.add_argument("--yaw-deg", type=float, default=0.0, help="start heading [deg]")
-    st.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    st.add_argument(
+        "--yaw-deg", action="append", default=[], metavar="DEG", help="start heading [deg]"
+    )
+    st.add_argument(
+        "--seed", action="append", default=[], metavar="N", help="sensor-noise seed (default 0)"
+    )
     signing_arg(st)
     st.add_argument(
         "--param",
@@ -256,4 +306,50 @@ def add_sitl_parser(sub: argparse._SubParsersAction) -> None:
         "powers of s, e.g. x:input:1:1,1,1 for 1/(s^2+s+1) (repeatable, one per channel)",
     )
     st.add_argument("--duration", type=float, help="stop after this much simulation time [s]")
+    st.add_argument(
+        "--control-stdin",
+        action="store_true",
+        help="read lines 'kill SYSID' on standard input: that vehicle ends as a killed process "
+        "does (how tiltswarm up injects a kill fault into a vehicle sharing a process)",
+    )
+
+
+def add_sitl_parser(sub: argparse._SubParsersAction) -> None:
+    """``tiltswarm sitl``: one vehicle process."""
+    st = sub.add_parser(
+        "sitl",
+        help="one simulated vehicle speaking MAVLink 2",
+        description="One software-in-the-loop tricopter: physics, onboard flight software, "
+        "MAVLink 2 links and an MCAP flight log. Faults: KIND[:INSTANCE]@T[:DURATION] with "
+        "KIND rotor, tilt, sensor, link or software (e.g. rotor:2@10, link@12:3, software@6).",
+    )
+    st.add_argument(
+        "--sysid",
+        required=True,
+        metavar="IDS",
+        help="MAVLink system id (1..255), or several - a range 1-8 or a list 1,3,5-8 - for "
+        "one process flying several vehicles, each with its own links, parameters, seed, "
+        "faults and log; an option's value for one of them: SYSID:VALUE (e.g. --seed 3:17, "
+        "--mavlink 3:udpin:127.0.0.1:14543, --param 3:SIM_MASS=1.2)",
+    )
+    st.add_argument(
+        "--mavlink",
+        action="append",
+        metavar="URL",
+        default=[],
+        help="udpin:HOST:PORT or udpout:HOST:PORT (repeatable); "
+        "default udpin:127.0.0.1:<14540+sysid>",
+    )
+    gcs_arg(
+        st,
+        "a ground station the vehicle also streams its telemetry to and obeys commands from, "
+        "besides its --mavlink links",
+    )
+    st.add_argument(
+        "--clock",
+        default="realtime",
+        help="realtime | speedup:F | lockstep (lockstep: the vehicle steps when its ground "
+        "station, sysid 255, grants a step over MAVLink)",
+    )
+    _sitl_vehicle_args(st)
     st.set_defaults(func=_cmd_sitl)

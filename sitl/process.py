@@ -15,12 +15,11 @@ All timestamps are simulation time.
 from __future__ import annotations
 
 import math
-import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from onboard.commander import SEV_WARNING, Commander, FlightMode, Reply, Result
+from onboard.commander import SEV_EMERGENCY, SEV_WARNING, Commander, FlightMode, Reply, Result
 from onboard.flight_controller import ActuatorCommand, FlightController
 from onboard.mavlink_server import MavlinkServer, Telemetry
 from onboard.params import vehicle_params
@@ -38,7 +37,7 @@ from tiltswarm.mavlink import DATA, EMPTY, MavLink, batched, mav
 from tiltswarm.params import ParamError, ParamTable
 from tiltswarm.rotation import euler_from_quat, quat_from_euler
 
-FAULT_KINDS = ("rotor", "tilt", "sensor", "link")
+FAULT_KINDS = ("rotor", "tilt", "sensor", "link", "software")
 #: Rate of the commander and the battery model; the inner loop runs at SMC_RATE_HZ.
 COMMANDER_RATE_HZ = 100
 #: How often a control tick reads the MAVLink links when the loop runs behind the clock (the
@@ -127,13 +126,18 @@ SITL_TOPICS: dict[str, object] = {
 }
 
 
+class InjectedSoftwareError(RuntimeError):
+    """The ``software`` fault: the flight software raises inside its step."""
+
+
 @dataclass(frozen=True)
 class FaultSpec:
     """A fault scheduled from the command line: ``KIND[:INSTANCE]@T[:DURATION]``.
 
     ``rotor:2@10`` rotor 2 dead from t = 10 s; ``tilt:1@5`` tilt servo 1 stuck from 5 s;
     ``sensor@8`` state estimate frozen from 8 s; ``link@12:3`` every MAVLink link cut from
-    12 s for 3 s.
+    12 s for 3 s; ``software@6`` the flight software raises in its step at 6 s (how a vehicle
+    whose software fails is failed without its neighbours in the process, :mod:`sitl.host`).
     """
 
     kind: str
@@ -213,19 +217,31 @@ def split_params(
     return sim_params(**sim_o), sensor_params(**sens_o), veh
 
 
+def check_config(cfg: VehicleConfig) -> tuple[ParamTable, ParamTable, ParamTable]:
+    """The vehicle's parameter tables (simulator, sensors, vehicle), checked: raises
+    :class:`ParamError` naming the parameter before anything is opened."""
+    sim_p, sens_p, veh_p = split_params(cfg.params)
+    if cfg.clock == "lockstep" and needs_seed(sim_p) and sim_p["SIM_WIND_SEED"] == 0:
+        raise ParamError(
+            "SIM_WIND_SEED = 0 (none): gusts or turbulence under --clock lockstep need a "
+            "seed in [1, 2147483647] (a lockstep run must repeat)"
+        )
+    if sim_p["SIM_RATE_HZ"] % veh_p["SMC_RATE_HZ"]:
+        raise ParamError(
+            f"SMC_RATE_HZ = {veh_p['SMC_RATE_HZ']:g} must divide SIM_RATE_HZ = "
+            f"{sim_p['SIM_RATE_HZ']:g}"
+        )
+    return sim_p, sens_p, veh_p
+
+
 class SitlVehicle:
     """The vehicle: simulated hardware, flight software, MAVLink links and flight log.
-    Kept in one piece: one vehicle process's clock, sockets, world and log share its step; split,
+    Kept in one piece: one vehicle's clock, sockets, world and log share its step; split,
     each part would reach into the others every step."""
 
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
-        sim_p, sens_p, veh_p = split_params(cfg.params)
-        if cfg.clock == "lockstep" and needs_seed(sim_p) and sim_p["SIM_WIND_SEED"] == 0:
-            raise ParamError(
-                "SIM_WIND_SEED = 0 (none): gusts or turbulence under --clock lockstep need a "
-                "seed in [1, 2147483647] (a lockstep run must repeat)"
-            )
+        sim_p, sens_p, veh_p = check_config(cfg)
         n, e, d = cfg.start_ned
         self.physics = TricopterPhysics(
             sim_p, RigidBodyState.at(n, e, d, yaw_rad=cfg.start_yaw_rad)
@@ -234,10 +250,6 @@ class SitlVehicle:
         self.battery = Battery(sim_p)
         self.params = veh_p
         self.fc = FlightController(veh_p)
-        if self.physics.rate_hz % self.fc.rate_hz:
-            raise ParamError(
-                f"SMC_RATE_HZ = {self.fc.rate_hz} must divide SIM_RATE_HZ = {self.physics.rate_hz}"
-            )
         self.divisor = self.physics.rate_hz // self.fc.rate_hz
         self._rate_hz = self.fc.rate_hz  # SMC_RATE_HZ is fixed at start
         #: the --uncertainty deltas, stepped at the control tick in OFFBOARD; None without
@@ -342,6 +354,8 @@ class SitlVehicle:
         }
         while self._faults and self._faults[0].at_s <= t + 1e-9:
             f = self._faults.pop(0)
+            if f.kind == "software":
+                raise InjectedSoftwareError(f"injected software fault at {f.at_s:g} s (--fault)")
             ftype = mav.FAILURE_TYPE_OFF if f.kind in ("rotor", "link") else mav.FAILURE_TYPE_STUCK
             self.inject_failure(units[f.kind], ftype, f.instance, f.duration_s)
 
@@ -449,6 +463,14 @@ class SitlVehicle:
             ph.step(self.command.rotor_speed_rad_s, self.command.tilt_rad)
         else:
             ph.step((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+    def steps_to(self, target_s: float) -> None:
+        """Step until simulation time reaches ``target_s`` (to the nearest step)."""
+        ph = self.physics
+        half = 0.5 * ph.dt
+        step = self.step
+        while ph.time_s + half < target_s:
+            step()
 
     def _control_tick(self) -> None:
         ph, c = self.physics, self.commander
@@ -729,19 +751,13 @@ class SitlVehicle:
         )
 
     # ------------------------------------------------------------------ clocks
-    def run(self) -> None:
-        kind, factor = parse_clock(self.cfg.clock)
-        try:
-            if kind == "lockstep":
-                from sitl.lockstep_vehicle import run_lockstep
+    def run(self) -> int:
+        """Fly alone in this process (:class:`sitl.host.VehicleHost` of one vehicle)."""
+        from sitl.host import VehicleHost
 
-                run_lockstep(self)
-            else:
-                self._run_free(factor)
-        finally:
-            self.close()
+        return VehicleHost([self]).run()
 
-    def _run_free(self, factor: float) -> None:
+    def free_run(self, factor: float):
         """Realtime (factor 1) or speedup: simulation time follows the wall clock x factor.
 
         The loop sleeps in ``WAKE_PERIOD_S`` batches of wall time: each wake-up costs about
@@ -768,6 +784,10 @@ class SitlVehicle:
         (flat out, or a busy machine) a batch of steps longer than a wake-up's reads the links
         on the way, every ``1 / LINK_POLL_HZ`` of simulation time, and what it reads is applied
         at the next tick, as a vehicle woken by each message did.
+
+        A generator: each ``next()`` flies one batch and yields the wall time (monotonic) at
+        which it wants the next (now or earlier: at once), so that one process can fly several
+        vehicles (:mod:`sitl.host`); it returns when the flight is over.
         """
         ph = self.physics
         dt = ph.dt
@@ -799,7 +819,8 @@ class SitlVehicle:
             anchor = (time.monotonic(), ph.time_s)
             if ph.time_s + 0.5 * dt < target:
                 hold_s = 0.0
-                continue  # behind the clock: no sleep
+                yield 0.0  # behind the clock: no sleep
+                continue
             hold_s = HOLD_S
             next_tick_sim = (ph.steps // self.divisor + 1) * self.divisor * dt
             # sleep a batch, but wake for the next telemetry message that falls due, so it
@@ -810,9 +831,7 @@ class SitlVehicle:
                 wall0 + (next_tick_sim - sim0) / factor,
                 min(now + WAKE_PERIOD_S, wall0 + (due_sim - sim0) / factor),
             )
-            timeout = wake - time.monotonic()
-            if timeout > 0:
-                time.sleep(timeout)
+            yield wake
 
     def close(self) -> None:
         self.running = False
@@ -820,6 +839,39 @@ class SitlVehicle:
             self.log.close()
         for link in self.links:
             link.close()
+
+    def kill(self) -> None:
+        """End as SIGKILL ends a vehicle's process: silent on every link at once, the log
+        left as far as it had reached the file (no footer: a reader sees it cut off)."""
+        self.running = False
+        if self.log is not None:
+            self.log.abandon()
+            self.log = None
+        for link in self.links:
+            link.close()
+
+    def fail(self, why: str) -> None:
+        """The vehicle's software failed in its step (``why``): EMERGENCY and the reason on
+        every link, the reason in the log, the log closed whole; then the vehicle is silent."""
+        c = self.commander
+        c.hardware_fault = f"internal error: {why}"
+        text = f"flight software failed: {why}"
+        try:
+            if self.log is not None:
+                self.log.write(
+                    "/vehicle/events",
+                    self._now_ns(),
+                    {"kind": "fault", "text": text, "severity": SEV_EMERGENCY, "mode": c.mode.name},
+                )
+            hb = self.server.heartbeat()
+            data = text.encode("ascii", "replace")
+            chunks = [data[i : i + 50] for i in range(0, min(len(data), 200), 50)]
+            for link in self.links:
+                link.send(hb)
+                for chunk in chunks:
+                    link.send(mav.MAVLink_statustext_message(SEV_EMERGENCY, chunk, 0, 0))
+        finally:
+            self.close()
 
 
 def _arrival(entry: tuple) -> float:
@@ -846,12 +898,7 @@ def _unique(path: Path) -> Path:
 
 
 def main(cfg: VehicleConfig) -> int:
-    vehicle = SitlVehicle(cfg)
+    """One vehicle alone in this process (:func:`sitl.host.main` flies several)."""
+    from sitl.host import main as host_main
 
-    def stop(signum, frame):
-        vehicle.running = False
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    vehicle.run()
-    return 0
+    return host_main([cfg])

@@ -24,6 +24,7 @@ reader reads whatever a crash left behind and says how far it got.
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -275,6 +276,20 @@ class FlightLogWriter:
         self._w.finish()
         self._fh.close()
         self._closed = True
+
+    def abandon(self) -> None:
+        """Stop where the file is, as a killed process does: what reached the file stays,
+        what was still buffered in this process is dropped, no footer is written (the file
+        reads as cut off, :attr:`FlightLog.complete` False)."""
+        if self._closed:
+            return
+        self._closed = True
+        null = os.open(os.devnull, os.O_WRONLY)
+        try:  # the file's descriptor now writes to nowhere: closing drops the buffer
+            os.dup2(null, self._fh.fileno())
+        finally:
+            os.close(null)
+        self._fh.close()
 
     def __enter__(self) -> FlightLogWriter:
         return self

@@ -91,10 +91,12 @@ def _start_vehicles(
     seed: int,
     signing_key: bytes | None = None,
     gcs: Iterable[str] = (),
+    per_process: int = 1,
 ):
-    """One ``tiltswarm sitl`` an agent, listening on a free loopback port, each also sending to
-    every ``gcs`` URL (``--gcs``); returns the processes and the mission with the vehicles'
-    URLs as the ground station reaches them."""
+    """The vehicles' ``tiltswarm sitl`` processes, ``per_process`` agents each (the last may
+    hold fewer), every vehicle listening on a free loopback port of its own and also sending to
+    every ``gcs`` URL (``--gcs``); returns the processes (sysid -> :class:`_Vehicle`) and the
+    mission with the vehicles' URLs as the ground station reaches them."""
     procs, agents = {}, []
     gcs_args = [x for url in gcs for x in ("--gcs", url)]
     env = dict(os.environ)
@@ -102,22 +104,85 @@ def _start_vehicles(
     if signing_key is not None:  # in the environment, not on the command line (ps shows it)
         env[SIGNING_KEY_ENV] = signing_key.hex()
     ports: set[int] = set()
-    for a in mission.agents:
-        port = free_udp_port(exclude=ports)
-        ports.add(port)
-        extra = [f"--start={a.start[0]},{a.start[1]}", "--seed", str(seed + a.sysid)]
-        extra += vehicle_args(mission, a.sysid) + gcs_args
-        out = open(log_dir / f"vehicle{a.sysid}.out", "wb")  # noqa: SIM115 (closed in _stop)
+    group = list(mission.agents)
+    for at in range(0, len(group), per_process):
+        packed = group[at : at + per_process]
+        ids, extra = [], []
+        for a in packed:
+            port = free_udp_port(exclude=ports)
+            ports.add(port)
+            own = [f"--start={a.start[0]},{a.start[1]}", "--seed", str(seed + a.sysid)]
+            own += vehicle_args(mission, a.sysid)
+            if len(packed) > 1:  # each value for this vehicle of the process: SYSID:VALUE
+                own = [_for_vehicle(a.sysid, x) for x in own]
+                own += [f"--mavlink={a.sysid}:udpin:127.0.0.1:{port}"]
+            extra += own
+            ids.append(a.sysid)
+            agents.append(replace(a, mavlink=f"udpout:127.0.0.1:{port}"))
+        name = f"vehicle{ids[0]}" if len(ids) == 1 else f"vehicles{ids[0]}-{ids[-1]}"
+        out = open(log_dir / f"{name}.out", "wb")  # noqa: SIM115 (closed in _stop)
+        if len(ids) == 1:
+            argv = sitl_argv(ids[0], port, clock, log_dir, extra + gcs_args)
+        else:
+            argv = [
+                *tiltswarm_argv(),
+                "sitl",
+                "--sysid",
+                ",".join(map(str, ids)),
+                "--clock",
+                clock,
+                "--log",
+                str(log_dir),
+                "--control-stdin",
+                *extra,
+                *gcs_args,
+            ]
         proc = subprocess.Popen(
-            sitl_argv(a.sysid, port, clock, log_dir, extra),
+            argv,
             stdout=out,
             stderr=subprocess.STDOUT,
+            stdin=subprocess.PIPE if len(ids) > 1 else subprocess.DEVNULL,
             env=env,
         )
         lower_priority(proc.pid)
-        procs[a.sysid] = (proc, out)
-        agents.append(replace(a, mavlink=f"udpout:127.0.0.1:{port}"))
+        for sysid in ids:
+            procs[sysid] = _Vehicle(proc, out, ids)
     return procs, replace(mission, agents=tuple(agents))
+
+
+def _for_vehicle(sysid: int, arg: str) -> str:
+    """A ``tiltswarm sitl`` argument for one vehicle of a process: ``--opt=VALUE`` becomes
+    ``--opt=SYSID:VALUE``, a value after its ``--opt`` ``SYSID:VALUE``, an option alone stays."""
+    if arg.startswith("--"):
+        name, sep, value = arg.partition("=")
+        return f"{name}={sysid}:{value}" if sep else arg
+    return f"{sysid}:{arg}"
+
+
+@dataclass
+class _Vehicle:
+    """A vehicle's process as ``up`` holds it: ``proc`` may host several (``sysids``)."""
+
+    proc: subprocess.Popen
+    out: object
+    sysids: list[int]
+    killed: bool = False
+
+    def __iter__(self):  # (process, output file), as _first_exit and _stop read it
+        return iter((self.proc, self.out))
+
+    def kill(self, sysid: int) -> None:
+        """A mission's ``kill`` fault: SIGKILL of the process, or - for a vehicle sharing
+        its process - its host ends it as SIGKILL would (``--control-stdin``)."""
+        self.killed = True
+        if len(self.sysids) == 1:
+            self.proc.kill()
+            return
+        self.proc.stdin.write(f"kill {sysid}\n".encode())
+        self.proc.stdin.flush()
+
+    def running(self) -> bool:
+        return not self.killed and self.proc.poll() is None
 
 
 #: Up to this many vehicles, ``up`` lists each vehicle's MAVLink URL on a line of its own;
@@ -196,29 +261,37 @@ def _stop(procs, ending: Iterable[int] = ()) -> dict[int, int | None]:
     """Stop every vehicle process. The ``ending`` ones end by themselves (under lockstep, at
     the station's last step: a SIGTERM during their exit would kill them half-way): they get
     :data:`STOP_TIMEOUT_S` to do so first. Then SIGTERM, and after :data:`STOP_TIMEOUT_S`
-    SIGKILL."""
+    SIGKILL. The exit codes by key; a vehicle a ``kill`` fault ended in a process it shared,
+    -9 (what its own process would have given)."""
     deadline = time.monotonic() + STOP_TIMEOUT_S
     for a in ending:
+        p, _ = procs[a]
         with contextlib.suppress(subprocess.TimeoutExpired):
-            procs[a][0].wait(max(0.0, deadline - time.monotonic()))
+            p.wait(max(0.0, deadline - time.monotonic()))
     for p, _ in procs.values():
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
     codes = {}
-    for sysid, (p, out) in procs.items():
+    for key, entry in procs.items():
+        p, out = entry
         try:
-            codes[sysid] = p.wait(STOP_TIMEOUT_S)
+            codes[key] = p.wait(STOP_TIMEOUT_S)
         except subprocess.TimeoutExpired:
             p.kill()
-            codes[sysid] = p.wait()
+            codes[key] = p.wait()
+        if getattr(entry, "killed", False) and len(entry.sysids) > 1:
+            codes[key] = -signal.SIGKILL
         out.close()
+        if p.stdin is not None:
+            with contextlib.suppress(OSError):
+                p.stdin.close()
     return codes
 
 
 @dataclass
 class _Processes:
-    """The processes ``up`` starts beside its own: the vehicles (``procs``: sysid -> (process,
-    output file)) and, with more than one ground-station process, the shards and the kill
+    """The processes ``up`` starts beside its own: the vehicles (``procs``: sysid ->
+    :class:`_Vehicle`) and, with more than one ground-station process, the shards and the kill
     service they ask."""
 
     procs: dict
@@ -228,10 +301,10 @@ class _Processes:
     shard_codes: dict = field(default_factory=dict)
 
     def kill(self, a: int) -> None:
-        self.procs[a][0].kill()
+        self.procs[a].kill(a)
 
     def running(self, a: int) -> bool:
-        return self.procs[a][0].poll() is None
+        return self.procs[a].running()
 
     def local_shard(self, signing_key: bytes | None) -> dict:
         """The arguments of the shard ``up`` runs in its own process (one ground-station
@@ -267,6 +340,44 @@ class _Processes:
         if flight.vclock is not None:
             out["clock_dead"] = [f"vehicle/{a}" for a in sorted(flight.vclock.dead)]
         return out
+
+
+#: In real time ``up`` gives each vehicle a process of its own up to this many vehicles, and
+#: packs beyond (30 processes, one vehicle each, hold every agent's setpoint age within 20 ms
+#: on the project's 2-core machine: docs/performance.md).
+REALTIME_PROCESSES = 30
+#: Under lockstep, vehicle processes a core: the vehicles of a step fly in parallel, one
+#: process a core keeps every core busy, more only adds start-up and wake-ups.
+LOCKSTEP_PROCESSES_PER_CORE = 1
+
+
+def default_vehicles_per_process(
+    n_agents: int, clock_kind: str, cores: int | None = None
+) -> tuple[int, str]:
+    """How many vehicles a ``tiltswarm sitl`` process flies, and why (``up`` says it)."""
+    from ground_station.runtime.capacity import available_cores
+
+    cores = available_cores() if cores is None else cores
+    if clock_kind == "lockstep":
+        procs = max(1, cores * LOCKSTEP_PROCESSES_PER_CORE)
+        per = math.ceil(n_agents / procs)
+        return per, f"lockstep: {procs} vehicle processes for {cores} cores"
+    if n_agents <= REALTIME_PROCESSES:
+        return 1, f"real time: a process each up to {REALTIME_PROCESSES} vehicles"
+    per = math.ceil(n_agents / REALTIME_PROCESSES)
+    return per, f"real time: at most {REALTIME_PROCESSES} vehicle processes"
+
+
+def packing(n_agents: int, clock_kind: str, asked: int | None, say=print) -> int:
+    """Vehicles a process: ``asked`` (``--vehicles-per-process``) or the default, said with
+    its reason."""
+    if asked is None:
+        per, why = default_vehicles_per_process(n_agents, clock_kind)
+    else:
+        per, why = asked, "--vehicles-per-process"
+    per = max(1, min(per, n_agents))
+    say(f"vehicles: {n_agents} in {math.ceil(n_agents / per)} processes, {per} a process ({why})")
+    return per
 
 
 def default_gs_processes(n_agents: int, cores: int | None = None) -> int:
@@ -356,14 +467,15 @@ def up(
     progress: Progress | None = None,
     gs_processes: int | None = None,
     foxglove: int | None = None,
+    vehicles_per_process: int | None = None,
 ) -> UpResult:
     """Fly ``mission`` (module doc; :mod:`ground_station.runtime.fly` flies it). ``progress``:
     the pilot's display (None: its lines go to ``echo``, as the final summary does). ``gcs``:
     ``udpout:`` URLs every vehicle also streams to and obeys (``--gcs``; where each vehicle
     listens is said first, :func:`mavlink_lines`). ``figures``: a folder, :data:`LOG_FIGURES`
     (the log folder's ``figures/``) or None. ``gs_processes``: shard processes (None:
-    :func:`default_gs_processes`). ``foxglove``: serve the station's topics live on this port
-    of 127.0.0.1 (0: a free one; None: no server; :mod:`ground_station.view.live`)."""
+    :func:`default_gs_processes`). ``vehicles_per_process``: :func:`packing`. ``foxglove``: a
+    port of 127.0.0.1 to serve the station's topics on live (0: any; None: none)."""
     k = default_gs_processes(len(mission.agents)) if gs_processes is None else gs_processes
     groups = split_agents(list(mission.sysids), k)
     say = progress.say if progress is not None else echo
@@ -374,7 +486,8 @@ def up(
     live = start_live(foxglove, mission, progress.announce if progress is not None else echo)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     session = open_session(listen=[endpoint], auth=zenoh_auth)
-    procs, flown = _start_vehicles(mission, clock, log_dir, seed, signing_key, gcs)
+    per = packing(len(mission.agents), kind, vehicles_per_process, say)  # vehicles a process
+    procs, flown = _start_vehicles(mission, clock, log_dir, seed, signing_key, gcs, per)
     for line in mavlink_lines(flown, gcs):
         say(line)
     fleet = _Processes(procs)
@@ -413,9 +526,8 @@ def up(
         if live is not None:
             live.close()
         session.close()
-    summary = conclude(
-        flight.coordinator, clock, fleet.extra(flight, log_dir, k), echo, summary_json
-    )
+    extra = fleet.extra(flight, log_dir, k)
+    summary = conclude(flight.coordinator, clock, extra, echo, summary_json)
     if figures is not None:
         _figures(log_dir, Path(figures), summary, echo)
     echo(f"logs: {log_dir}/")
