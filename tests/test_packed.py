@@ -24,10 +24,10 @@ PACKED_MISSION = (MISSIONS / "short_impaired.toml").read_text().replace(
     "sysid = 2\nstart = [-3.0, 0.0]",
     "sysid = 2\nstart = [-3.0, 0.0]\nparams = { SIM_MASS = 1.05 }",
 ) + (
-    "\n[wind]\nsteady_ned_m_s = [1.0, 0.5, 0.0]\ngust_m_s = 1.0\ngust_interval_s = 2.0\n"
+    "\n[wind]\nseed = 3\nsteady_ned_m_s = [1.0, 0.5, 0.0]\ngust_m_s = 1.0\ngust_interval_s = 2.0\n"
     'turbulence = "dryden"\nturbulence_m_s = 0.3\n'
     '\n[[uncertainty]]\nagents = [3]\nchannels = ["x"]\nkind = "input"\n'
-    "num = [0.1]\nden = [1.0, 1.0]\n"
+    "num = [0.1, 0.0]\nden = [1.0, 1.0]\n"
     '\n[[faults]]\nt = 5.0\nagent = 6\nkind = "rotor"\ninstance = 2\n'
 )
 
@@ -58,8 +58,8 @@ def test_packed_vehicles_fly_the_same_flight_as_alone(tmp_path):
     v6 = read_flight_log(logs[8] / "vehicle6.mcap")
     assert v2.complete and v6.complete
     assert any("rotor 2 dead" in m.data["text"] for m in v6.topic("/vehicle/events"))
-    assert "/vehicle/wind" in v2.topics and v2.metadata["tiltswarm"]["wind_seed"]
-    assert "uncertainty" in read_flight_log(logs[8] / "vehicle3.mcap").metadata["tiltswarm"]
+    assert "/vehicle/wind" in v2.topics and v2.metadata["wind_seed"]
+    assert "uncertainty" in read_flight_log(logs[8] / "vehicle3.mcap").metadata
 
 
 def _sitl(*args: str, **kw) -> subprocess.CompletedProcess:
