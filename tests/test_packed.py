@@ -106,6 +106,8 @@ def test_a_packed_vehicle_that_fails_does_not_take_its_neighbours_down(tmp_path)
     from sitl.launch import free_udp_port
 
     ports = {1: free_udp_port(), 2: free_udp_port()}
+    # the vehicles send to us from their start (udpout): nothing waits on who spoke first
+    links = {s: VehicleLink(f"udpin:127.0.0.1:{p}", s) for s, p in ports.items()}
     log = tmp_path / "logs"
     proc = subprocess.Popen(
         [
@@ -117,7 +119,7 @@ def test_a_packed_vehicle_that_fails_does_not_take_its_neighbours_down(tmp_path)
             "speedup:4",
             "--log",
             str(log),
-            *(f"--mavlink={s}:udpin:127.0.0.1:{p}" for s, p in ports.items()),
+            *(f"--mavlink={s}:udpout:127.0.0.1:{p}" for s, p in ports.items()),
             "--fault",
             "2:software@1",
         ],
@@ -125,7 +127,6 @@ def test_a_packed_vehicle_that_fails_does_not_take_its_neighbours_down(tmp_path)
         stderr=subprocess.PIPE,
         start_new_session=True,
     )
-    links = {s: VehicleLink(f"udpout:127.0.0.1:{p}", s) for s, p in ports.items()}
     try:
         for link in links.values():
             link.wait_message("HEARTBEAT", timeout_s=30)
