@@ -25,13 +25,26 @@ def up(tmp_path: Path, *args: str) -> tuple[dict, Path, str]:
     return up_out(tmp_path, *args, "--no-figures")
 
 
+def vehicle_output(log: Path, sysid: int) -> Path:
+    """The output file of the process that flew vehicle ``sysid``: ``vehicle<N>.out``, or
+    ``vehicles<A>-<B>.out`` of a process that flew several (``--vehicles-per-process``)."""
+    alone = log / f"vehicle{sysid}.out"
+    if alone.exists():
+        return alone
+    for p in log.glob("vehicles*-*.out"):
+        lo, hi = (int(x) for x in p.stem.removeprefix("vehicles").split("-"))
+        if lo <= sysid <= hi:
+            return p
+    raise FileNotFoundError(f"no output of vehicle {sysid} in {log}")
+
+
 def intact(summary: dict, log: Path, killed: dict[int, float] | None = None) -> dict:
     """No crash, every log readable (a killed vehicle's to within a second of the kill);
     returns the ground station's last /gs/links record."""
     killed = killed or {}
     for a in summary["agents"]:
         code = summary["vehicle_exit_codes"][str(a)]
-        out = (log / f"vehicle{a}.out").read_text(errors="replace")
+        out = vehicle_output(log, a).read_text(errors="replace")
         assert "Traceback" not in out, out[-2000:]
         v = read_flight_log(log / f"vehicle{a}.mcap")
         if a in killed:
