@@ -7,17 +7,21 @@ yaw) of eq. (1): ``R_e^b(eta)`` takes NED vectors into the body frame and ``R_b^
 transpose.
 
 Scalars and tuples are used on purpose: these functions run several times per physics step,
-where small numpy arrays cost more than the arithmetic.
+where small numpy arrays cost more than the arithmetic. They are flight kernels
+(:mod:`tiltswarm.jit`): the compiled vehicle step calls them compiled.
 """
 
 from __future__ import annotations
 
 import math
 
+from tiltswarm.jit import kernel
+
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 
 
+@kernel
 def quat_from_euler(phi: float, theta: float, psi: float) -> Quat:
     """Quaternion (w, x, y, z), body to NED, from ZYX Euler angles in radians."""
     cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
@@ -31,6 +35,7 @@ def quat_from_euler(phi: float, theta: float, psi: float) -> Quat:
     )
 
 
+@kernel
 def euler_from_quat(qw: float, qx: float, qy: float, qz: float) -> Vec3:
     """ZYX Euler angles (phi, theta, psi) in radians from a unit quaternion (w, x, y, z)."""
     sinp = 2.0 * (qw * qy - qz * qx)
@@ -42,6 +47,7 @@ def euler_from_quat(qw: float, qx: float, qy: float, qz: float) -> Vec3:
     )
 
 
+@kernel
 def body_to_ned(qw: float, qx: float, qy: float, qz: float, v: Vec3) -> Vec3:
     """Rotate a body-frame vector into NED (``R_b^e v``)."""
     x, y, z = v
@@ -56,11 +62,13 @@ def body_to_ned(qw: float, qx: float, qy: float, qz: float, v: Vec3) -> Vec3:
     )
 
 
+@kernel
 def ned_to_body(qw: float, qx: float, qy: float, qz: float, v: Vec3) -> Vec3:
     """Rotate a NED vector into the body frame (``R_e^b v``, eq. 1)."""
     return body_to_ned(qw, -qx, -qy, -qz, v)
 
 
+@kernel
 def rotation_ned_to_body(phi: float, theta: float, psi: float) -> tuple[Vec3, Vec3, Vec3]:
     """The matrix ``R_e^b(eta)`` of eq. (1), as three rows."""
     cf, sf = math.cos(phi), math.sin(phi)
@@ -73,6 +81,7 @@ def rotation_ned_to_body(phi: float, theta: float, psi: float) -> tuple[Vec3, Ve
     )
 
 
+@kernel
 def euler_rates(phi: float, theta: float, p: float, q: float, r: float) -> Vec3:
     """Euler-angle rates from body rates, ``eta_dot = Gamma(eta) omega_b`` (eq. 2, 8)."""
     sf, cf = math.sin(phi), math.cos(phi)
@@ -85,6 +94,7 @@ def euler_rates(phi: float, theta: float, p: float, q: float, r: float) -> Vec3:
     )
 
 
+@kernel
 def wrap_pi(angle: float) -> float:
     """Wrap an angle in radians to [-pi, pi)."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
