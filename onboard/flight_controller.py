@@ -13,12 +13,20 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from onboard.allocation import AllocationResult, Allocator
+from onboard.allocation import AllocationResult, Allocator, allocate_kernel, allocation_result
 from onboard.estimate import StateEstimate
 from onboard.params import onboard_params
 from onboard.setpoint import Setpoint6
-from onboard.smc import SlidingModeController, SmcOutput
+from onboard.smc import (
+    SP_SIZE,
+    SlidingModeController,
+    SmcOutput,
+    setpoint_array,
+    smc_kernel,
+    smc_output,
+)
 from tiltswarm.airframe import GRAVITY_M_S2
+from tiltswarm.jit import entry, kernel, pick
 from tiltswarm.params import ParamTable
 
 
@@ -31,16 +39,46 @@ class ActuatorCommand(NamedTuple):
     smc: SmcOutput
 
 
-class FlightController:
-    """SMC + allocation with a guard that keeps the last valid setpoint."""
+@kernel
+def fc_kernel(est, sp, integ, g, ac, smc_out, alloc_out) -> None:
+    """One control tick on arrays: :func:`~onboard.smc.smc_kernel` then
+    :func:`~onboard.allocation.allocate_kernel` on its wrench."""
+    smc_kernel(est, sp, integ, g, smc_out)
+    allocate_kernel(smc_out[0:6], ac, alloc_out)
 
-    def __init__(self, params: ParamTable | None = None) -> None:
+
+@entry
+def fc_entry(est, sp, integ, g, ac, smc_out, alloc_out) -> None:
+    """:func:`fc_kernel`, called from Python."""
+    fc_kernel(est, sp, integ, g, ac, smc_out, alloc_out)
+
+
+class FlightController:
+    """SMC + allocation with a guard that keeps the last valid setpoint.
+
+    ``jit``: run the tick compiled (:mod:`tiltswarm.jit`; the same numbers)."""
+
+    def __init__(self, params: ParamTable | None = None, jit: bool = True) -> None:
         self.params = params if params is not None else onboard_params()
-        self.smc = SlidingModeController(self.params)
-        self.allocator = Allocator.from_params(self.params)
+        self.smc = SlidingModeController(self.params, jit=jit)
+        self.jit = self.smc.jit
+        self.allocator = Allocator.from_params(self.params, jit=jit)
+        new = self.smc._sp.copy if self.jit else None
+        #: the setpoint in force as the kernels read it (``onboard.smc.SP_*``), in place
+        self._sp = new() if new is not None else [0.0] * SP_SIZE
         self.setpoint = Setpoint6()
         self.rejected_setpoints = 0
         self.last_rejection: str | None = None
+        self._tick = pick(fc_entry, self.jit)
+
+    @property
+    def setpoint(self) -> Setpoint6:
+        return self._setpoint
+
+    @setpoint.setter
+    def setpoint(self, sp: Setpoint6) -> None:
+        self._setpoint = sp
+        self._sp[:] = setpoint_array(sp)
 
     @property
     def rate_hz(self) -> int:
@@ -50,7 +88,7 @@ class FlightController:
         """Change one parameter (validated) and reconfigure the controller and allocator."""
         v = self.params.set(name, value)
         self.smc.configure(self.params)
-        self.allocator = Allocator.from_params(self.params)
+        self.allocator.configure_from_params(self.params)
         return v
 
     def set_airborne(self, airborne: bool) -> None:
@@ -80,6 +118,14 @@ class FlightController:
 
     def update(self, est: StateEstimate) -> ActuatorCommand:
         """One control tick."""
-        out = self.smc.update(est, self.setpoint)
-        alloc = self.allocator.allocate(out.wrench)
-        return ActuatorCommand(alloc.rotor_speed_rad_s, alloc.tilt_rad, alloc, out)
+        smc, alloc = self.smc, self.allocator
+        smc._est[:] = est
+        self._tick(smc._est, self._sp, smc._integ, smc._g, alloc._ac, smc._out, alloc._out)
+        return command_from(smc._out, alloc._out)
+
+
+def command_from(smc_out, alloc_out) -> ActuatorCommand:
+    """:class:`ActuatorCommand` from the kernels' output arrays (``onboard.smc.O_*``,
+    ``onboard.allocation.R_*``)."""
+    a = allocation_result(alloc_out)
+    return ActuatorCommand(a.rotor_speed_rad_s, a.tilt_rad, a, smc_output(smc_out))

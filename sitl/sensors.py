@@ -13,6 +13,8 @@ import numpy as np
 
 from onboard.estimate import StateEstimate
 from sitl.params import sensor_params
+from tiltswarm.jit import available as jit_available
+from tiltswarm.jit import entry, kernel, pick
 from tiltswarm.params import ParamTable
 from tiltswarm.rotation import euler_from_quat, euler_rates, wrap_pi
 
@@ -20,10 +22,52 @@ _BLOCK = 256  # samples drawn at once (the same stream as any other block size; 
 # is cheaper per sample: 0.1 ms a block against 5 ms for 4096 rows, and no 1 MB list to walk)
 
 
-class SensorModel:
-    """Noise (white) and bias (constant, drawn at construction) per estimated quantity."""
+#: Index map of the estimate array the kernels write (:class:`StateEstimate`'s fields, in order)
+EST_SIZE = len(StateEstimate._fields)
+#: Index map of the sensor constants array: the biases (position, attitude, gyro), then noisy
+SC_BIAS, SC_NOISY = 0, 9
+SC_SIZE = 10
 
-    def __init__(self, params: ParamTable | None = None, seed: int = 0) -> None:
+
+@kernel
+def estimate_kernel(t: float, x, sc, noise, row: int, est) -> None:
+    """The estimate of the true state ``x`` (:data:`~sitl.physics.STATE_INDEX`) at time ``t``
+    into ``est`` (:class:`StateEstimate`'s fields): truth plus the biases of ``sc``
+    (``SC_*``) plus, when noisy, row ``row`` of the noise block ``noise`` (12 columns:
+    position, velocity, attitude, gyro)."""
+    roll, pitch, yaw = euler_from_quat(x[6], x[7], x[8], x[9])
+    n, e, d = x[0] + sc[0], x[1] + sc[1], x[2] + sc[2]
+    vn, ve, vd = x[3], x[4], x[5]
+    roll, pitch, yaw = roll + sc[3], pitch + sc[4], yaw + sc[5]
+    p, q, r = x[10] + sc[6], x[11] + sc[7], x[12] + sc[8]
+    if sc[SC_NOISY] != 0.0:
+        z = noise[row]
+        n, e, d = n + z[0], e + z[1], d + z[2]
+        vn, ve, vd = vn + z[3], ve + z[4], vd + z[5]
+        roll, pitch, yaw = roll + z[6], pitch + z[7], yaw + z[8]
+        p, q, r = p + z[9], q + z[10], r + z[11]
+    yaw = wrap_pi(yaw)
+    droll, dpitch, dyaw = euler_rates(roll, pitch, p, q, r)
+    est[0] = t
+    est[1], est[2], est[3] = n, e, d
+    est[4], est[5], est[6] = vn, ve, vd
+    est[7], est[8], est[9] = roll, pitch, yaw
+    est[10], est[11], est[12] = droll, dpitch, dyaw
+    est[13], est[14], est[15] = p, q, r
+
+
+@entry
+def estimate_entry(t: float, x, sc, noise, row: int, est) -> None:
+    """:func:`estimate_kernel`, called from Python."""
+    estimate_kernel(t, x, sc, noise, row, est)
+
+
+class SensorModel:
+    """Noise (white) and bias (constant, drawn at construction) per estimated quantity.
+
+    ``jit``: compute the estimate compiled (:mod:`tiltswarm.jit`; the same numbers)."""
+
+    def __init__(self, params: ParamTable | None = None, seed: int = 0, jit: bool = True) -> None:
         p = params if params is not None else sensor_params()
         self.params = p
         self._rng = np.random.default_rng(seed)
@@ -37,37 +81,41 @@ class SensorModel:
         self.pos_bias_m = tuple(bias[0:3].tolist())
         self.att_bias_rad = tuple(bias[3:6].tolist())
         self.gyr_bias_rad_s = tuple(bias[6:9].tolist())
-        self._block: list[list[float]] = []
-        self._next = 0
+        self.jit = jit and jit_available()
+        new = _new_array if self.jit else list
+        self._sc = new([*bias.tolist(), 1.0 if self._noisy else 0.0])
+        self._est = new([0.0] * EST_SIZE)
+        #: the noise block (rows of 12; an array when compiled, lists of lists when plain)
+        self._block = _new_array([[0.0] * 12]) if self.jit else [[0.0] * 12]
+        self._next = 1
+        self._kernel = pick(estimate_entry, self.jit)
         #: when set, :meth:`estimate` returns this (sensor-freeze fault)
         self.frozen: StateEstimate | None = None
 
-    def _noise(self) -> list[float]:
+    def noise_row(self) -> int:
+        """The row of :attr:`_block` the next estimate adds (a new block drawn when one is
+        used up); 0 without noise (nothing is drawn)."""
+        if not self._noisy:
+            return 0
         if self._next >= len(self._block):
-            self._block = (self._rng.standard_normal((_BLOCK, 12)) * self._sigma).tolist()
+            block = self._rng.standard_normal((_BLOCK, 12)) * self._sigma
+            self._block = block if self.jit else block.tolist()
             self._next = 0
-        row = self._block[self._next]
+        row = self._next
         self._next += 1
         return row
 
-    def estimate(self, time_s: float, s: list[float]) -> StateEstimate:
-        """Estimate from a 13-element true state list."""
+    def estimate(self, time_s: float, s) -> StateEstimate:
+        """Estimate from a 13-element true state (list or array)."""
         if self.frozen is not None:
             return self.frozen
-        roll, pitch, yaw = euler_from_quat(s[6], s[7], s[8], s[9])
-        pb, ab, gb = self.pos_bias_m, self.att_bias_rad, self.gyr_bias_rad_s
-        n, e, d = s[0] + pb[0], s[1] + pb[1], s[2] + pb[2]
-        vn, ve, vd = s[3], s[4], s[5]
-        roll, pitch, yaw = roll + ab[0], pitch + ab[1], yaw + ab[2]
-        p, q, r = s[10] + gb[0], s[11] + gb[1], s[12] + gb[2]
-        if self._noisy:
-            z = self._noise()
-            n, e, d = n + z[0], e + z[1], d + z[2]
-            vn, ve, vd = vn + z[3], ve + z[4], vd + z[5]
-            roll, pitch, yaw = roll + z[6], pitch + z[7], yaw + z[8]
-            p, q, r = p + z[9], q + z[10], r + z[11]
-        yaw = wrap_pi(yaw)
-        droll, dpitch, dyaw = euler_rates(roll, pitch, p, q, r)
-        return StateEstimate(
-            time_s, n, e, d, vn, ve, vd, roll, pitch, yaw, droll, dpitch, dyaw, p, q, r
-        )
+        if self.jit and type(s) is not np.ndarray:
+            s = _new_array(list(s))
+        row = self.noise_row()
+        est = self._est
+        self._kernel(float(time_s), s, self._sc, self._block, row, est)
+        return StateEstimate(*(est if type(est) is list else est.tolist()))
+
+
+def _new_array(values: list) -> np.ndarray:
+    return np.array(values, dtype=np.float64)

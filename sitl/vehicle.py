@@ -16,8 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from onboard.allocation import allocation_saturated
+from onboard.estimate import StateEstimate
 from onboard.flight_controller import ActuatorCommand, FlightController
 from onboard.setpoint import Setpoint6
+from sitl.fused import CONTROL, ESTIMATE, PHYSICS, FusedVehicle
 from sitl.physics import RigidBodyState, TricopterPhysics
 from sitl.sensors import SensorModel
 from tiltswarm.params import ParamError, ParamTable
@@ -51,7 +54,11 @@ class FlightRecord:
 
 
 class VehicleSim:
-    """Physics + sensor model + :class:`~onboard.flight_controller.FlightController`."""
+    """Physics + sensor model + :class:`~onboard.flight_controller.FlightController`.
+
+    ``jit`` (default): every step is one compiled call (:class:`sitl.fused.FusedVehicle`);
+    ``jit=False`` runs the same kernels as plain Python - the same flight, sample for sample.
+    """
 
     def __init__(
         self,
@@ -60,20 +67,48 @@ class VehicleSim:
         onboard: ParamTable | None = None,
         seed: int = 0,
         state: RigidBodyState | None = None,
+        jit: bool = True,
     ) -> None:
-        self.physics = TricopterPhysics(sim, state)
-        self.sensors = SensorModel(sensors, seed=seed)
-        self.fc = FlightController(onboard)
+        self.physics = TricopterPhysics(sim, state, jit=jit)
+        self.sensors = SensorModel(sensors, seed=seed, jit=jit)
+        self.fc = FlightController(onboard, jit=jit)
         rate = self.physics.rate_hz
         if rate % self.fc.rate_hz != 0:
             raise ParamError(f"SMC_RATE_HZ = {self.fc.rate_hz} must divide SIM_RATE_HZ = {rate}")
         self.control_divisor = rate // self.fc.rate_hz
-        self.command: ActuatorCommand | None = None
-        self.estimate = None
+        #: the fused compiled step, None in a plain run
+        self.fused: FusedVehicle | None = None
+        if self.physics.jit:
+            self.fused = FusedVehicle(self.physics, self.sensors, self.fc)
+        self.jit = self.fused is not None
+        self._command: ActuatorCommand | None = None
+        self._estimate: StateEstimate | None = None
+        self._ticked = False  # a fused tick ran since the objects were last built
 
     @property
     def time_s(self) -> float:
         return self.physics.time_s
+
+    @property
+    def command(self) -> ActuatorCommand | None:
+        """The flight controller's last output (None before its first tick)."""
+        if self._ticked:
+            self._refresh()
+        return self._command
+
+    @property
+    def estimate(self) -> StateEstimate | None:
+        """The estimate of the last control tick (None before the first)."""
+        if self._ticked:
+            self._refresh()
+        return self._estimate
+
+    def _refresh(self) -> None:
+        f = self.fused
+        self._command = f.command()
+        fr = self.sensors.frozen
+        self._estimate = fr if fr is not None else f.estimate()
+        self._ticked = False
 
     def hover_at(self, north_m: float, east_m: float, down_m: float, yaw_rad: float = 0.0) -> None:
         """Place the vehicle armed and in trimmed hover at a point, holding it."""
@@ -86,17 +121,40 @@ class VehicleSim:
         ph.actuators.tilt_rad[:] = [a, a, a]
         self.fc.set_setpoint(Setpoint6(north_m, east_m, down_m, yaw_rad=yaw_rad))
 
+    def _tick_due(self) -> bool:
+        return self.physics.steps % self.control_divisor == 0 or (
+            self._command is None and not self._ticked
+        )
+
     def step(self) -> None:
         """One physics step, with a control tick first when one is due."""
+        f = self.fused
+        if f is not None:
+            if self._tick_due():
+                f.run(ESTIMATE | CONTROL | PHYSICS)
+                self._ticked = True
+            else:
+                f.run(PHYSICS)
+            return
         ph = self.physics
-        if ph.steps % self.control_divisor == 0 or self.command is None:
+        if ph.steps % self.control_divisor == 0 or self._command is None:
             self._tick()
-        ph.step(self.command.rotor_speed_rad_s, self.command.tilt_rad)
+        ph.step(self._command.rotor_speed_rad_s, self._command.tilt_rad)
+
+    def steps(self, n: int) -> None:
+        """``n`` calls of :meth:`step`."""
+        step = self.step
+        for _ in range(n):
+            step()
 
     def _tick(self) -> None:
         """The flight controller's tick: read the sensors, command the actuators."""
-        self.estimate = self.sensors.estimate(self.physics.time_s, self.physics._s)
-        self.command = self.fc.update(self.estimate)
+        if self.fused is not None:
+            self.fused.run(ESTIMATE | CONTROL)
+            self._ticked = True
+            return
+        self._estimate = self.sensors.estimate(self.physics.time_s, self.physics._x)
+        self._command = self.fc.update(self._estimate)
 
     def run(
         self, duration_s: float, reference: Reference | Setpoint6 | None = None
@@ -110,22 +168,32 @@ class VehicleSim:
         rotor: list[tuple[float, ...]] = []
         tilt: list[tuple[float, ...]] = []
         sat: list[bool] = []
-        ph, fc = self.physics, self.fc
+        ph, fc, f = self.physics, self.fc, self.fused
         if reference is not None and not callable(reference):
             fc.set_setpoint(reference)
         for _ in range(n_steps):
             if ph.steps % div == 0:
                 if callable(reference):
                     fc.set_setpoint(reference(ph.time_s))
-                self._tick()
                 s = ph._s
                 t.append(ph.time_s)
                 out.append((s[0], s[1], s[2], *euler_from_quat(s[6], s[7], s[8], s[9])))
                 ref.append(fc.setpoint.values6)
-                rotor.append(tuple(ph.actuators.rotor_speed_rad_s))
-                tilt.append(tuple(ph.actuators.tilt_rad))
-                sat.append(self.command.allocation.saturated)
-            ph.step(self.command.rotor_speed_rad_s, self.command.tilt_rad)
+                act = ph._act
+                a = act if type(act) is list else act.tolist()
+                rotor.append((a[0], a[1], a[2]))
+                tilt.append((a[3], a[4], a[5]))
+                if f is not None:
+                    f.run(ESTIMATE | CONTROL | PHYSICS)
+                    self._ticked = True
+                    sat.append(allocation_saturated(fc.allocator._out))
+                    continue
+                self._tick()
+                sat.append(self._command.allocation.saturated)
+            if f is not None:
+                f.run(PHYSICS)
+            else:
+                ph.step(self._command.rotor_speed_rad_s, self._command.tilt_rad)
         return FlightRecord(
             np.array(t),
             np.array(out).reshape(-1, 6),
