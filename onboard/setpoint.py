@@ -38,6 +38,18 @@ class Setpoint6:
 
     def invalid_field(self) -> str | None:
         """Name of the first field that is not finite, or None if every field is."""
+        v, a, r, ra = (
+            self.vel_ned_m_s,
+            self.acc_ned_m_s2,
+            self.euler_rate_rad_s,
+            self.euler_acc_rad_s2,
+        )
+        total = (
+            self.north_m + self.east_m + self.down_m + self.roll_rad + self.pitch_rad + self.yaw_rad
+            + v[0] + v[1] + v[2] + a[0] + a[1] + a[2] + r[0] + r[1] + r[2] + ra[0] + ra[1] + ra[2]
+        )  # fmt: skip
+        if math.isfinite(total):  # an infinite or NaN field makes the sum infinite or NaN
+            return None
         for f in fields(self):
             v = getattr(self, f.name)
             if isinstance(v, tuple):
