@@ -21,9 +21,17 @@ from onboard.allocation import A_SIZE, R_SIZE
 from onboard.estimate import StateEstimate
 from onboard.flight_controller import ActuatorCommand, FlightController, command_from, fc_kernel
 from onboard.smc import G_SIZE, I_SIZE, O_SIZE, SP_SIZE
-from sitl.physics import PC_SIZE, PM_SIZE, STATE_SIZE, TricopterPhysics, physics_step
+from sitl.physics import (
+    PC_DT,
+    PC_SIZE,
+    PM_SIZE,
+    PM_WIND,
+    STATE_SIZE,
+    TricopterPhysics,
+    physics_step,
+)
 from sitl.sensors import EST_SIZE, SC_SIZE, SensorModel, estimate_kernel
-from tiltswarm.jit import entry, pick
+from tiltswarm.jit import direct, entry
 
 #: The state buffer: ``(owner, attribute, size)`` in order; the ``B_*`` offsets follow.
 STATE_LAYOUT = (
@@ -95,6 +103,28 @@ def vehicle_step(buf, kon, noise, row: int, t: float, mode: int) -> None:
         )
 
 
+@entry
+def vehicle_steps(buf, kon, noise, row: int, step0: int, n: int, divisor: int, wind, mode: int):
+    """``n`` physics steps from step number ``step0``, with ``mode``'s control tick (estimate
+    and control, or control alone on a frozen estimate) at every step number that
+    ``divisor`` divides. Tick estimates read the noise rows from ``row`` on; ``wind`` (n, 3)
+    is the air velocity of each step, or (0, 3) to keep the one in the buffer. Returns the
+    next unused noise row."""
+    dt = kon[K_PC + PC_DT]
+    for j in range(n):
+        s = step0 + j
+        if wind.shape[0] > 0:
+            for i in range(3):
+                buf[B_PM + PM_WIND + i] = wind[j, i]
+        if s % divisor == 0:
+            vehicle_step(buf, kon, noise, row, s * dt, mode | PHYSICS)
+            if mode & ESTIMATE:
+                row += 1
+        else:
+            vehicle_step(buf, kon, noise, row, s * dt, PHYSICS)
+    return row
+
+
 class FusedVehicle:
     """The components' state in two buffers and the fused step over them.
 
@@ -130,7 +160,11 @@ class FusedVehicle:
         physics._bind_views()
         self.cmd = self.buf[B_CMD : B_CMD + 6]
         self.est = self.buf[B_EST : B_EST + EST_SIZE]
-        self._kernel = pick(vehicle_step, True)
+        self._kernel = direct(vehicle_step, self.buf, self.kon, sensors._block, 0, 0.0, 0)
+        self._no_wind = np.zeros((0, 3))
+        self._steps = direct(
+            vehicle_steps, self.buf, self.kon, sensors._block, 0, 0, 0, 1, self._no_wind, 0
+        )
 
     def run(self, mode: int) -> None:
         """One call of :func:`vehicle_step` (``ESTIMATE | CONTROL | PHYSICS`` or a part).
@@ -144,14 +178,53 @@ class FusedVehicle:
             if sens.frozen is not None:
                 self.est[:] = sens.frozen
                 mode &= ~ESTIMATE
-            else:
-                row = sens.noise_row()
+            elif sens._noisy:  # SensorModel.noise_row, inline
+                row = sens._next
+                if row < len(sens._block):
+                    sens._next = row + 1
+                else:
+                    row = sens.noise_row()
         if mode & PHYSICS:
-            ph.next_wind()
-        self._kernel(self.buf, self.kon, sens._block, row, ph.time_s, mode)
-        if mode & PHYSICS:
+            if ph.wind is not None:
+                ph.next_wind()
+            self._kernel(self.buf, self.kon, sens._block, row, ph.time_s, mode)
             ph.steps += 1
             ph.time_s = ph.steps * ph.dt
+        else:
+            self._kernel(self.buf, self.kon, sens._block, row, ph.time_s, mode)
+
+    def steps(self, n: int, divisor: int) -> None:
+        """``n`` physics steps with a control tick (estimate and control) at every step number
+        that ``divisor`` divides, in as few calls of :func:`vehicle_steps` as the noise block
+        and the wind allow: the same as ``n`` calls of :meth:`run`, without the Python between
+        them."""
+        ph, sens = self.physics, self.sensors
+        while n > 0:
+            s0 = ph.steps
+            m = n
+            mode = ESTIMATE | CONTROL
+            if sens.frozen is not None:
+                self.est[:] = sens.frozen
+                mode = CONTROL
+            elif sens._noisy:
+                if sens._next >= len(sens._block):
+                    sens.noise_row()
+                    sens._next = 0
+                left = len(sens._block) - sens._next
+                first = -(-s0 // divisor) * divisor  # the first tick at or after s0
+                m = min(n, first + left * divisor - s0)
+            w = ph.wind
+            wind = np.array([w.step() for _ in range(m)]) if w is not None else self._no_wind
+            row = self._steps(
+                self.buf, self.kon, sens._block, sens._next, s0, m, divisor, wind, mode
+            )
+            if mode & ESTIMATE and sens._noisy:
+                sens._next = row
+            if w is not None:
+                self.buf[B_PM + PM_WIND : B_PM + PM_WIND + 3] = wind[-1]
+            ph.steps = s0 + m
+            ph.time_s = ph.steps * ph.dt
+            n -= m
 
     def estimate(self) -> StateEstimate:
         """The estimate in the buffer (the last one computed, or the frozen one)."""
@@ -181,6 +254,7 @@ def warm_signatures() -> list:
     t3 = (0.0, 0.0, 0.0)
     return [
         (vehicle_step, (f(B_SIZE), f(K_SIZE), f((4, 12)), 0, 0.0, 0)),
+        (vehicle_steps, (f(B_SIZE), f(K_SIZE), f((4, 12)), 0, 0, 0, 1, f((0, 3)), 0)),
         (physics_step, (f(STATE_SIZE), f(6), f(PM_SIZE), f(PC_SIZE), t3, t3)),
         (estimate_entry, (0.0, f(STATE_SIZE), f(SC_SIZE), f((4, 12)), 0, f(EST_SIZE))),
         (smc_entry, (f(EST_SIZE), f(SP_SIZE), f(I_SIZE), f(G_SIZE), f(O_SIZE))),

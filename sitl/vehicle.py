@@ -121,18 +121,15 @@ class VehicleSim:
         ph.actuators.tilt_rad[:] = [a, a, a]
         self.fc.set_setpoint(Setpoint6(north_m, east_m, down_m, yaw_rad=yaw_rad))
 
-    def _tick_due(self) -> bool:
-        return self.physics.steps % self.control_divisor == 0 or (
-            self._command is None and not self._ticked
-        )
-
     def step(self) -> None:
         """One physics step, with a control tick first when one is due."""
         f = self.fused
         if f is not None:
-            if self._tick_due():
-                f.run(ESTIMATE | CONTROL | PHYSICS)
+            if self.physics.steps % self.control_divisor == 0 or (
+                self._command is None and not self._ticked
+            ):
                 self._ticked = True
+                f.run(ESTIMATE | CONTROL | PHYSICS)
             else:
                 f.run(PHYSICS)
             return
@@ -142,10 +139,17 @@ class VehicleSim:
         ph.step(self._command.rotor_speed_rad_s, self._command.tilt_rad)
 
     def steps(self, n: int) -> None:
-        """``n`` calls of :meth:`step`."""
-        step = self.step
-        for _ in range(n):
-            step()
+        """``n`` calls of :meth:`step`; compiled, in one call (or a few: one per noise block)."""
+        f = self.fused
+        if f is None or n <= 0:
+            for _ in range(n):
+                self.step()
+            return
+        if self._command is None and not self._ticked:
+            self.step()  # the first tick, due whatever the step number
+            n -= 1
+        f.steps(n, self.control_divisor)
+        self._ticked = True
 
     def _tick(self) -> None:
         """The flight controller's tick: read the sensors, command the actuators."""

@@ -30,7 +30,7 @@ import warnings
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["available", "entry", "kernel", "pick", "warm"]
+__all__ = ["available", "direct", "entry", "kernel", "pick", "warm"]
 
 _KERNELS: dict[Callable, Callable | None] = {}  # kernel -> its compiled implementation or None
 _ENTRIES: list[Callable] = []  # kernels called from Python (compiled by warm())
@@ -155,6 +155,20 @@ def pick(fn: Callable, jit: bool = True) -> Callable:
     if jit and available():
         return _compile(fn)
     return fn
+
+
+def direct(fn: Callable, *example) -> Callable:
+    """The compiled entry ``fn`` for exactly the argument types of ``example``, called without
+    numba's dispatch (which types every argument on every call: about 0.25 us of a vehicle
+    step). Only for a caller that passes those types every time (arrays of the same dtype,
+    dimensions and layout, ints, floats); ``fn`` itself without numba."""
+    d = pick(fn, True)
+    if d is fn:
+        return fn
+    sig = tuple(_numba.typeof(a) for a in example)
+    d.compile(sig)
+    cres = d.overloads.get(sig)
+    return getattr(cres, "entry_point", None) or d
 
 
 def _import_kernels() -> None:
