@@ -80,6 +80,7 @@ class VehicleSim:
         self.fused: FusedVehicle | None = None
         if self.physics.jit:
             self.fused = FusedVehicle(self.physics, self.sensors, self.fc)
+            self.step = self._fused_stepper()  # type: ignore[method-assign]
         self.jit = self.fused is not None
         self._command: ActuatorCommand | None = None
         self._estimate: StateEstimate | None = None
@@ -137,6 +138,43 @@ class VehicleSim:
         if ph.steps % self.control_divisor == 0 or self._command is None:
             self._tick()
         ph.step(self._command.rotor_speed_rad_s, self._command.tilt_rad)
+
+    def _fused_stepper(self) -> Callable[[], None]:
+        """:meth:`step` for the fused vehicle, with everything it reads bound once: the Python
+        around the compiled call is most of what is left of a step's cost."""
+        f, ph, sens = self.fused, self.physics, self.sensors
+        kernel, buf, kon, est = f._kernel, f.buf, f.kon, f.est
+        div, dt = self.control_divisor, ph.dt
+        tick_mode = ESTIMATE | CONTROL | PHYSICS
+        started = False
+
+        def step() -> None:
+            """One physics step, with a control tick first when one is due."""
+            nonlocal started
+            s = ph.steps
+            row = 0
+            if s % div == 0 or (not started and self._command is None and not self._ticked):
+                started = self._ticked = True
+                mode = tick_mode
+                if sens.frozen is not None:
+                    est[:] = sens.frozen
+                    mode = CONTROL | PHYSICS
+                elif sens._noisy:  # SensorModel.noise_row, inline
+                    row = sens._next
+                    if row < len(sens._block):
+                        sens._next = row + 1
+                    else:
+                        row = sens.noise_row()
+            else:
+                mode = PHYSICS
+            if ph.wind is not None:
+                ph.next_wind()
+            kernel(buf, kon, sens._block, row, s * dt, mode)
+            s += 1
+            ph.steps = s
+            ph.time_s = s * dt
+
+        return step
 
     def steps(self, n: int) -> None:
         """``n`` calls of :meth:`step`; compiled, in one call (or a few: one per noise block)."""
