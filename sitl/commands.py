@@ -159,6 +159,12 @@ def _sitl_config(args: argparse.Namespace):
     )
 
 
+#: The compiled entries a ``tiltswarm sitl`` process calls (:func:`tiltswarm.jit.warm` loads
+#: them before the loop): the physics step, the sensor estimate, the flight controller's tick
+#: and the allocator alone (a blind descent)
+SITL_KERNELS = ("physics_step", "estimate_entry", "fc_entry", "allocate_entry")
+
+
 def _cmd_sitl(args: argparse.Namespace) -> int:
     import os
 
@@ -166,8 +172,11 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     # start-up (about 0.1 s of CPU a process, which 30 vehicles started at once feel)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from sitl.process import main as sitl_main
+    from tiltswarm.jit import warm
 
-    return sitl_main(_sitl_config(args))
+    cfg = _sitl_config(args)
+    warm(names=SITL_KERNELS)  # says so when the on-disk cache is cold (a first run)
+    return sitl_main(cfg)
 
 
 def add_demo_parser(sub: argparse._SubParsersAction) -> None:

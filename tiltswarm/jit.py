@@ -176,10 +176,14 @@ def _import_kernels() -> None:
     import sitl.fused  # noqa: F401
 
 
-def warm(out=None) -> float:
+def warm(out=None, names: tuple[str, ...] | None = None) -> float:
     """Compile (or load from the on-disk cache) every entry kernel for the argument types the
-    flight uses. Says "compiling the flight kernels (first run) ..." and the time taken when
-    the cache was cold, nothing otherwise. Returns the seconds taken (0 without numba)."""
+    flight uses (``names``: only the entries of these names). Says "compiling the flight
+    kernels (first run) ..." on ``out`` (stderr) and the time taken when the cache was cold,
+    nothing otherwise. Returns the seconds taken (0 without numba).
+
+    A launcher calls it once before it starts its vehicle processes, so that they load the
+    compiled code instead of racing to compile it: ``python -m tiltswarm.jit`` does."""
     if not available():
         return 0.0
     _import_kernels()
@@ -189,6 +193,8 @@ def warm(out=None) -> float:
     t0 = time.perf_counter()
     cold = False
     for fn, args in warm_signatures():
+        if names is not None and fn.__name__ not in names:
+            continue
         d = _compile(fn)
         sig = tuple(_numba.typeof(a) for a in args)
         if sig in d.overloads:
@@ -201,3 +207,9 @@ def warm(out=None) -> float:
     if cold:
         print(f"compiled the flight kernels in {took:.1f} s (cached on disk)", file=out)
     return took
+
+
+if __name__ == "__main__":  # python -m tiltswarm.jit: the kernels register in the module
+    from tiltswarm.jit import warm as _warm
+
+    _warm()
