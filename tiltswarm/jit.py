@@ -21,13 +21,17 @@ anywhere in the chain recompiles it instead of loading stale code.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import inspect
 import sys
+import tempfile
 import time
 import types
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 __all__ = ["available", "direct", "entry", "kernel", "pick", "warm"]
@@ -176,6 +180,23 @@ def _import_kernels() -> None:
     import sitl.fused  # noqa: F401
 
 
+@contextlib.contextmanager
+def _compile_lock():
+    """An exclusive lock (``flock``) per source tree, in the temporary directory; none where
+    it cannot be had."""
+    root = str(Path(__file__).resolve().parents[1])
+    name = f"tiltswarm-flight-kernels-{hashlib.sha256(root.encode()).hexdigest()[:12]}.lock"
+    try:
+        f = open(Path(tempfile.gettempdir()) / name, "a")  # noqa: SIM115 - held over the block
+    except OSError:
+        yield
+        return
+    with f:
+        with contextlib.suppress(OSError):
+            fcntl.flock(f, fcntl.LOCK_EX)
+        yield
+
+
 def warm(out=None, names: tuple[str, ...] | None = None) -> float:
     """Compile (or load from the on-disk cache) every entry kernel for the argument types the
     flight uses (``names``: only the entries of these names). Says "compiling the flight
@@ -192,17 +213,18 @@ def warm(out=None, names: tuple[str, ...] | None = None) -> float:
     out = sys.stderr if out is None else out
     t0 = time.perf_counter()
     cold = False
-    for fn, args in warm_signatures():
-        if names is not None and fn.__name__ not in names:
-            continue
-        d = _compile(fn)
-        sig = tuple(_numba.typeof(a) for a in args)
-        if sig in d.overloads:
-            continue
-        if not cold and d._cache.load_overload(sig, d.targetctx) is None:
-            cold = True
-            print("compiling the flight kernels (first run) ...", file=out, flush=True)
-        d.compile(sig)
+    with _compile_lock():  # processes started together compile once, the others load
+        for fn, args in warm_signatures():
+            if names is not None and fn.__name__ not in names:
+                continue
+            d = _compile(fn)
+            sig = tuple(_numba.typeof(a) for a in args)
+            if sig in d.overloads:
+                continue
+            if not cold and d._cache.load_overload(sig, d.targetctx) is None:
+                cold = True
+                print("compiling the flight kernels (first run) ...", file=out, flush=True)
+            d.compile(sig)
     took = time.perf_counter() - t0
     if cold:
         print(f"compiled the flight kernels in {took:.1f} s (cached on disk)", file=out)
