@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import math
 import random
+import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -182,3 +184,16 @@ def test_the_compiled_hypot_is_cpythons():
     pick(_hypot_many)(np.array(xs), np.array(ys), out)
     np.testing.assert_array_equal(port, ref)
     np.testing.assert_array_equal(out, ref)
+
+
+def test_without_numba_the_kernels_run_as_python_with_one_warning(monkeypatch):
+    monkeypatch.setitem(sys.modules, "numba", None)  # import numba fails
+    monkeypatch.setattr(jit, "_state", {"tried": False, "warned": False})
+    monkeypatch.setattr(jit, "_numba", None)
+    with pytest.warns(RuntimeWarning, match="run as plain Python"):
+        sim = VehicleSim(seed=1)
+    assert sim.fused is None and not sim.physics.jit and not sim.fc.jit
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        VehicleSim(seed=1).steps(10)  # no second warning
+    assert jit.warm() == 0.0
