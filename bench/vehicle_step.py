@@ -8,7 +8,8 @@ compiled (``jit=True``, one compiled call a step, :mod:`sitl.fused`) and plain P
 setpoint reaches the flight controller every 8 steps (20 ms, as a ground station sends them);
 the spiral itself is evaluated before the timed loop (it is the ground station's work). The
 compiled ``VehicleSim.steps(8)`` between setpoints (n steps in one call) is timed too. The
-median of several repeats is reported; physics alone and flight software alone are timed the
+median of several repeats is reported (and the best, which a busy machine distorts least, as
+the reference loop is a best of 5); physics alone and flight software alone are timed the
 same way for the breakdown.
 
 The normalised real-time factor is the raw factor times ``python_loop_ms / 100``
@@ -124,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         r = results[name]
         r["realtime_factor"] = round(_factor(r["us_per_step"]), 1)
         r["realtime_factor_normalised"] = round(r["realtime_factor"] * norm, 1)
+        # best of the repeats, as the reference loop is: what a busy machine distorts least
+        r["realtime_factor_normalised_best"] = round(_factor(r["us_per_step_min"]) * norm, 1)
     batched = med(_time_batched(args.seconds) for _ in range(args.repeats))
     c, p = results["compiled"], results["plain"]
     metrics = {
@@ -158,7 +161,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['realtime_factor']}x real time at {RATE_HZ} Hz (one core), "
             f"{r['realtime_factor_normalised']}x normalised; physics alone "
             f"{r['us_per_physics_step']:.2f} us, flight software alone "
-            f"{r['us_per_onboard_step']:.2f} us"
+            f"{r['us_per_onboard_step']:.2f} us; best of {args.repeats}: "
+            f"{r['us_per_step_min']:.2f} us, {r['realtime_factor_normalised_best']}x normalised"
         )
     print(
         f"     compiled, steps(8) between setpoints: {batched:.2f} us a step -> "
