@@ -146,6 +146,7 @@ class VehicleSim:
         kernel, buf, kon, est = f._kernel, f.buf, f.kon, f.est
         div, dt = self.control_divisor, ph.dt
         tick_mode = ESTIMATE | CONTROL | PHYSICS
+        noisy = sens._noisy  # fixed at construction
         started = False
 
         def step() -> None:
@@ -153,23 +154,25 @@ class VehicleSim:
             nonlocal started
             s = ph.steps
             row = 0
+            block = sens._block
             if s % div == 0 or (not started and self._command is None and not self._ticked):
                 started = self._ticked = True
                 mode = tick_mode
                 if sens.frozen is not None:
                     est[:] = sens.frozen
                     mode = CONTROL | PHYSICS
-                elif sens._noisy:  # SensorModel.noise_row, inline
+                elif noisy:  # SensorModel.noise_row, inline
                     row = sens._next
-                    if row < len(sens._block):
+                    if row < len(block):
                         sens._next = row + 1
                     else:
                         row = sens.noise_row()
+                        block = sens._block
             else:
                 mode = PHYSICS
             if ph.wind is not None:
                 ph.next_wind()
-            kernel(buf, kon, sens._block, row, s * dt, mode)
+            kernel(buf, kon, block, row, s * dt, mode)
             s += 1
             ph.steps = s
             ph.time_s = s * dt
