@@ -295,7 +295,7 @@ def allocate_kernel(u, ac, out) -> None:
     out[R_CLIPPED] = 1.0 if (clipped or thrust_clipped) else 0.0
 
 
-@entry
+@entry(example=lambda: ((0.0,) * 6, np.zeros(A_SIZE), np.zeros(R_SIZE)))
 def allocate_entry(u, ac, out) -> None:
     """:func:`allocate_kernel`, called from Python."""
     allocate_kernel(u, ac, out)

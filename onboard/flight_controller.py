@@ -13,11 +13,24 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from onboard.allocation import AllocationResult, Allocator, allocate_kernel, allocation_result
+import numpy as np
+
+from onboard.allocation import (
+    A_SIZE,
+    R_SIZE,
+    AllocationResult,
+    Allocator,
+    allocate_kernel,
+    allocation_result,
+)
 from onboard.estimate import StateEstimate
 from onboard.params import onboard_params
 from onboard.setpoint import Setpoint6
 from onboard.smc import (
+    EST_SIZE,
+    G_SIZE,
+    I_SIZE,
+    O_SIZE,
     SP_SIZE,
     SlidingModeController,
     SmcOutput,
@@ -47,7 +60,11 @@ def fc_kernel(est, sp, integ, g, ac, smc_out, alloc_out) -> None:
     allocate_kernel(smc_out[0:6], ac, alloc_out)
 
 
-@entry
+@entry(
+    example=lambda: tuple(
+        np.zeros(n) for n in (EST_SIZE, SP_SIZE, I_SIZE, G_SIZE, A_SIZE, O_SIZE, R_SIZE)
+    )
+)
 def fc_entry(est, sp, integ, g, ac, smc_out, alloc_out) -> None:
     """:func:`fc_kernel`, called from Python."""
     fc_kernel(est, sp, integ, g, ac, smc_out, alloc_out)

@@ -191,7 +191,7 @@ def smc_integrate(out, integ, g) -> None:
         integ[c] = -m if bc < -m else (m if bc > m else bc)
 
 
-@entry
+@entry(example=lambda: tuple(np.zeros(n) for n in (EST_SIZE, SP_SIZE, I_SIZE, G_SIZE, O_SIZE)))
 def smc_entry(est, sp, integ, g, out) -> None:
     """:func:`smc_kernel`, called from Python."""
     smc_kernel(est, sp, integ, g, out)

@@ -69,7 +69,7 @@ K_PC, K_SENS, K_GAINS, K_ALLOC, K_SIZE = _offsets(CONST_LAYOUT)
 ESTIMATE, CONTROL, PHYSICS = 1, 2, 4
 
 
-@entry
+@entry(example=lambda: (np.zeros(B_SIZE), np.zeros(K_SIZE), np.zeros((256, 12)), 0, 0.0, 0))
 def vehicle_step(buf, kon, noise, row: int, t: float, mode: int) -> None:
     """What ``mode`` asks, in this order: the estimate of the true state at time ``t`` (with
     row ``row`` of the noise block ``noise``), the flight controller's tick on the estimate
@@ -103,7 +103,19 @@ def vehicle_step(buf, kon, noise, row: int, t: float, mode: int) -> None:
         )
 
 
-@entry
+@entry(
+    example=lambda: (
+        np.zeros(B_SIZE),
+        np.zeros(K_SIZE),
+        np.zeros((256, 12)),
+        0,
+        0,
+        0,
+        1,
+        np.zeros((0, 3)),
+        0,
+    )
+)
 def vehicle_steps(buf, kon, noise, row: int, step0: int, n: int, divisor: int, wind, mode: int):
     """``n`` physics steps from step number ``step0``, with ``mode``'s control tick (estimate
     and control, or control alone on a frozen estimate) at every step number that
@@ -240,27 +252,3 @@ class FusedVehicle:
         c = self.cmd
         c[0], c[1], c[2] = rotor_cmd_rad_s
         c[3], c[4], c[5] = tilt_cmd_rad
-
-
-def warm_signatures() -> list:
-    """``(entry kernel, example arguments)`` of every compiled call a flight makes, for
-    :func:`tiltswarm.jit.warm`."""
-    from onboard.allocation import allocate_entry
-    from onboard.flight_controller import fc_entry
-    from onboard.smc import smc_entry
-    from sitl.sensors import estimate_entry
-
-    f = np.zeros
-    t3 = (0.0, 0.0, 0.0)
-    return [
-        (vehicle_step, (f(B_SIZE), f(K_SIZE), f((4, 12)), 0, 0.0, 0)),
-        (vehicle_steps, (f(B_SIZE), f(K_SIZE), f((4, 12)), 0, 0, 0, 1, f((0, 3)), 0)),
-        (physics_step, (f(STATE_SIZE), f(6), f(PM_SIZE), f(PC_SIZE), t3, t3)),
-        (estimate_entry, (0.0, f(STATE_SIZE), f(SC_SIZE), f((4, 12)), 0, f(EST_SIZE))),
-        (smc_entry, (f(EST_SIZE), f(SP_SIZE), f(I_SIZE), f(G_SIZE), f(O_SIZE))),
-        (allocate_entry, ((0.0,) * 6, f(A_SIZE), f(R_SIZE))),
-        (
-            fc_entry,
-            (f(EST_SIZE), f(SP_SIZE), f(I_SIZE), f(G_SIZE), f(A_SIZE), f(O_SIZE), f(R_SIZE)),
-        ),
-    ]

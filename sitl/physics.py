@@ -368,7 +368,16 @@ class ActuatorState:
     tilt_rad: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
 
-@entry
+@entry(
+    example=lambda: (
+        np.zeros(STATE_SIZE),
+        np.zeros(6),
+        np.zeros(PM_SIZE),
+        np.zeros(PC_SIZE),
+        (0.0, 0.0, 0.0),
+        (0.0, 0.0, 0.0),
+    )
+)
 def physics_step(x, act, pm, pc, rotor_cmd, tilt_cmd) -> None:
     """One physics step in place: the actuators (``act``: rotor speeds then tilts) toward
     ``rotor_cmd`` [rad/s] and ``tilt_cmd`` [rad] held over the step, then the rigid body ``x``

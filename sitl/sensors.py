@@ -56,7 +56,16 @@ def estimate_kernel(t: float, x, sc, noise, row: int, est) -> None:
     est[13], est[14], est[15] = p, q, r
 
 
-@entry
+@entry(
+    example=lambda: (
+        0.0,
+        np.zeros(13),
+        np.zeros(SC_SIZE),
+        np.zeros((_BLOCK, 12)),
+        0,
+        np.zeros(EST_SIZE),
+    )
+)
 def estimate_entry(t: float, x, sc, noise, row: int, est) -> None:
     """:func:`estimate_kernel`, called from Python."""
     estimate_kernel(t, x, sc, noise, row, est)

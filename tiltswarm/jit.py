@@ -3,7 +3,7 @@
 Consumes: functions marked :func:`kernel` (the vehicle's math: physics, sensor model, SMC,
 allocation), written for numba's nopython mode: scalars, float64 arrays (or lists in the
 plain run), tuples; no objects.
-Publishes: :func:`pick` - the compiled form of a kernel (``numba.njit(cache=True)``, no
+Publishes: :func:`pick` - the compiled form of an entry kernel (``numba.njit(cache=True)``, no
 fastmath, so a compiled run rounds as the plain one does) or the plain function itself;
 :func:`warm` - compile or load every entry kernel once, before a launcher starts processes.
 
@@ -37,7 +37,7 @@ from typing import Any
 __all__ = ["available", "direct", "entry", "kernel", "pick", "warm"]
 
 _KERNELS: dict[Callable, Callable | None] = {}  # kernel -> its compiled implementation or None
-_ENTRIES: list[Callable] = []  # kernels called from Python (compiled by warm())
+_ENTRIES: dict[Callable, Callable[[], tuple] | None] = {}  # entry -> its example arguments
 _COMPILED: dict[Callable, Any] = {}
 _REGISTERED: set[Callable] = set()
 _numba: Any = None
@@ -58,11 +58,16 @@ def kernel(fn: Callable | None = None, *, compiled: Callable | None = None):
     return mark(fn) if fn is not None else mark
 
 
-def entry(fn: Callable) -> Callable:
-    """:func:`kernel`, and called from Python: :func:`warm` compiles it."""
-    kernel(fn)
-    _ENTRIES.append(fn)
-    return fn
+def entry(fn: Callable | None = None, *, example: Callable[[], tuple] | None = None):
+    """:func:`kernel`, and called from Python. ``example()``: arguments of the types a flight
+    passes, for :func:`warm` (evaluated when it runs)."""
+
+    def mark(f: Callable) -> Callable:
+        kernel(f)
+        _ENTRIES[f] = example
+        return f
+
+    return mark(fn) if fn is not None else mark
 
 
 def available() -> bool:
@@ -175,11 +180,6 @@ def direct(fn: Callable, *example) -> Callable:
     return getattr(cres, "entry_point", None) or d
 
 
-def _import_kernels() -> None:
-    """Import every module that defines an entry kernel."""
-    import sitl.fused  # noqa: F401
-
-
 @contextlib.contextmanager
 def _compile_lock():
     """An exclusive lock (``flock``) per source tree, in the temporary directory; none where
@@ -198,25 +198,25 @@ def _compile_lock():
 
 
 def warm(out=None, names: tuple[str, ...] | None = None) -> float:
-    """Compile (or load from the on-disk cache) every entry kernel for the argument types the
-    flight uses (``names``: only the entries of these names). Says "compiling the flight
-    kernels (first run) ..." on ``out`` (stderr) and the time taken when the cache was cold,
-    nothing otherwise. Returns the seconds taken (0 without numba).
+    """Compile (or load from the on-disk cache) every entry kernel imported so far for the
+    argument types of its example (``names``: only the entries of these names). Says
+    "compiling the flight kernels (first run) ..." on ``out`` (stderr) and the time taken
+    when the cache was cold, nothing otherwise. Returns the seconds taken (0 without numba).
 
-    A launcher calls it once before it starts its vehicle processes, so that they load the
-    compiled code instead of racing to compile it: ``python -m tiltswarm.jit`` does."""
+    The kernels register when their modules are imported (this base package imports none):
+    ``python -m sitl.warm`` imports every one and warms them, which a launcher runs once
+    before it starts its vehicle processes, so that they load the compiled code instead of
+    racing to compile it."""
     if not available():
         return 0.0
-    _import_kernels()
-    from sitl.fused import warm_signatures
-
     out = sys.stderr if out is None else out
     t0 = time.perf_counter()
     cold = False
     with _compile_lock():  # processes started together compile once, the others load
-        for fn, args in warm_signatures():
-            if names is not None and fn.__name__ not in names:
+        for fn, example in list(_ENTRIES.items()):
+            if example is None or (names is not None and fn.__name__ not in names):
                 continue
+            args = example()
             d = _compile(fn)
             sig = tuple(_numba.typeof(a) for a in args)
             if sig in d.overloads:
@@ -229,9 +229,3 @@ def warm(out=None, names: tuple[str, ...] | None = None) -> float:
     if cold:
         print(f"compiled the flight kernels in {took:.1f} s (cached on disk)", file=out)
     return took
-
-
-if __name__ == "__main__":  # python -m tiltswarm.jit: the kernels register in the module
-    from tiltswarm.jit import warm as _warm
-
-    _warm()
