@@ -143,6 +143,23 @@ class FusedVehicle:
     After construction the components work on views of :attr:`buf` and :attr:`kon` (their
     own methods still work, and see what the fused step did, and the other way round). Their
     constants change in place (``configure``), so a parameter change reaches the fused step.
+
+    :class:`~sitl.vehicle.VehicleSim` runs ``ESTIMATE | CONTROL | PHYSICS`` in one call. A loop
+    with work of its own between the estimate and the control (the SITL process: commander,
+    perturbations, telemetry and log read the estimate and the state before the step) calls
+    the parts, each one call::
+
+        f = FusedVehicle(physics, sensors, fc)   # once, the three built with jit=True
+        # a control tick, at physics.time_s:
+        f.run(ESTIMATE)                # or ESTIMATE | CONTROL when nothing runs between
+        est = f.estimate()             # the StateEstimate (the frozen one while frozen)
+        fc.setpoint = sp               # (the commander, as today)
+        f.run(CONTROL)                 # fc's tick on the estimate; its commands are held
+        cmd = f.command()              # the ActuatorCommand, when it is needed
+        f.hold(w, a)                   # instead of CONTROL: other commands (a blind descent,
+                                       # zeros while no setpoint)
+        # every step, after the tick's bookkeeping:
+        f.run(PHYSICS)                 # the wind, the step count and the time advance here
     """
 
     def __init__(
