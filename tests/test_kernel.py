@@ -23,6 +23,7 @@ import pytest
 from onboard.allocation import _cpython_hypot, hypot
 from onboard.params import CHANNELS, onboard_params
 from onboard.setpoint import Setpoint6
+from sitl.fused import CONTROL, ESTIMATE, PHYSICS
 from sitl.params import sim_params
 from sitl.vehicle import VehicleSim
 from tiltswarm import jit
@@ -164,6 +165,24 @@ def test_batched_steps_fly_the_same_flight(flights):
     _, compiled = flights
     for k, sample in _fly_batched():
         assert np.array_equal(np.array(sample), compiled[k - 1]), f"differs after step {k}"
+
+
+def test_the_fused_parts_called_one_by_one_fly_the_same_flight(flights):
+    """The SITL process's sequence (``sitl.fused.FusedVehicle``'s docstring): the estimate,
+    the control and the physics step as three calls."""
+    _, compiled = flights
+    sim = _vehicle(True)
+    f = sim.fused
+    assert sim.control_divisor == 1
+    for k in range(round(DURATION_S * RATE_HZ)):
+        if k in EVENTS:
+            _event(sim, EVENTS[k])
+        f.run(ESTIMATE)
+        f.run(CONTROL)
+        f.run(PHYSICS)
+        sim._ticked = True
+        if k % 50 == 49:
+            assert np.array_equal(np.array(_sample(sim)), compiled[k]), f"differs at step {k}"
 
 
 @entry
