@@ -222,6 +222,12 @@ def _sitl_configs(args: argparse.Namespace) -> list:
     return configs
 
 
+#: The compiled entries a ``tiltswarm sitl`` process calls (:func:`tiltswarm.jit.warm` loads
+#: them before the loop): the physics step, the sensor estimate, the flight controller's tick
+#: and the allocator alone (a blind descent)
+SITL_KERNELS = ("physics_step", "estimate_entry", "fc_entry", "allocate_entry")
+
+
 def _cmd_sitl(args: argparse.Namespace) -> int:
     import os
 
@@ -231,7 +237,9 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     configs = _sitl_configs(args)
     from sitl.host import HostError
     from sitl.host import main as host_main
+    from tiltswarm.jit import warm
 
+    warm(names=SITL_KERNELS)  # says so when the on-disk cache is cold (a first run)
     try:
         return host_main(configs, control_stdin=args.control_stdin)
     except HostError as exc:
