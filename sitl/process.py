@@ -25,6 +25,7 @@ from onboard.mavlink_server import MavlinkServer, Telemetry
 from onboard.params import vehicle_params
 from onboard.setpoint import Setpoint6
 from sitl.battery import Battery
+from sitl.fused import CONTROL, ESTIMATE, PHYSICS, FusedVehicle
 from sitl.params import SENS_SPECS, SIM_ALIASES, SIM_SPECS, sensor_params, sim_params
 from sitl.physics import RigidBodyState, TricopterPhysics
 from sitl.sensors import SensorModel
@@ -250,6 +251,11 @@ class SitlVehicle:
         self.battery = Battery(sim_p)
         self.params = veh_p
         self.fc = FlightController(veh_p)
+        #: the compiled step over the three (None where numba is missing: they run as Python)
+        self.fused: FusedVehicle | None = None
+        if self.physics.jit and self.sensors.jit and self.fc.jit:
+            self.fused = FusedVehicle(self.physics, self.sensors, self.fc)
+        self._fc_sp: Setpoint6 | None = None  # the setpoint last handed to the controller
         self.divisor = self.physics.rate_hz // self.fc.rate_hz
         self._rate_hz = self.fc.rate_hz  # SMC_RATE_HZ is fixed at start
         #: the --uncertainty deltas, stepped at the control tick in OFFBOARD; None without
@@ -459,7 +465,9 @@ class SitlVehicle:
         ph = self.physics
         if ph.steps % self.divisor == 0:
             self._control_tick()
-        if self.command is not None:
+        if self.fused is not None:
+            self.fused.run(PHYSICS)
+        elif self.command is not None:
             ph.step(self.command.rotor_speed_rad_s, self.command.tilt_rad)
         else:
             ph.step((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
@@ -468,9 +476,66 @@ class SitlVehicle:
         """Step until simulation time reaches ``target_s`` (to the nearest step)."""
         ph = self.physics
         half = 0.5 * ph.dt
-        step = self.step
         while ph.time_s + half < target_s:
-            step()
+            self.advance(round((target_s - ph.time_s) / ph.dt))
+
+    def advance(self, max_steps: int) -> int:
+        """At most ``max_steps`` (>= 1) physics steps: the control ticks from here on that do
+        nothing but estimate, control and step (:meth:`_quiet_ticks`) in one compiled call,
+        else one :meth:`step`. Returns the steps taken. The same flight either way: a quiet
+        tick is one whose Python part (commander, log, telemetry, faults, messages) has
+        nothing to do."""
+        ph, f, div = self.physics, self.fused, self.divisor
+        if f is None or ph.steps % div:
+            self.step()
+            return 1
+        n = self._quiet_ticks(max_steps // div)
+        if n == 0:
+            self.step()
+            return 1
+        f.steps(n * div, div)
+        self._ticks += n
+        self.command = cmd = f.command()
+        self._cmd_w, self._cmd_a = cmd.rotor_speed_rad_s, cmd.tilt_rad
+        if not self.poll_in_ticks:  # the links' cut as the last tick set it
+            cut = (ph.steps - div) * ph.dt < self._link_cut_until
+            for link in self.links:
+                link.cut = cut
+        return n * div
+
+    def _quiet_ticks(self, most: int) -> int:
+        """How many control ticks from the present one (at most ``most``) would do nothing
+        but estimate, control and step: no commander or battery tick, no log record, no
+        telemetry or text due, no fault due, no message to apply, no delta to step, a
+        setpoint the controller tracks."""
+        c, server = self.commander, self.server
+        if (
+            most <= 0
+            or self.poll_in_ticks
+            or self.delta is not None
+            or self._sp is None
+            or self._sp is not self._fc_sp
+            or c.blind_descent
+            or c.events
+            or server.setpoints_received
+            or server.has_pending_text
+        ):
+            return 0
+        k = self._ticks
+        every = [self._commander_every]
+        if self.log is not None:
+            every += [self._log_every, self._rate_hz]
+        n = min(min(-(-k // m) * m for m in every) - k, most)
+        ph = self.physics
+        due = server.next_due_s() - 1e-9
+        fault = self._faults[0].at_s - 1e-9 if self._faults else math.inf
+        arrival = self._inbox[0][0] if self._inbox else math.inf
+        half = 0.5 * ph.dt
+        for j in range(n):
+            t = (ph.steps + j * self.divisor) * ph.dt
+            if t >= due or t >= fault or arrival < t + half:
+                return j
+        return n
 
     def _control_tick(self) -> None:
         ph, c = self.physics, self.commander
@@ -486,7 +551,12 @@ class SitlVehicle:
                 link.cut = cut
             if self._inbox and self._inbox[0][0] < t + 0.5 * ph.dt:
                 self._handle_inbox(t)
-        est = self.sensors.estimate(t, ph._s)
+        f = self.fused
+        if f is not None:
+            f.run(ESTIMATE)
+            est = f.estimate()
+        else:
+            est = self.sensors.estimate(t, ph._s)
         if self._ticks % self._commander_every == 0:
             act = ph.actuators
             self.battery.step(self._commander_dt, act.rotor_speed_rad_s)
@@ -501,20 +571,7 @@ class SitlVehicle:
             )
             ph.armed = c.armed
             self.fc.set_airborne(c.armed and not c.landed)  # the SMC's integral gate
-        sp = self._sp
-        if c.blind_descent:
-            self.command = self.fc.blind_descent()
-            if self.delta is not None:
-                self.delta.idle()
-        elif sp is None:
-            self.command = None
-            if self.delta is not None:
-                self.delta.idle()
-        else:
-            if self.delta is not None:
-                sp = self._perturb(sp, est)
-            self.fc.setpoint = sp
-            self.command = self.fc.update(est)
+        sp = self._command(est)
         if self.command is None:
             self._cmd_w = self._cmd_a = None
         else:
@@ -541,6 +598,30 @@ class SitlVehicle:
         if t >= self.server.next_due_s() - 1e-9 or self.server.has_pending_text:
             with batched(self.links):  # what falls due together leaves in one datagram a link
                 self.server.send_due(self._telemetry(est), self._broadcast)
+
+    def _command(self, est) -> Setpoint6 | None:
+        """The control tick's actuator commands (:attr:`command`, held over the steps to the
+        next tick): a blind descent, rotors off without a setpoint, else the flight
+        controller's tick on ``est``. Returns the setpoint tracked (the perturbed one)."""
+        c, f, sp = self.commander, self.fused, self._sp
+        if c.blind_descent or sp is None:
+            self.command = self.fc.blind_descent() if c.blind_descent else None
+            if f is not None:
+                cmd = self.command
+                f.hold(*((cmd.rotor_speed_rad_s, cmd.tilt_rad) if cmd else ((0.0,) * 3,) * 2))
+            if self.delta is not None:
+                self.delta.idle()
+            return sp
+        if self.delta is not None:
+            sp = self._perturb(sp, est)
+        if sp is not self._fc_sp:
+            self.fc.setpoint = self._fc_sp = sp
+        if f is not None:
+            f.run(CONTROL)
+            self.command = f.command()
+        else:
+            self.command = self.fc.update(est)
+        return sp
 
     def _perturb(self, sp: Setpoint6, est) -> Setpoint6:
         """Step the deltas in OFFBOARD (reset them elsewhere); the setpoint the inner loop
@@ -814,8 +895,10 @@ class SitlVehicle:
             while ph.time_s + 0.5 * dt < target and n < 4000:
                 if n >= long_batch and n % read_every == 0:  # behind: at the next tick
                     self._read_links(*anchor, factor, 0.0)
-                self.step()
-                n += 1
+                # up to the next read of the links, the batch's end or the target
+                reads = max(long_batch, (n // read_every + 1) * read_every)
+                left = round((target - ph.time_s) / dt)
+                n += self.advance(max(1, min(reads - n, 4000 - n, left)))
             anchor = (time.monotonic(), ph.time_s)
             if ph.time_s + 0.5 * dt < target:
                 hold_s = 0.0

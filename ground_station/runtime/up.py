@@ -16,6 +16,7 @@ import math
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterable
@@ -49,6 +50,29 @@ class UpResult:
     summary: dict
     log_dir: Path
     returncodes: dict[int, int | None]
+
+
+def warm_kernels() -> subprocess.Popen:
+    """Start ``python -m sitl.warm``: the flight kernels loaded from numba's on-disk cache, or
+    compiled into it when it is cold (a first run), once, before the vehicle processes start
+    (they then load them instead of waiting on one another to compile)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "sitl.warm"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def warmed(proc: subprocess.Popen, say=print) -> None:
+    """Wait for :func:`warm_kernels`; what it said (compiling, and how long it took) is said
+    on, and so is a failure (the vehicles then compile or fall back on their own)."""
+    _, err = proc.communicate()
+    for line in err.splitlines():
+        if line.strip():
+            say(line.strip())
+    if proc.returncode:
+        say(f"warning: warming the flight kernels failed (exit {proc.returncode})")
 
 
 def vehicle_args(mission: Mission, sysid: int) -> list[str]:
@@ -368,9 +392,11 @@ def default_vehicles_per_process(
     return per, f"real time: at most {REALTIME_PROCESSES} vehicle processes"
 
 
-def packing(n_agents: int, clock_kind: str, asked: int | None, say=print) -> int:
+def packing(n_agents: int, clock_kind: str, asked: int | None, say=print, warming=None) -> int:
     """Vehicles a process: ``asked`` (``--vehicles-per-process``) or the default, said with
-    its reason."""
+    its reason; once the flight kernels are ready (``warming``: :func:`warm_kernels`)."""
+    if warming is not None:
+        warmed(warming, say)
     if asked is None:
         per, why = default_vehicles_per_process(n_agents, clock_kind)
     else:
@@ -470,23 +496,23 @@ def up(
     vehicles_per_process: int | None = None,
 ) -> UpResult:
     """Fly ``mission`` (module doc; :mod:`ground_station.runtime.fly` flies it). ``progress``:
-    the pilot's display (None: its lines go to ``echo``, as the final summary does). ``gcs``:
-    ``udpout:`` URLs every vehicle also streams to and obeys (``--gcs``; where each vehicle
-    listens is said first, :func:`mavlink_lines`). ``figures``: a folder, :data:`LOG_FIGURES`
-    (the log folder's ``figures/``) or None. ``gs_processes``: shard processes (None:
-    :func:`default_gs_processes`). ``vehicles_per_process``: :func:`packing`. ``foxglove``: a
-    port of 127.0.0.1 to serve the station's topics on live (0: any; None: none)."""
+    the pilot's display (None: its lines go to ``echo``). ``gcs``: ``udpout:`` URLs every
+    vehicle also streams to and obeys (``--gcs``; said first, :func:`mavlink_lines`).
+    ``figures``: a folder, :data:`LOG_FIGURES` (the log folder's ``figures/``) or None.
+    ``gs_processes``: shard processes (None: :func:`default_gs_processes`).
+    ``vehicles_per_process``: :func:`packing`. ``foxglove``: a port of 127.0.0.1 to serve the
+    station's topics on live (0: any; None: none)."""
     k = default_gs_processes(len(mission.agents)) if gs_processes is None else gs_processes
     groups = split_agents(list(mission.sysids), k)
     say = progress.say if progress is not None else echo
+    warming = warm_kernels()  # meanwhile: the vehicles' compiled step, loaded or compiled once
     kind, speed, d = prepare(mission, clock, say, the_design, vehicles_here=True)
     log_dir = fresh_log_dir(Path(log_dir), say)
-    if figures == LOG_FIGURES:
-        figures = log_dir / "figures"
+    figures = log_dir / "figures" if figures == LOG_FIGURES else figures
     live = start_live(foxglove, mission, progress.announce if progress is not None else echo)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     session = open_session(listen=[endpoint], auth=zenoh_auth)
-    per = packing(len(mission.agents), kind, vehicles_per_process, say)  # vehicles a process
+    per = packing(len(mission.agents), kind, vehicles_per_process, say, warming)
     procs, flown = _start_vehicles(mission, clock, log_dir, seed, signing_key, gcs, per)
     for line in mavlink_lines(flown, gcs):
         say(line)
