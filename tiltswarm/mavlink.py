@@ -107,7 +107,9 @@ def signing_timestamp(now_s: float | None = None) -> int:
 
 @dataclass
 class LinkStats:
-    """Counters of one link (cumulative)."""
+    """Counters of one link (cumulative). ``skipped``: messages of a type the reader does not
+    use (:attr:`MavLink.skip`), by type: taken and counted in ``rx_messages`` like any other,
+    their CRC checked, their fields not decoded."""
 
     rx_datagrams: int = 0
     rx_messages: int = 0
@@ -118,6 +120,7 @@ class LinkStats:
     bad_signature: int = 0
     last_error: str = ""
     by_reason: dict[str, int] = field(default_factory=dict)
+    skipped: dict[str, int] = field(default_factory=dict)
 
     def count_bad(self, reason: str) -> None:
         """Count a refused frame under its category; keep the full reason as the last error."""
@@ -241,6 +244,9 @@ class MavLink:
             self.mav.signing.link_id = link_id
             self.mav.signing.timestamp = signing_timestamp()
         self.stats = LinkStats()
+        #: message ids this reader does not use: their frames are checked (CRC) and counted
+        #: but not decoded (:class:`SkippedMessage`); see :meth:`skip_unread`
+        self.skip: frozenset[int] = frozenset()
         self.cut = False  # link-cut fault: drop everything both ways
         #: simulated impairment (tiltswarm.impair) of what we receive / send, and its clock
         #: ``() -> (now_s, window_s)``; the lockstep clock's markers are never impaired
@@ -254,6 +260,13 @@ class MavLink:
     @property
     def signing(self) -> bool:
         return self.mav.signing.secret_key is not None
+
+    def skip_unread(self, used: Iterable[str]) -> None:
+        """Decode only the message types named in ``used`` (and the lockstep clock's
+        markers): every other known type is taken as a :class:`SkippedMessage` - its frame
+        checked and counted as before, its fields left undecoded (``stats.skipped``)."""
+        keep = {*used, "NAMED_VALUE_INT"}
+        self.skip = frozenset(i for i, c in mavlink2.mavlink_map.items() if c.msgname not in keep)
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -270,7 +283,7 @@ class MavLink:
         """Encode and send one message to every peer (no peer yet: dropped), through the
         simulated impairment. The lockstep clock's markers and greetings always pass the
         impairment and a cut, and are not counted."""
-        buf = msg.pack(self.mav)
+        buf = pack(msg, self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
         self.mav.total_bytes_sent += len(buf)
@@ -441,7 +454,17 @@ class MavLink:
         mav = self.mav
         mav.total_bytes_received += len(data)
         msgs = []
+        fast = mcrf4xx is not None and mav.signing.secret_key is None
         for start, end in frames:
+            if fast and not data[start + 2]:  # unsigned, unsigned link: the fast decode
+                m = _decode_unsigned(data, start, end, self.skip)
+                if m is not None:
+                    mav.total_packets_received += 1
+                    if type(m) is SkippedMessage:
+                        sk = self.stats.skipped
+                        sk[m._type] = sk.get(m._type, 0) + 1
+                    self._take(m, msgs)
+                    continue
             try:
                 m = mav.decode(bytearray(data[start:end]))
             except mavlink2.MAVError as exc:
@@ -490,6 +513,138 @@ def _frames(data: bytes) -> list[tuple[int, int]] | None:
         out.append((i, end))
         i = end
     return out or None
+
+
+mcrf4xx = mavlink2.mcrf4xx  # CRC-16/MCRF4XX in C (fastcrc), None without it
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+
+
+class SkippedMessage:
+    """A frame of a message type its reader does not use (:meth:`MavLink.skip_unread`): its
+    CRC checked, its header read, its payload not decoded. Answers what every reader asks of
+    any message (type, id, sender)."""
+
+    __slots__ = ("_comp", "_msgid", "_seq", "_src", "_type")
+
+    def __init__(self, mtype: str, msgid: int, src: int, comp: int, seq: int) -> None:
+        self._type, self._msgid, self._src, self._comp, self._seq = mtype, msgid, src, comp, seq
+
+    def get_type(self) -> str:
+        return self._type
+
+    def get_msgId(self) -> int:  # noqa: N802 (pymavlink's name)
+        return self._msgid
+
+    def get_srcSystem(self) -> int:  # noqa: N802 (pymavlink's name)
+        return self._src
+
+    def get_srcComponent(self) -> int:  # noqa: N802 (pymavlink's name)
+        return self._comp
+
+    def get_seq(self) -> int:
+        return self._seq
+
+
+def _field_plan(cls) -> tuple:
+    """How :meth:`pymavlink MAVLink.decode` builds a ``cls`` from its unpacked payload: per
+    constructor argument ``(first tuple index, count)`` (count > 1: an array)."""
+    lengths = cls.lengths
+    return tuple((sum(lengths[:o]), lengths[o]) for o in cls.orders)
+
+
+_DECODE_PLANS: dict[int, tuple] = {}
+
+
+def _decode_unsigned(data: bytes, start: int, end: int, skip: frozenset[int]):
+    """One whole unsigned MAVLink 2 frame ``data[start:end]`` decoded as pymavlink's
+    ``MAVLink.decode`` decodes it (the same message object, fields and header), without its
+    generic per-field work; a type in ``skip``: a :class:`SkippedMessage`. None when the frame
+    is not a known type with a good CRC: the caller hands it to pymavlink, which says what is
+    wrong (the same reasons, the same counters)."""
+    msgid = data[start + 7] | data[start + 8] << 8 | data[start + 9] << 16
+    cls = mavlink2.mavlink_map.get(msgid)
+    if cls is None:
+        return None
+    crc = mcrf4xx(data[start + 1 : end - 2], 0xFFFF)
+    if mcrf4xx(bytes((cls.crc_extra,)), crc) != data[end - 2] | data[end - 1] << 8:
+        return None
+    if msgid in skip:
+        return SkippedMessage(cls.msgname, msgid, data[start + 5], data[start + 6], data[start + 4])
+    plan = _DECODE_PLANS.get(msgid)
+    if plan is None:
+        plan = _DECODE_PLANS[msgid] = _field_plan(cls)
+    unpacker = cls.unpacker
+    payload = data[start + 10 : end - 2]
+    size = unpacker.size
+    if len(payload) < size:
+        payload += bytes(size - len(payload))  # MAVLink 2 trims trailing zeros
+    t = unpacker.unpack_from(payload)
+    args = []
+    for tip, n in plan:
+        f = t[tip]
+        if type(f) is bytes:
+            args.append(f.rstrip(b"\x00"))
+        elif n == 1:
+            args.append(f)
+        else:
+            args.append(list(t[tip : tip + n]))
+    m = cls(*args)
+    msgbuf = bytearray(data[start:end])
+    m._signed = False
+    m._msgbuf = msgbuf
+    m._payload = msgbuf[6:-2]  # (pymavlink's offset, kept alike)
+    m._crc = data[end - 2] | data[end - 1] << 8
+    d = data
+    m._header = mavlink2.MAVLink_header(
+        msgid, 0, d[start + 3], d[start + 1], d[start + 4], d[start + 5], d[start + 6]
+    )
+    return m
+
+
+def _pack_plan(cls) -> tuple | None:
+    """The attributes a ``cls`` packs, in wire order, as its generated ``pack`` reads them:
+    ``(attribute, count)`` (count 0: a scalar; a char array packs its raw bytes); None when
+    the class is not of that shape."""
+    out = []
+    for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True):
+        ftype = cls.fieldtypes[cls.fieldnames.index(name)]
+        if ftype == "char":
+            out.append((f"_{name}_raw", 0))
+        else:
+            out.append((name, n))
+    return tuple(out)
+
+
+_PACK_PLANS: dict[type, tuple] = {}
+
+
+def pack(msg, mav_: mavlink2.MAVLink) -> bytes:
+    """``msg.pack(mav_)``, byte for byte, with pymavlink's generic framing done in one pass
+    (its ``_pack`` took 14 us a message here; a signing link keeps pymavlink's own)."""
+    if mav_.signing.sign_outgoing or mcrf4xx is None:
+        return msg.pack(mav_)
+    cls = type(msg)
+    plan = _PACK_PLANS.get(cls)
+    if plan is None:
+        plan = _PACK_PLANS[cls] = _pack_plan(cls)
+    values = []
+    for name, n in plan:
+        v = getattr(msg, name)
+        if n:
+            values.extend(v[:n])
+        else:
+            values.append(v)
+    payload = cls.unpacker.pack(*values)
+    plen = len(payload)
+    while plen > 1 and payload[plen - 1] == 0:
+        plen -= 1
+    msgid = msg._header.msgId
+    head = _HEADER_V2.pack(
+        253, plen, 0, 0, mav_.seq, mav_.srcSystem, mav_.srcComponent, msgid & 0xFFFF, msgid >> 16
+    )
+    body = head + payload[:plen]
+    crc = mcrf4xx(bytes((cls.crc_extra,)), mcrf4xx(body[1:], 0xFFFF))
+    return body + crc.to_bytes(2, "little")
 
 
 @contextlib.contextmanager
