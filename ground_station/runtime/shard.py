@@ -46,6 +46,10 @@ from tiltswarm.swarm_keys import (
     MissionState,
 )
 
+#: The telemetry a shard reads of its vehicles (its nodes, sequence, report and the 3D scene's
+#: tilts); the other streams are counted as heard, not decoded.
+STATION_READS = ("HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE", "ACTUATOR_OUTPUT_STATUS")
+
 
 @dataclass
 class Shard(VehicleSequence, CoordinatorFollower, NodeSchedule, ShardReporting, StationPart):
@@ -96,7 +100,10 @@ class Shard(VehicleSequence, CoordinatorFollower, NodeSchedule, ShardReporting, 
         if unknown:
             raise ValueError(f"--agents: {unknown} not in the mission ({m.sysids})")
         urls = {a.sysid: a.mavlink for a in m.agents}
-        self.links = {a: VehicleLink(urls[a], a, signing_key=self.signing_key) for a in self.local}
+        self.links = {
+            a: VehicleLink(urls[a], a, signing_key=self.signing_key, reads=STATION_READS)
+            for a in self.local
+        }
         for lk in self.links.values():
             lk.send_heartbeats = False  # tick() beats on the ground-station clock
         #: simulated link impairment, applied here at both ends of each vehicle's link

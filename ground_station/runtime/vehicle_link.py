@@ -19,8 +19,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from tiltswarm.clock_rate import RateMeter
-from tiltswarm.mavlink import MavLink, mav, overtaken
+from tiltswarm.mavlink import MavLink, SkippedMessage, mav, overtaken
 from tiltswarm.rotation import quat_from_euler
+
+#: What :meth:`VehicleLink.absorb` itself keeps of a vehicle (acks, texts, parameters).
+ALWAYS_READ = ("HEARTBEAT", "COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE")
 
 GCS_SYSID = 255
 GCS_COMPID = mav.MAV_COMP_ID_MISSIONPLANNER
@@ -72,8 +75,15 @@ class VehicleLink:
         signing_key: bytes | None = None,
         heartbeat_period_s: float = 0.2,
         history: tuple[str, ...] = (),
+        reads: tuple[str, ...] | None = None,
     ) -> None:
+        """``reads``: the message types the caller reads from :attr:`state` (``latest``,
+        ``history``); the others are counted (``counts``, ``received``, the arrival times)
+        but not decoded (:meth:`tiltswarm.mavlink.MavLink.skip_unread`). None: every type is
+        decoded and kept."""
         self.link = MavLink(url, sysid, compid, signing_key)
+        if reads is not None:
+            self.link.skip_unread((*reads, *history, *ALWAYS_READ))
         self.link.stamp_arrivals()  # health reads when a message arrived, not when it was read
         self.target = target_sysid
         self.state = VehicleState(history={t: [] for t in history})
@@ -122,6 +132,9 @@ class VehicleLink:
         if wall_s > st.heard_wall_s:
             st.heard_wall_s = wall_s
         t = m.get_type()
+        if type(m) is SkippedMessage:  # a type no one here reads: heard and counted only
+            st.counts[t] = st.counts.get(t, 0) + 1
+            return
         prev = st.latest.get(t)
         stamp = getattr(m, "time_boot_ms", None)
         if prev is not None and stamp is not None and overtaken(stamp, prev.time_boot_ms):
