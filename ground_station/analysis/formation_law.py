@@ -89,43 +89,56 @@ class DiscreteController:
         """Output for the input held over the coming period (``u_k = C x_k + D e_k``)."""
         e = np.asarray(e, float)[: self._D.size]
         out = self._C @ self._x + self._D * e
-        self._x = self._A @ self._x + self._B @ e
+        self._x[:] = self._A @ self._x + self._B @ e  # in place: a bank's row (FormationBank)
         return out
 
 
 class _Predictor:
-    """``y_hat = P_hat(z) u`` per channel: discrete SISO ``(num, den)`` in z, strictly proper."""
+    """``y_hat = P_hat(z) u`` per channel: discrete SISO ``(num, den)`` in z, strictly proper;
+    every channel in one block-diagonal state space (``A``, ``B``, ``C``), its state one
+    vector (a bank's row, :class:`FormationBank`)."""
 
     def __init__(self, tfs) -> None:
         from scipy.signal import tf2ss
 
-        self._parts = []
+        parts = []
         for num, den in tfs:
             A, B, C, D = tf2ss(np.asarray(num, float), np.asarray(den, float))
             if np.any(D != 0):
                 raise ValueError("the predictor must be strictly proper")
             # the state a constant input u0 holds at rest: x = (I - A)^-1 B u0
             x1 = np.linalg.solve(np.eye(A.shape[0]) - A, B[:, 0])
-            self._parts.append((A, B[:, 0], C[0], x1))
-        self._x = None
+            parts.append((A, B[:, 0], C[0], x1))
+        n, m = sum(p[0].shape[0] for p in parts), len(parts)
+        self.A, self.B, self.C = np.zeros((n, n)), np.zeros((n, m)), np.zeros((m, n))
+        self.X1 = np.zeros((n, m))  # rest state per unit of each channel's input
+        i = 0
+        for j, (A, b, c, x1) in enumerate(parts):
+            k = A.shape[0]
+            self.A[i : i + k, i : i + k] = A
+            self.B[i : i + k, j] = b
+            self.C[j, i : i + k] = c
+            self.X1[i : i + k, j] = x1
+            i += k
+        self._x = np.zeros(n)
+        self._on = np.zeros(1, bool)  # started (a bank's flag)
 
     def start(self, u0) -> None:
-        self._x = [x1 * float(u) for (_, _, _, x1), u in zip(self._parts, u0, strict=True)]
+        self._x[:] = self.X1 @ np.asarray(u0, float)
+        self._on[0] = True
 
     @property
     def started(self) -> bool:
-        return self._x is not None
+        return bool(self._on[0])
 
     def output(self) -> np.ndarray:
-        return np.array([c @ x for (_, _, c, _), x in zip(self._parts, self._x, strict=True)])
+        return self.C @ self._x
 
     def advance(self, u) -> None:
-        self._x = [
-            A @ x + b * float(v) for (A, b, _, _), x, v in zip(self._parts, self._x, u, strict=True)
-        ]
+        self._x[:] = self.A @ self._x + self.B @ np.asarray(u, float)
 
     def reset(self) -> None:
-        self._x = None
+        self._on[0] = False
 
 
 class FormationNode:
@@ -219,3 +232,110 @@ class FormationNode:
         u = p.output() + v
         p.advance(u)
         return u
+
+
+class _Rows:
+    """``X -> X @ M.T`` over the rows of ``X`` (one agent each), as elementwise sums over the
+    non-zero entries of each row of ``M`` in column order: the same operations whatever the
+    number of rows (the realised K is block diagonal, mostly zeros, and tiny: a matrix product
+    per agent cost more in numpy's dispatch than in arithmetic)."""
+
+    def __init__(self, M: np.ndarray) -> None:
+        self.rows = M.shape[0]
+        nz = [np.flatnonzero(M[i]) for i in range(self.rows)]
+        width = max((len(z) for z in nz), default=0)
+        self._cols = np.zeros((width, self.rows), int)
+        self._vals = np.zeros((width, self.rows))
+        for i, z in enumerate(nz):
+            self._cols[: len(z), i] = z
+            self._vals[: len(z), i] = M[i, z]
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        if not len(self._cols):
+            return np.zeros((X.shape[0], self.rows))
+        acc = X[:, self._cols[0]] * self._vals[0]
+        for cols, vals in zip(self._cols[1:], self._vals[1:], strict=True):
+            acc += X[:, cols] * vals
+        return acc
+
+
+class FormationBank:
+    """The laws of several agents (one :class:`FormationNode` each, the same K, period, form,
+    limit and predictor) stepped as one array step: :meth:`setpoints_from_errors` for any
+    subset of them gives what each node's :meth:`FormationNode.setpoint_from_error` gives
+    (``tests/test_formation_bank.py``), at the cost of one step for all. The nodes keep
+    working alone: their states are rows of the bank's arrays (a node's :meth:`reset` or its
+    own step acts on its row)."""
+
+    def __init__(self, laws: Sequence[FormationNode]) -> None:
+        if not laws:
+            raise ValueError("a bank of no laws")
+        first = laws[0]
+        for law in laws[1:]:
+            same = (
+                law.law == first.law
+                and law.dt_s == first.dt_s
+                and np.array_equal(law.controller._A, first.controller._A)
+                and np.array_equal(law.controller._B, first.controller._B)
+                and np.array_equal(law.controller._C, first.controller._C)
+                and np.array_equal(law.controller._D, first.controller._D)
+                and _same_limit(law.limit, first.limit)
+            )
+            if not same:
+                raise ValueError("a bank's laws share K, the period, the form and the limit")
+        self.laws = list(laws)
+        self.law, self.dt_s, self.limit = first.law, first.dt_s, first.limit
+        c = first.controller
+        self._m = c._D.size
+        self._D = c._D
+        self._A, self._B, self._C = _Rows(c._A), _Rows(c._B), _Rows(c._C)
+        n = len(laws)
+        self.X = np.stack([law.controller._x for law in laws]) if c._x.size else np.zeros((n, 0))
+        for i, law in enumerate(laws):
+            law.controller._x = self.X[i]
+        self._p = first._predictor
+        if self._p is not None:
+            p = self._p
+            self._pA, self._pB, self._pC = _Rows(p.A), _Rows(p.B), _Rows(p.C)
+            self._pX1 = _Rows(p.X1)
+            self.P = np.stack([law._predictor._x for law in laws])
+            self.started = np.array([law._predictor.started for law in laws])
+            for i, law in enumerate(laws):
+                law._predictor._x = self.P[i]
+                law._predictor._on = self.started[i : i + 1]
+
+    def reset(self, rows) -> None:
+        """:meth:`FormationNode.reset` of the laws at ``rows``."""
+        self.X[rows] = 0.0
+        if self._p is not None:
+            self.started[rows] = False
+
+    def setpoints_from_errors(self, rows, Y, E, sigma) -> np.ndarray:
+        """u of the laws at ``rows`` (indices into :attr:`laws`, each once) from their measured
+        outputs ``Y`` (k, >= m), errors ``E`` (k, >= m) and ``sigma`` (k,); (k, m)."""
+        rows = np.asarray(rows, int)
+        E = np.asarray(E, float)[:, : self._m]
+        X = self.X[rows]
+        out = self._C(X) + self._D * E
+        self.X[rows] = self._A(X) + self._B(E)
+        v = np.asarray(sigma, float)[:, None] * out
+        if self.law == "printed":
+            return v
+        if self.law == "setpoint":
+            v = self.dt_s * v
+        if self.limit is not None:
+            v = np.clip(v, -self.limit, self.limit)
+        y = np.asarray(Y, float)[:, : v.shape[1]]
+        if self.law == "incremental":
+            return y + v
+        P, fresh = self.P[rows], ~self.started[rows]
+        if fresh.any():
+            P[fresh] = self._pX1(y[fresh])
+            self.started[rows] = True
+        u = self._pC(P) + v
+        self.P[rows] = self._pA(P) + self._pB(u)
+        return u
+
+
+def _same_limit(a, b) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
