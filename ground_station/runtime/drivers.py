@@ -211,10 +211,10 @@ def run_realtime(
         fresh = [a for a in ready if shard.new_telemetry(a)]
         for a in fresh:
             shard.node_publish(a, k)
-        for a in fresh:
-            shard.node_control(a)
-            # the setpoint's age at the station: from its telemetry's kernel arrival
-            shard.processing_s.append(time.monotonic() - links[a].state.position_wall_s)
+        shard.node_control_all(fresh)
+        sent = time.monotonic()
+        for a in fresh:  # the setpoint's age at the station: from its telemetry's kernel arrival
+            shard.processing_s.append(sent - links[a].state.position_wall_s)
 
     k, aborted = 0, False
     while True:
@@ -278,11 +278,9 @@ def _shard_step(shard: Shard, vclock: VehicleClock, by_sysid: dict, state) -> ob
             for a in shard.nodes:
                 shard.node_publish(a, state.step)
             shard.node_wait(state.step)
-            for a in shard.nodes:
-                # as in realtime: the law runs on a new measurement (a lost telemetry sample
-                # leaves the vehicle on its last setpoint, not a step from a stale y)
-                if shard.new_telemetry(a):
-                    shard.node_control(a)
+            # as in realtime: the law runs on a new measurement (a lost telemetry sample
+            # leaves the vehicle on its last setpoint, not a step from a stale y)
+            shard.node_control_all([a for a in shard.nodes if shard.new_telemetry(a)])
         vclock.end_step(state.step, last=state.last)
     return shard.report(state.step)
 

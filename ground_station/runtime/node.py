@@ -298,7 +298,21 @@ class AgentNode:
             return True
 
     def control(self, t_mission_s: float, reference) -> NodeStep | None:
-        """u_i for the coming period from the latest inputs; None before telemetry."""
+        """u_i for the coming period from the latest inputs; None before telemetry. (A shard
+        runs its nodes' laws as one array step instead: :meth:`inputs`, then
+        :class:`~ground_station.analysis.formation_law.FormationBank`.)"""
+        inp = self.inputs(t_mission_s, reference)
+        if inp is None:
+            return None
+        y, h, e, sigma = inp
+        if sigma <= 0.0:
+            return NodeStep(y, h, None, 0.0, tuple(e.tolist()))
+        u = self.law.setpoint_from_error(y, e, sigma)
+        return NodeStep(y, h, tuple(u.tolist()), sigma, tuple(e.tolist()))
+
+    def inputs(self, t_mission_s: float, reference):
+        """What the law of the coming period takes, from the latest inputs: ``(y_i, h_i,
+        e_i, sigma_i)``; None before telemetry."""
         meas = self.measured_output()
         now = self.clock()[0]
         self.release(now)
@@ -328,11 +342,7 @@ class AgentNode:
         h = self.offset(t_mission_s, topo)
         sigma = topo.sigma.get(self.agent, 0.0)
         g = topo.pinning.get(self.agent, 0.0)
-        e = self.law.error(y, h, nb, g, reference)
-        if sigma <= 0.0:
-            return NodeStep(y, h, None, 0.0, tuple(e.tolist()))
-        u = self.law.setpoint_from_error(y, e, sigma)
-        return NodeStep(y, h, tuple(u.tolist()), sigma, tuple(e.tolist()))
+        return y, h, self.law.error(y, h, nb, g, reference), sigma
 
     def reset(self) -> None:
         self.law.reset()

@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from ground_station.analysis.formation_law import FormationBank
 from ground_station.design.gate import Design
 from ground_station.mission import Fault, Mission, mission_hash
 from ground_station.runtime.node import AgentNode, Inbox, controller_tf
@@ -129,6 +130,9 @@ class Shard(VehicleSequence, CoordinatorFollower, NodeSchedule, ShardReporting, 
             )
             for a in self.local
         }
+        #: the nodes' laws as one array step (node_control_all); each node's law a row
+        self.bank = FormationBank([n.law for n in self.nodes.values()])
+        self._bank_row = {a: i for i, a in enumerate(self.nodes)}
         self.seq = {a: _AgentSeq() for a in self.local}
         #: vehicles whose process a ``kill`` fault ended (the lockstep clock no longer waits)
         self.killed: set[int] = set()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+from ground_station.runtime.node import NodeStep
 from ground_station.runtime.shard_vehicles import _tilts
 from ground_station.runtime.station import MODE_LAND, MODE_OFFBOARD, NEIGHBOUR_WAIT_S, Sample, Stage
 from tiltswarm.swarm_keys import AgentOutput, MissionState, PayloadError, agent_of_key
@@ -110,13 +111,40 @@ class NodeSchedule:
                 self._event("warning", f"node {a}: neighbour outputs of step {step} late", a)
 
     def node_control(self, a: int) -> None:
-        """Node ``a``'s law and the setpoint to its vehicle, stamped with the telemetry time it
-        was computed from (the vehicle's log then shows the end-to-end latency)."""
+        """Node ``a``'s law and its setpoint (:meth:`node_control_all`)."""
+        self.node_control_all([a])
+
+    def node_control_all(self, agents) -> None:
+        """The laws of the nodes ``agents`` - one array step for all of them
+        (:class:`~ground_station.analysis.formation_law.FormationBank`) - and each one's
+        setpoint to its vehicle, stamped with the telemetry time it was computed from (the
+        vehicle's log then shows the end-to-end latency)."""
         tm = self.t_mission_s
         r = self.mission.reference_at(tm)
+        taken = []
+        for a in agents:
+            node = self.nodes[a]
+            was_flying = node.topology is not None and node.topology.sigma.get(a, 0.0) > 0
+            taken.append((a, was_flying, node.inputs(tm, r)))
+        law = [(a, inp) for a, _, inp in taken if inp is not None and inp[3] > 0.0]
+        u = {}
+        if law:
+            rows = [self._bank_row[a] for a, _ in law]
+            ys, es, sigmas = ([inp[k] for _, inp in law] for k in (0, 2, 3))
+            U = self.bank.setpoints_from_errors(rows, ys, es, sigmas)
+            u = {a: tuple(U[k].tolist()) for k, (a, _) in enumerate(law)}
+        for a, was_flying, inp in taken:
+            if inp is None:
+                res = None
+            else:
+                y, h, e, sigma = inp
+                res = NodeStep(y, h, u.get(a), sigma if a in u else 0.0, tuple(e.tolist()))
+            self._node_sent(a, r, tm, was_flying, res)
+
+    def _node_sent(self, a: int, r, tm: float, was_flying: bool, res: NodeStep | None) -> None:
+        """What node ``a``'s law gave (``res``; None: no telemetry yet): its events, its
+        setpoint (or the hold of an excluded vehicle) and its record."""
         node, lk, s = self.nodes[a], self.links[a], self.seq[a]
-        was_flying = node.topology is not None and node.topology.sigma.get(a, 0.0) > 0
-        res = node.control(tm, r)
         if node.stale_neighbours != s.stale:
             gone, back = node.stale_neighbours - s.stale, s.stale - node.stale_neighbours
             if gone:
