@@ -41,8 +41,7 @@ def _value(rng: random.Random, ftype: str, n: int):
 
 def _random_message(cls, rng: random.Random):
     args = [
-        _value(rng, t, n)
-        for t, n in zip(cls.fieldtypes, _array_lengths_by_name(cls), strict=True)
+        _value(rng, t, n) for t, n in zip(cls.fieldtypes, _array_lengths_by_name(cls), strict=True)
     ]
     return cls(*args)
 
