@@ -126,3 +126,41 @@ def test_bad_frames_of_skipped_and_decoded_types_are_still_named(pair):
     assert receiver.stats.bad_frames == 3
     assert receiver.stats.by_reason["bad CRC"] == 2
     assert receiver.stats.skipped == {}
+
+
+def test_a_setpoint_sent_by_its_fields_is_the_messages_frames(pair):
+    """VehicleLink.setpoint sends its two messages by their fields (MavLink.send_fields):
+    the same frames as the message objects would give."""
+    from ground_station.runtime.vehicle_link import VehicleLink
+    from tiltswarm.rotation import quat_from_euler
+
+    sent = []
+    vl = VehicleLink("udpout:127.0.0.1:9", 4)
+    vl.link._send_datagram = lambda buf, n, nbytes: sent.append(bytes(buf))
+    ref = MavLink("udpout:127.0.0.1:9", 255, mav.MAV_COMP_ID_MISSIONPLANNER)
+    try:
+        vl.setpoint(1.5, -2.0, -3.25, 0.1, -0.05, 0.7, time_boot_ms=123456)
+        mask = (
+            mav.POSITION_TARGET_TYPEMASK_AX_IGNORE
+            | mav.POSITION_TARGET_TYPEMASK_AY_IGNORE
+            | mav.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+            | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+        )
+        amask = (
+            mav.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+            | mav.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+            | mav.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+            | mav.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+        )
+        a = mav.MAVLink_set_position_target_local_ned_message(
+            123456, 4, 1, mav.MAV_FRAME_LOCAL_NED, mask, 1.5, -2.0, -3.25, 0, 0, 0, 0, 0, 0, 0.7, 0
+        ).pack(ref.mav)
+        ref.mav.seq += 1
+        q = quat_from_euler(0.1, -0.05, 0.7)
+        b = mav.MAVLink_set_attitude_target_message(123456, 4, 1, amask, q, 0, 0, 0, 0).pack(
+            ref.mav
+        )
+        assert sent == [a + b]
+    finally:
+        vl.close()
+        ref.close()

@@ -19,13 +19,14 @@ import contextlib
 import socket
 import struct
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 #: The MAVLink 2 ``common`` dialect module every part of tiltswarm uses.
 mav = mavlink2
+_NAMED_VALUE_INT = mavlink2.MAVLink_named_value_int_message
 
 _MAX_PEERS = 16
 #: Largest datagram a batch (:func:`batched`) fills before it starts the next: MAVLink frames
@@ -40,7 +41,7 @@ def is_clock_marker(msg) -> bool:
     plumbing, which a simulated link cut lets through and no counter counts (the cut is a fault
     of the simulated radio, the counters are its traffic; the clock is not part of what they
     model)."""
-    return msg.get_type() == "NAMED_VALUE_INT" and msg.name == CLOCK_MARKER_NAME
+    return type(msg) is _NAMED_VALUE_INT and msg.name == CLOCK_MARKER_NAME
 
 
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, the MAVLink signing timestamp origin
@@ -283,11 +284,19 @@ class MavLink:
         """Encode and send one message to every peer (no peer yet: dropped), through the
         simulated impairment. The lockstep clock's markers and greetings always pass the
         impairment and a cut, and are not counted."""
-        buf = pack(msg, self.mav)
+        self._send_frame(pack(msg, self.mav), is_clock_marker(msg))
+
+    def send_fields(self, cls, values: Sequence) -> None:
+        """:meth:`send` of the message ``cls`` whose fields, in wire order
+        (``cls.ordered_fieldnames``; an array as a sequence), are ``values``, without making
+        the message object (a setpoint's two messages, every period, every vehicle)."""
+        self._send_frame(pack_fields(cls, values, self.mav), False)
+
+    def _send_frame(self, buf: bytes, marker: bool) -> None:
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
         self.mav.total_bytes_sent += len(buf)
-        if is_clock_marker(msg):  # the clock's: never cut, impaired or counted
+        if marker:  # the clock's: never cut, impaired or counted
             self._sendto(buf, count=False)
             return
         if self.cut:
@@ -566,7 +575,7 @@ def _decode_unsigned(data: bytes, start: int, end: int, skip: frozenset[int]):
     if cls is None:
         return None
     crc = mcrf4xx(data[start + 1 : end - 2], 0xFFFF)
-    if mcrf4xx(bytes((cls.crc_extra,)), crc) != data[end - 2] | data[end - 1] << 8:
+    if mcrf4xx(_CRC_EXTRA[cls], crc) != data[end - 2] | data[end - 1] << 8:
         return None
     if msgid in skip:
         return SkippedMessage(cls.msgname, msgid, data[start + 5], data[start + 6], data[start + 4])
@@ -634,17 +643,41 @@ def pack(msg, mav_: mavlink2.MAVLink) -> bytes:
             values.extend(v[:n])
         else:
             values.append(v)
-    payload = cls.unpacker.pack(*values)
+    return _frame(cls, values, mav_)
+
+
+def pack_fields(cls, values: Sequence, mav_: mavlink2.MAVLink) -> bytes:
+    """The frame :func:`pack` gives of ``cls(...)`` whose fields, in wire order
+    (``cls.ordered_fieldnames``, an array as a sequence, a string as bytes), are ``values``."""
+    if mav_.signing.sign_outgoing or mcrf4xx is None:
+        return cls(**dict(zip(cls.ordered_fieldnames, values, strict=True))).pack(mav_)
+    flat = []
+    for v, n in zip(values, cls.array_lengths, strict=True):
+        if n and not isinstance(v, bytes):
+            flat.extend(v[:n])
+        else:
+            flat.append(v)
+    return _frame(cls, flat, mav_)
+
+
+def _frame(cls, flat: list, mav_: mavlink2.MAVLink) -> bytes:
+    """An unsigned MAVLink 2 frame of ``cls`` from its payload values (``cls.unpacker``'s
+    order): the trailing zeros of the payload trimmed, the CRC with the type's extra byte."""
+    payload = cls.unpacker.pack(*flat)
     plen = len(payload)
     while plen > 1 and payload[plen - 1] == 0:
         plen -= 1
-    msgid = msg._header.msgId
+    msgid = cls.id
     head = _HEADER_V2.pack(
         253, plen, 0, 0, mav_.seq, mav_.srcSystem, mav_.srcComponent, msgid & 0xFFFF, msgid >> 16
     )
     body = head + payload[:plen]
-    crc = mcrf4xx(bytes((cls.crc_extra,)), mcrf4xx(body[1:], 0xFFFF))
+    crc = mcrf4xx(_CRC_EXTRA[cls], mcrf4xx(body[1:], 0xFFFF))
     return body + crc.to_bytes(2, "little")
+
+
+#: each message type's CRC extra byte, as bytes
+_CRC_EXTRA = {c: bytes((c.crc_extra,)) for c in mavlink2.mavlink_map.values()}
 
 
 @contextlib.contextmanager

@@ -256,23 +256,27 @@ class VehicleLink:
             | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
         )
         self.link.begin_batch()
-        self.link.send(
-            mav.MAVLink_set_position_target_local_ned_message(
+        vn, ve, vd = vel_ned_m_s
+        self.link.send_fields(  # wire order (ordered_fieldnames)
+            mav.MAVLink_set_position_target_local_ned_message,
+            (
                 time_boot_ms,
-                self.target,
-                1,
-                mav.MAV_FRAME_LOCAL_NED,
-                mask,
                 north_m,
                 east_m,
                 down_m,
-                *vel_ned_m_s,
+                vn,
+                ve,
+                vd,
                 0.0,
                 0.0,
                 0.0,
                 yaw_rad,
                 0.0,
-            )
+                mask,
+                self.target,
+                1,
+                mav.MAV_FRAME_LOCAL_NED,
+            ),
         )
         q = quat_from_euler(roll_rad, pitch_rad, yaw_rad)
         amask = (
@@ -281,10 +285,9 @@ class VehicleLink:
             | mav.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
             | mav.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
         )
-        self.link.send(
-            mav.MAVLink_set_attitude_target_message(
-                time_boot_ms, self.target, 1, amask, q, 0.0, 0.0, 0.0, 0.0
-            )
+        self.link.send_fields(
+            mav.MAVLink_set_attitude_target_message,
+            (time_boot_ms, q, 0.0, 0.0, 0.0, 0.0, self.target, 1, amask),
         )
         self.link.end_batch()
 
