@@ -35,3 +35,26 @@ def test_a_torn_log_reads_to_its_last_flushed_chunk(tmp_path):
     w.write("/vehicle/output", 11, {"x_m": 11})  # in a chunk never written: lost
     log = read_flight_log(tmp_path / "torn.mcap")
     assert not log.complete and len(log.messages) == 10
+
+
+@pytest.mark.parametrize("chunk_size", [256 * 1024, 700])
+def test_the_writers_own_records_are_mcaps_byte_for_byte(tmp_path, monkeypatch, chunk_size):
+    """FlightLogWriter builds each Message record in one piece (flightlog._append_message);
+    the file is the one mcap's Writer.add_message writes, to the byte (small chunks: the
+    chunk closes mid-way as mcap closes it)."""
+    from tiltswarm import flightlog
+
+    def write(path):
+        rnd = random.Random(5)
+        w = FlightLogWriter(path, VEHICLE_TOPICS, flush_clock=lambda: 0.0, chunk_size=chunk_size)
+        with w:
+            for i in range(500):
+                t = i * 2_500_000 - rnd.randint(0, 3_000_000)  # not always in order
+                w.write(rnd.choice(list(VEHICLE_TOPICS)), max(t, 0), {"i": i, "v": rnd.random()})
+                if i % 97 == 0:
+                    w.flush()
+        return path.read_bytes()
+
+    ours = write(tmp_path / "ours.mcap")
+    monkeypatch.setattr(flightlog, "_append_message", lambda *a: False)
+    assert ours == write(tmp_path / "mcap.mcap")

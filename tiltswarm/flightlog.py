@@ -24,6 +24,7 @@ reader reads whatever a crash left behind and says how far it got.
 from __future__ import annotations
 
 import json
+import struct
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -201,6 +202,51 @@ VEHICLE_TOPICS: dict[str, tuple[str, dict]] = {
 }
 
 
+#: An MCAP Message record's head: opcode, record length, channel id, sequence, log time,
+#: publish time (the MCAP specification's layout).
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE_OPCODE = 0x05
+
+
+def _append_message(w, channel_id: int, seq: int, time_ns: int, data: bytes) -> bool:
+    """What ``mcap.writer.Writer.add_message`` does for a chunked writer (the statistics, the
+    chunk's times and message index, the record), with the record's bytes built in one piece
+    instead of field by field (its per-record cost was most of a log write); False when ``w``
+    is not of that shape (then the caller uses ``add_message``). Held to ``add_message`` byte
+    for byte by ``tests/test_flightlog_writer.py``."""
+    cb = getattr(w, "_Writer__chunk_builder", None)
+    st = getattr(w, "_Writer__statistics", None)
+    limit = getattr(w, "_Writer__chunk_size", None)
+    if cb is None or st is None or limit is None:
+        return False
+    from mcap.records import MessageIndex
+
+    if st.message_count == 0:
+        st.message_start_time = time_ns
+    else:
+        st.message_start_time = min(time_ns, st.message_start_time)
+    st.message_end_time = max(time_ns, st.message_end_time)
+    st.channel_message_counts[channel_id] += 1
+    st.message_count += 1
+    if cb.num_messages == 0:
+        cb.message_start_time = time_ns
+    else:
+        cb.message_start_time = min(cb.message_start_time, time_ns)
+    cb.message_end_time = max(cb.message_end_time, time_ns)
+    index = cb.message_indices.get(channel_id)
+    if not index:
+        index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+    buf = cb.record_writer._buffer
+    index.records.append((time_ns, buf.tell()))
+    cb.num_messages += 1
+    head = _MESSAGE_HEAD.pack(_MESSAGE_OPCODE, 22 + len(data), channel_id, seq, time_ns, time_ns)
+    buf.write(head)
+    buf.write(data)
+    if buf.tell() > limit:
+        w._Writer__finalize_chunk()
+    return True
+
+
 class FlightLogWriter:
     """Writes JSON messages to an MCAP file, crash-safe to ``flush_interval_s``.
 
@@ -255,7 +301,9 @@ class FlightLogWriter:
         seq = self._seq[topic]
         self._seq[topic] = seq + 1
         data = encode(record)
-        self._w.add_message(cid, log_time=time_ns, publish_time=time_ns, sequence=seq, data=data)
+        if not _append_message(self._w, cid, seq, time_ns, data):
+            t = time_ns
+            self._w.add_message(cid, log_time=t, publish_time=t, sequence=seq, data=data)
         self.messages += 1
         if self.mirror is not None:
             self.mirror.write_bytes(topic, self._topics[topic], time_ns, data)
