@@ -154,6 +154,8 @@ class AgentNode:
         self.stale_neighbours: set[int] = set()
         self.published_step = -1  # the step of the last output this node put on zenoh
         self.topology: Topology | None = None
+        self._nb_of: Topology | None = None  # the topology self._nb is of (neighbours())
+        self._nb: dict[int, float] = {}
         self.inbox.attach(self)
         # other processes hear the output over zenoh; the nodes of this process get it from
         # the station directly (:meth:`receive_output`), without a trip through zenoh
@@ -248,8 +250,14 @@ class AgentNode:
         return out
 
     def neighbours(self, topology: Topology) -> dict[int, float]:
+        """The flying neighbours of this agent in ``topology`` and their weights (kept for the
+        topology in force: a decision is frozen, asked for twice a period)."""
+        if topology is self._nb_of:
+            return self._nb
         flying = {a for a in topology.agents if topology.sigma.get(a, 0.0) > 0}
-        return {j: w for j, w in topology.neighbours(self.agent).items() if j in flying}
+        nb = {j: w for j, w in topology.neighbours(self.agent).items() if j in flying}
+        self._nb_of, self._nb = topology, nb
+        return nb
 
     def _inputs_in(self, step: int, version: int, senders: Iterable[int] = ()) -> bool:
         """Topology ``version`` and the outputs of ``step`` of every flying neighbour and of
