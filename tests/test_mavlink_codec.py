@@ -164,3 +164,18 @@ def test_a_setpoint_sent_by_its_fields_is_the_messages_frames(pair):
     finally:
         vl.close()
         ref.close()
+
+
+def test_a_marker_sent_by_its_fields_is_the_markers_frame(pair):
+    from tiltswarm.lockstep import MARKER_NAME, marker
+
+    ours, theirs = pair
+    got, want = [], []
+    ours._send_datagram = lambda buf, n, nbytes: got.append((bytes(buf), n, nbytes))
+    theirs._send_datagram = lambda buf, n, nbytes: want.append((bytes(buf), n, nbytes))
+    for step, ms in [(0, 20), (17, 360), (5, 0xFFFFFFFF), (-1, 0)]:
+        theirs.send(marker(step, ms))
+        ours.send_marker_fields((ms, step, MARKER_NAME))
+    assert got == want
+    with pytest.raises(ValueError, match="marker"):
+        ours.send_marker_fields((0, 1, b"other"))

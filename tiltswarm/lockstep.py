@@ -240,7 +240,9 @@ class VehicleClock:
         return [m for m in self.tracker.take() if m.get_srcSystem() in self.links]
 
     def end_step(self, step: int, last: bool = False) -> None:
-        """Our marker ``step`` on every link: it grants the next step (or ends the run)."""
+        """Our marker ``step`` on every link: it grants the next step (or ends the run); sent
+        by its fields (:func:`marker`'s message, without making one per link)."""
         ms = END_OF_RUN_MS if last else step_time_ms(step + 1, self.step_s)
+        fields = (ms & 0xFFFFFFFF, step, MARKER_NAME)
         for lk in self.links.values():
-            lk.send(marker(step, ms))
+            lk.send_marker_fields(fields)

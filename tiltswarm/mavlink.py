@@ -292,6 +292,13 @@ class MavLink:
         the message object (a setpoint's two messages, every period, every vehicle)."""
         self._send_frame(pack_fields(cls, values, self.mav), False)
 
+    def send_marker_fields(self, values: Sequence) -> None:
+        """:meth:`send` of a lockstep clock marker (``NAMED_VALUE_INT`` named
+        :data:`CLOCK_MARKER_NAME`) whose fields, in wire order, are ``values``."""
+        if values[2] != CLOCK_MARKER_NAME.encode():
+            raise ValueError(f"not a clock marker: {values!r}")
+        self._send_frame(pack_fields(_NAMED_VALUE_INT, values, self.mav), True)
+
     def _send_frame(self, buf: bytes, marker: bool) -> None:
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
