@@ -219,8 +219,6 @@ def _append_message(w, channel_id: int, seq: int, time_ns: int, data: bytes) -> 
     limit = getattr(w, "_Writer__chunk_size", None)
     if cb is None or st is None or limit is None:
         return False
-    from mcap.records import MessageIndex
-
     if st.message_count == 0:
         st.message_start_time = time_ns
     else:
@@ -235,6 +233,8 @@ def _append_message(w, channel_id: int, seq: int, time_ns: int, data: bytes) -> 
     cb.message_end_time = max(cb.message_end_time, time_ns)
     index = cb.message_indices.get(channel_id)
     if not index:
+        from mcap.records import MessageIndex
+
         index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
     buf = cb.record_writer._buffer
     index.records.append((time_ns, buf.tell()))

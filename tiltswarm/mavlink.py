@@ -16,6 +16,7 @@ step.
 from __future__ import annotations
 
 import contextlib
+import operator
 import socket
 import struct
 import time
@@ -561,11 +562,15 @@ class SkippedMessage:
         return self._seq
 
 
-def _field_plan(cls) -> tuple:
+def _field_plan(cls):
     """How :meth:`pymavlink MAVLink.decode` builds a ``cls`` from its unpacked payload: per
-    constructor argument ``(first tuple index, count)`` (count > 1: an array)."""
+    constructor argument ``(first tuple index, count)`` (count > 1: an array); for a type of
+    scalar numbers only, the one ``operator.itemgetter`` that picks its arguments."""
     lengths = cls.lengths
-    return tuple((sum(lengths[:o]), lengths[o]) for o in cls.orders)
+    plan = tuple((sum(lengths[:o]), lengths[o]) for o in cls.orders)
+    if all(n == 1 for _, n in plan) and "s" not in cls.unpacker.format and len(plan) > 1:
+        return operator.itemgetter(*(tip for tip, _ in plan))
+    return plan
 
 
 _DECODE_PLANS: dict[int, tuple] = {}
@@ -581,8 +586,8 @@ def _decode_unsigned(data: bytes, start: int, end: int, skip: frozenset[int]):
     cls = mavlink2.mavlink_map.get(msgid)
     if cls is None:
         return None
-    crc = mcrf4xx(data[start + 1 : end - 2], 0xFFFF)
-    if mcrf4xx(_CRC_EXTRA[cls], crc) != data[end - 2] | data[end - 1] << 8:
+    crc_rx = data[end - 2] | data[end - 1] << 8
+    if mcrf4xx(_CRC_EXTRA[cls], mcrf4xx(data[start + 1 : end - 2], 0xFFFF)) != crc_rx:
         return None
     if msgid in skip:
         return SkippedMessage(cls.msgname, msgid, data[start + 5], data[start + 6], data[start + 4])
@@ -595,24 +600,32 @@ def _decode_unsigned(data: bytes, start: int, end: int, skip: frozenset[int]):
     if len(payload) < size:
         payload += bytes(size - len(payload))  # MAVLink 2 trims trailing zeros
     t = unpacker.unpack_from(payload)
-    args = []
-    for tip, n in plan:
-        f = t[tip]
-        if type(f) is bytes:
-            args.append(f.rstrip(b"\x00"))
-        elif n == 1:
-            args.append(f)
-        else:
-            args.append(list(t[tip : tip + n]))
-    m = cls(*args)
+    if type(plan) is tuple:
+        args = []
+        for tip, n in plan:
+            f = t[tip]
+            if type(f) is bytes:
+                args.append(f.rstrip(b"\x00"))
+            elif n == 1:
+                args.append(f)
+            else:
+                args.append(list(t[tip : tip + n]))
+        m = cls(*args)
+    else:
+        m = cls(*plan(t))
     msgbuf = bytearray(data[start:end])
     m._signed = False
     m._msgbuf = msgbuf
     m._payload = msgbuf[6:-2]  # (pymavlink's offset, kept alike)
-    m._crc = data[end - 2] | data[end - 1] << 8
-    d = data
+    m._crc = crc_rx
     m._header = mavlink2.MAVLink_header(
-        msgid, 0, d[start + 3], d[start + 1], d[start + 4], d[start + 5], d[start + 6]
+        msgid,
+        0,
+        data[start + 3],
+        data[start + 1],
+        data[start + 4],
+        data[start + 5],
+        data[start + 6],
     )
     return m
 
