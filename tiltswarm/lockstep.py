@@ -38,6 +38,7 @@ coordinator's own process is called directly.
 from __future__ import annotations
 
 import select
+import selectors
 import time
 from collections.abc import Callable, Iterable, Sequence
 
@@ -95,6 +96,7 @@ class MarkerTracker:
         self.latest: dict[int, int] = {}  # sysid -> last marker step
         self.granted_ms: dict[int, int] = {}  # sysid -> time_boot_ms of that marker
         self.pending: dict[int, list] = {}
+        self._marked: list[int] = []  # senders whose marker moved on since collect() looked
 
     def add(self, msg) -> None:
         src = msg.get_srcSystem()
@@ -103,6 +105,7 @@ class MarkerTracker:
             if step >= self.latest.get(src, -2):
                 self.latest[src] = step
                 self.granted_ms[src] = int(msg.time_boot_ms)
+                self._marked.append(src)
         else:
             self.latest.setdefault(src, -1)  # heard from
             self.pending.setdefault(src, []).append(msg)
@@ -124,35 +127,54 @@ class MarkerTracker:
         on_message: Callable | None = None,
         should_stop: Callable[[], bool] | None = None,
         meanwhile: Callable[[], None] | None = None,
+        selector: selectors.BaseSelector | None = None,
     ) -> list[int]:
         """Read ``links`` (:class:`tiltswarm.mavlink.MavLink`) until every sender's marker
         ``step`` is in, or ``timeout_s`` of wall time passes, or ``should_stop()`` holds;
-        returns the senders still missing. ``senders()`` is asked again on each pass (one may be
-        given up on meanwhile); ``on_message(link, msg)`` sees every message as it arrives;
-        ``meanwhile()`` is called first and then every 0.1 s of waiting (a greeting)."""
+        returns the senders still missing. ``senders()`` is asked again whenever every sender
+        it last named is in and on each wait that ends with nothing read (one may be given up
+        on meanwhile); between, a pass looks only at the senders whose marker came in it (a
+        pass per datagram, the swarm's datagrams one by one: no pass over the whole swarm).
+        ``on_message(link, msg)`` sees every message as it arrives; ``meanwhile()`` is called
+        first and then every 0.1 s of waiting (a greeting). ``selector``: ``links``
+        registered in it, each with itself as its data (one registration for the whole run:
+        epoll where there is one), instead of a ``select`` over every socket at each wait."""
         deadline = time.monotonic() + timeout_s
-        by_fd = {lk.sock.fileno(): lk for lk in links}
+        by_fd = {lk.sock.fileno(): lk for lk in links} if selector is None else None
         ready = list(links)
         next_meanwhile = -1.0
+        waiting: set[int] | None = None  # the senders named whose marker is not in yet
+        marked = self._marked
+        marked.clear()
         while True:
             for lk in ready:
                 for msg in lk.recv():
                     if on_message is not None:
                         on_message(lk, msg)
                     self.add(msg)
-            expected = list(senders())
-            if self.complete(expected, step):
-                return []
+            if waiting and ready:
+                for s in marked:
+                    if s in waiting and self.latest[s] >= step:
+                        waiting.discard(s)
+            marked.clear()
+            if not waiting or not ready:
+                expected = list(senders())
+                if self.complete(expected, step):
+                    return []
+                waiting = {s for s in expected if not self.complete((s,), step)}
             now = time.monotonic()
             left = deadline - now
             if left <= 0 or (should_stop is not None and should_stop()):
-                return [s for s in expected if self.latest.get(s, -2) < step]
+                return [s for s in senders() if self.latest.get(s, -2) < step]
             if meanwhile is not None and now >= next_meanwhile:
                 meanwhile()
                 next_meanwhile = now + 0.1
             wait = min(left, 0.05 if should_stop or meanwhile else left)
-            fds, _, _ = select.select(list(by_fd), [], [], wait)
-            ready = [by_fd[fd] for fd in fds]
+            if selector is not None:
+                ready = [key.data for key, _ in selector.select(wait)]
+            else:
+                fds, _, _ = select.select(list(by_fd), [], [], wait)
+                ready = [by_fd[fd] for fd in fds]
 
     def ended(self, senders: Iterable[int]) -> bool:
         """A sender's latest marker grants no further step (:data:`END_OF_RUN_MS`)."""
@@ -206,6 +228,9 @@ class VehicleClock:
         self.running = running
         self.tracker = MarkerTracker()
         self.events: list[tuple[int, int, str]] = []  # (step, sysid, why) of each death
+        self._selector = selectors.DefaultSelector()
+        for lk in links.values():
+            self._selector.register(lk.sock, selectors.EVENT_READ, lk)
 
     def expected(self) -> list[int]:
         return [s for s in self.links if s not in self.dead]
@@ -232,6 +257,7 @@ class VehicleClock:
             step,
             wait,
             meanwhile=(lambda: greet(links)) if step == 0 else None,
+            selector=self._selector,
         )
         for s in missing:
             self.dead.add(s)
