@@ -96,7 +96,9 @@ class MarkerTracker:
         self.latest: dict[int, int] = {}  # sysid -> last marker step
         self.granted_ms: dict[int, int] = {}  # sysid -> time_boot_ms of that marker
         self.pending: dict[int, list] = {}
-        self._marked: list[int] = []  # senders whose marker moved on since collect() looked
+        #: while collect() runs: the senders whose marker moved on since it last looked (None
+        #: otherwise: a caller that only adds and takes keeps nothing of it)
+        self._marked: list[int] | None = None
 
     def add(self, msg) -> None:
         src = msg.get_srcSystem()
@@ -105,7 +107,8 @@ class MarkerTracker:
             if step >= self.latest.get(src, -2):
                 self.latest[src] = step
                 self.granted_ms[src] = int(msg.time_boot_ms)
-                self._marked.append(src)
+                if self._marked is not None:
+                    self._marked.append(src)
         else:
             self.latest.setdefault(src, -1)  # heard from
             self.pending.setdefault(src, []).append(msg)
@@ -144,37 +147,39 @@ class MarkerTracker:
         ready = list(links)
         next_meanwhile = -1.0
         waiting: set[int] | None = None  # the senders named whose marker is not in yet
-        marked = self._marked
-        marked.clear()
-        while True:
-            for lk in ready:
-                for msg in lk.recv():
-                    if on_message is not None:
-                        on_message(lk, msg)
-                    self.add(msg)
-            if waiting and ready:
-                for s in marked:
-                    if s in waiting and self.latest[s] >= step:
-                        waiting.discard(s)
-            marked.clear()
-            if not waiting or not ready:
-                expected = list(senders())
-                if self.complete(expected, step):
-                    return []
-                waiting = {s for s in expected if not self.complete((s,), step)}
-            now = time.monotonic()
-            left = deadline - now
-            if left <= 0 or (should_stop is not None and should_stop()):
-                return [s for s in senders() if self.latest.get(s, -2) < step]
-            if meanwhile is not None and now >= next_meanwhile:
-                meanwhile()
-                next_meanwhile = now + 0.1
-            wait = min(left, 0.05 if should_stop or meanwhile else left)
-            if selector is not None:
-                ready = [key.data for key, _ in selector.select(wait)]
-            else:
-                fds, _, _ = select.select(list(by_fd), [], [], wait)
-                ready = [by_fd[fd] for fd in fds]
+        marked = self._marked = []
+        try:
+            while True:
+                for lk in ready:
+                    for msg in lk.recv():
+                        if on_message is not None:
+                            on_message(lk, msg)
+                        self.add(msg)
+                if waiting and ready:
+                    for s in marked:
+                        if s in waiting and self.latest[s] >= step:
+                            waiting.discard(s)
+                marked.clear()
+                if not waiting or not ready:
+                    expected = list(senders())
+                    if self.complete(expected, step):
+                        return []
+                    waiting = {s for s in expected if not self.complete((s,), step)}
+                now = time.monotonic()
+                left = deadline - now
+                if left <= 0 or (should_stop is not None and should_stop()):
+                    return [s for s in senders() if self.latest.get(s, -2) < step]
+                if meanwhile is not None and now >= next_meanwhile:
+                    meanwhile()
+                    next_meanwhile = now + 0.1
+                wait = min(left, 0.05 if should_stop or meanwhile else left)
+                if selector is not None:
+                    ready = [key.data for key, _ in selector.select(wait)]
+                else:
+                    fds, _, _ = select.select(list(by_fd), [], [], wait)
+                    ready = [by_fd[fd] for fd in fds]
+        finally:
+            self._marked = None
 
     def ended(self, senders: Iterable[int]) -> bool:
         """A sender's latest marker grants no further step (:data:`END_OF_RUN_MS`)."""
