@@ -16,16 +16,18 @@ step.
 from __future__ import annotations
 
 import contextlib
+import operator
 import socket
 import struct
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 #: The MAVLink 2 ``common`` dialect module every part of tiltswarm uses.
 mav = mavlink2
+_NAMED_VALUE_INT = mavlink2.MAVLink_named_value_int_message
 
 _MAX_PEERS = 16
 #: Largest datagram a batch (:func:`batched`) fills before it starts the next: MAVLink frames
@@ -40,7 +42,7 @@ def is_clock_marker(msg) -> bool:
     plumbing, which a simulated link cut lets through and no counter counts (the cut is a fault
     of the simulated radio, the counters are its traffic; the clock is not part of what they
     model)."""
-    return msg.get_type() == "NAMED_VALUE_INT" and msg.name == CLOCK_MARKER_NAME
+    return type(msg) is _NAMED_VALUE_INT and msg.name == CLOCK_MARKER_NAME
 
 
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, the MAVLink signing timestamp origin
@@ -107,7 +109,9 @@ def signing_timestamp(now_s: float | None = None) -> int:
 
 @dataclass
 class LinkStats:
-    """Counters of one link (cumulative)."""
+    """Counters of one link (cumulative). ``skipped``: messages of a type the reader does not
+    use (:attr:`MavLink.skip`), by type: taken and counted in ``rx_messages`` like any other,
+    their CRC checked, their fields not decoded."""
 
     rx_datagrams: int = 0
     rx_messages: int = 0
@@ -118,6 +122,7 @@ class LinkStats:
     bad_signature: int = 0
     last_error: str = ""
     by_reason: dict[str, int] = field(default_factory=dict)
+    skipped: dict[str, int] = field(default_factory=dict)
 
     def count_bad(self, reason: str) -> None:
         """Count a refused frame under its category; keep the full reason as the last error."""
@@ -241,6 +246,9 @@ class MavLink:
             self.mav.signing.link_id = link_id
             self.mav.signing.timestamp = signing_timestamp()
         self.stats = LinkStats()
+        #: message ids this reader does not use: their frames are checked (CRC) and counted
+        #: but not decoded (:class:`SkippedMessage`); see :meth:`skip_unread`
+        self.skip: frozenset[int] = frozenset()
         self.cut = False  # link-cut fault: drop everything both ways
         #: simulated impairment (tiltswarm.impair) of what we receive / send, and its clock
         #: ``() -> (now_s, window_s)``; the lockstep clock's markers are never impaired
@@ -254,6 +262,13 @@ class MavLink:
     @property
     def signing(self) -> bool:
         return self.mav.signing.secret_key is not None
+
+    def skip_unread(self, used: Iterable[str]) -> None:
+        """Decode only the message types named in ``used`` (and the lockstep clock's
+        markers): every other known type is taken as a :class:`SkippedMessage` - its frame
+        checked and counted as before, its fields left undecoded (``stats.skipped``)."""
+        keep = {*used, "NAMED_VALUE_INT"}
+        self.skip = frozenset(i for i, c in mavlink2.mavlink_map.items() if c.msgname not in keep)
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -270,11 +285,26 @@ class MavLink:
         """Encode and send one message to every peer (no peer yet: dropped), through the
         simulated impairment. The lockstep clock's markers and greetings always pass the
         impairment and a cut, and are not counted."""
-        buf = msg.pack(self.mav)
+        self._send_frame(pack(msg, self.mav), is_clock_marker(msg))
+
+    def send_fields(self, cls, values: Sequence) -> None:
+        """:meth:`send` of the message ``cls`` whose fields, in wire order
+        (``cls.ordered_fieldnames``; an array as a sequence), are ``values``, without making
+        the message object (a setpoint's two messages, every period, every vehicle)."""
+        self._send_frame(pack_fields(cls, values, self.mav), False)
+
+    def send_marker_fields(self, values: Sequence) -> None:
+        """:meth:`send` of a lockstep clock marker (``NAMED_VALUE_INT`` named
+        :data:`CLOCK_MARKER_NAME`) whose fields, in wire order, are ``values``."""
+        if values[2] != CLOCK_MARKER_NAME.encode():
+            raise ValueError(f"not a clock marker: {values!r}")
+        self._send_frame(pack_fields(_NAMED_VALUE_INT, values, self.mav), True)
+
+    def _send_frame(self, buf: bytes, marker: bool) -> None:
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
         self.mav.total_bytes_sent += len(buf)
-        if is_clock_marker(msg):  # the clock's: never cut, impaired or counted
+        if marker:  # the clock's: never cut, impaired or counted
             self._sendto(buf, count=False)
             return
         if self.cut:
@@ -441,7 +471,17 @@ class MavLink:
         mav = self.mav
         mav.total_bytes_received += len(data)
         msgs = []
+        fast = mcrf4xx is not None and mav.signing.secret_key is None
         for start, end in frames:
+            if fast and not data[start + 2]:  # unsigned, unsigned link: the fast decode
+                m = _decode_unsigned(data, start, end, self.skip)
+                if m is not None:
+                    mav.total_packets_received += 1
+                    if type(m) is SkippedMessage:
+                        sk = self.stats.skipped
+                        sk[m._type] = sk.get(m._type, 0) + 1
+                    self._take(m, msgs)
+                    continue
             try:
                 m = mav.decode(bytearray(data[start:end]))
             except mavlink2.MAVError as exc:
@@ -490,6 +530,174 @@ def _frames(data: bytes) -> list[tuple[int, int]] | None:
         out.append((i, end))
         i = end
     return out or None
+
+
+mcrf4xx = mavlink2.mcrf4xx  # CRC-16/MCRF4XX in C (fastcrc), None without it
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+
+
+class SkippedMessage:
+    """A frame of a message type its reader does not use (:meth:`MavLink.skip_unread`): its
+    CRC checked, its header read, its payload not decoded. Answers what every reader asks of
+    any message (type, id, sender)."""
+
+    __slots__ = ("_comp", "_msgid", "_seq", "_src", "_type")
+
+    def __init__(self, mtype: str, msgid: int, src: int, comp: int, seq: int) -> None:
+        self._type, self._msgid, self._src, self._comp, self._seq = mtype, msgid, src, comp, seq
+
+    def get_type(self) -> str:
+        return self._type
+
+    def get_msgId(self) -> int:  # noqa: N802 (pymavlink's name)
+        return self._msgid
+
+    def get_srcSystem(self) -> int:  # noqa: N802 (pymavlink's name)
+        return self._src
+
+    def get_srcComponent(self) -> int:  # noqa: N802 (pymavlink's name)
+        return self._comp
+
+    def get_seq(self) -> int:
+        return self._seq
+
+
+def _field_plan(cls):
+    """How :meth:`pymavlink MAVLink.decode` builds a ``cls`` from its unpacked payload: per
+    constructor argument ``(first tuple index, count)`` (count > 1: an array); for a type of
+    scalar numbers only, the one ``operator.itemgetter`` that picks its arguments."""
+    lengths = cls.lengths
+    plan = tuple((sum(lengths[:o]), lengths[o]) for o in cls.orders)
+    if all(n == 1 for _, n in plan) and "s" not in cls.unpacker.format and len(plan) > 1:
+        return operator.itemgetter(*(tip for tip, _ in plan))
+    return plan
+
+
+_DECODE_PLANS: dict[int, tuple] = {}
+
+
+def _decode_unsigned(data: bytes, start: int, end: int, skip: frozenset[int]):
+    """One whole unsigned MAVLink 2 frame ``data[start:end]`` decoded as pymavlink's
+    ``MAVLink.decode`` decodes it (the same message object, fields and header), without its
+    generic per-field work; a type in ``skip``: a :class:`SkippedMessage`. None when the frame
+    is not a known type with a good CRC: the caller hands it to pymavlink, which says what is
+    wrong (the same reasons, the same counters)."""
+    msgid = data[start + 7] | data[start + 8] << 8 | data[start + 9] << 16
+    cls = mavlink2.mavlink_map.get(msgid)
+    if cls is None:
+        return None
+    crc_rx = data[end - 2] | data[end - 1] << 8
+    if mcrf4xx(_CRC_EXTRA[cls], mcrf4xx(data[start + 1 : end - 2], 0xFFFF)) != crc_rx:
+        return None
+    if msgid in skip:
+        return SkippedMessage(cls.msgname, msgid, data[start + 5], data[start + 6], data[start + 4])
+    plan = _DECODE_PLANS.get(msgid)
+    if plan is None:
+        plan = _DECODE_PLANS[msgid] = _field_plan(cls)
+    unpacker = cls.unpacker
+    payload = data[start + 10 : end - 2]
+    size = unpacker.size
+    if len(payload) < size:
+        payload += bytes(size - len(payload))  # MAVLink 2 trims trailing zeros
+    t = unpacker.unpack_from(payload)
+    if type(plan) is tuple:
+        args = []
+        for tip, n in plan:
+            f = t[tip]
+            if type(f) is bytes:
+                args.append(f.rstrip(b"\x00"))
+            elif n == 1:
+                args.append(f)
+            else:
+                args.append(list(t[tip : tip + n]))
+        m = cls(*args)
+    else:
+        m = cls(*plan(t))
+    msgbuf = bytearray(data[start:end])
+    m._signed = False
+    m._msgbuf = msgbuf
+    m._payload = msgbuf[6:-2]  # (pymavlink's offset, kept alike)
+    m._crc = crc_rx
+    m._header = mavlink2.MAVLink_header(
+        msgid,
+        0,
+        data[start + 3],
+        data[start + 1],
+        data[start + 4],
+        data[start + 5],
+        data[start + 6],
+    )
+    return m
+
+
+def _pack_plan(cls) -> tuple | None:
+    """The attributes a ``cls`` packs, in wire order, as its generated ``pack`` reads them:
+    ``(attribute, count)`` (count 0: a scalar; a char array packs its raw bytes); None when
+    the class is not of that shape."""
+    out = []
+    for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True):
+        ftype = cls.fieldtypes[cls.fieldnames.index(name)]
+        if ftype == "char":
+            out.append((f"_{name}_raw", 0))
+        else:
+            out.append((name, n))
+    return tuple(out)
+
+
+_PACK_PLANS: dict[type, tuple] = {}
+
+
+def pack(msg, mav_: mavlink2.MAVLink) -> bytes:
+    """``msg.pack(mav_)``, byte for byte, with pymavlink's generic framing done in one pass
+    (its ``_pack`` took 14 us a message here; a signing link keeps pymavlink's own)."""
+    if mav_.signing.sign_outgoing or mcrf4xx is None:
+        return msg.pack(mav_)
+    cls = type(msg)
+    plan = _PACK_PLANS.get(cls)
+    if plan is None:
+        plan = _PACK_PLANS[cls] = _pack_plan(cls)
+    values = []
+    for name, n in plan:
+        v = getattr(msg, name)
+        if n:
+            values.extend(v[:n])
+        else:
+            values.append(v)
+    return _frame(cls, values, mav_)
+
+
+def pack_fields(cls, values: Sequence, mav_: mavlink2.MAVLink) -> bytes:
+    """The frame :func:`pack` gives of ``cls(...)`` whose fields, in wire order
+    (``cls.ordered_fieldnames``, an array as a sequence, a string as bytes), are ``values``."""
+    if mav_.signing.sign_outgoing or mcrf4xx is None:
+        return cls(**dict(zip(cls.ordered_fieldnames, values, strict=True))).pack(mav_)
+    flat = []
+    for v, n in zip(values, cls.array_lengths, strict=True):
+        if n and not isinstance(v, bytes):
+            flat.extend(v[:n])
+        else:
+            flat.append(v)
+    return _frame(cls, flat, mav_)
+
+
+def _frame(cls, flat: list, mav_: mavlink2.MAVLink) -> bytes:
+    """An unsigned MAVLink 2 frame of ``cls`` from its payload values (``cls.unpacker``'s
+    order): the trailing zeros of the payload trimmed, the CRC with the type's extra byte."""
+    payload = cls.unpacker.pack(*flat)
+    plen = len(payload)
+    while plen > 1 and payload[plen - 1] == 0:
+        plen -= 1
+    msgid = cls.id
+    head = _HEADER_V2.pack(
+        253, plen, 0, 0, mav_.seq, mav_.srcSystem, mav_.srcComponent, msgid & 0xFFFF, msgid >> 16
+    )
+    body = head + payload[:plen]
+    crc = mcrf4xx(_CRC_EXTRA[cls], mcrf4xx(body[1:], 0xFFFF))
+    return body + crc.to_bytes(2, "little")
+
+
+#: each message type's CRC extra byte, as bytes
+_CRC_EXTRA = {c: bytes((c.crc_extra,)) for c in mavlink2.mavlink_map.values()}
 
 
 @contextlib.contextmanager

@@ -154,6 +154,8 @@ class AgentNode:
         self.stale_neighbours: set[int] = set()
         self.published_step = -1  # the step of the last output this node put on zenoh
         self.topology: Topology | None = None
+        self._nb_of: Topology | None = None  # the topology self._nb is of (neighbours())
+        self._nb: dict[int, float] = {}
         self.inbox.attach(self)
         # other processes hear the output over zenoh; the nodes of this process get it from
         # the station directly (:meth:`receive_output`), without a trip through zenoh
@@ -248,8 +250,14 @@ class AgentNode:
         return out
 
     def neighbours(self, topology: Topology) -> dict[int, float]:
+        """The flying neighbours of this agent in ``topology`` and their weights (kept for the
+        topology in force: a decision is frozen, asked for twice a period)."""
+        if topology is self._nb_of:
+            return self._nb
         flying = {a for a in topology.agents if topology.sigma.get(a, 0.0) > 0}
-        return {j: w for j, w in topology.neighbours(self.agent).items() if j in flying}
+        nb = {j: w for j, w in topology.neighbours(self.agent).items() if j in flying}
+        self._nb_of, self._nb = topology, nb
+        return nb
 
     def _inputs_in(self, step: int, version: int, senders: Iterable[int] = ()) -> bool:
         """Topology ``version`` and the outputs of ``step`` of every flying neighbour and of
@@ -298,7 +306,21 @@ class AgentNode:
             return True
 
     def control(self, t_mission_s: float, reference) -> NodeStep | None:
-        """u_i for the coming period from the latest inputs; None before telemetry."""
+        """u_i for the coming period from the latest inputs; None before telemetry. (A shard
+        runs its nodes' laws as one array step instead: :meth:`inputs`, then
+        :class:`~ground_station.analysis.formation_law.FormationBank`.)"""
+        inp = self.inputs(t_mission_s, reference)
+        if inp is None:
+            return None
+        y, h, e, sigma = inp
+        if sigma <= 0.0:
+            return NodeStep(y, h, None, 0.0, tuple(e.tolist()))
+        u = self.law.setpoint_from_error(y, e, sigma)
+        return NodeStep(y, h, tuple(u.tolist()), sigma, tuple(e.tolist()))
+
+    def inputs(self, t_mission_s: float, reference):
+        """What the law of the coming period takes, from the latest inputs: ``(y_i, h_i,
+        e_i, sigma_i)``; None before telemetry."""
         meas = self.measured_output()
         now = self.clock()[0]
         self.release(now)
@@ -328,11 +350,7 @@ class AgentNode:
         h = self.offset(t_mission_s, topo)
         sigma = topo.sigma.get(self.agent, 0.0)
         g = topo.pinning.get(self.agent, 0.0)
-        e = self.law.error(y, h, nb, g, reference)
-        if sigma <= 0.0:
-            return NodeStep(y, h, None, 0.0, tuple(e.tolist()))
-        u = self.law.setpoint_from_error(y, e, sigma)
-        return NodeStep(y, h, tuple(u.tolist()), sigma, tuple(e.tolist()))
+        return y, h, self.law.error(y, h, nb, g, reference), sigma
 
     def reset(self) -> None:
         self.law.reset()

@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from ground_station.analysis.formation_law import FormationBank
 from ground_station.design.gate import Design
 from ground_station.mission import Fault, Mission, mission_hash
 from ground_station.runtime.node import AgentNode, Inbox, controller_tf
@@ -45,6 +46,10 @@ from tiltswarm.swarm_keys import (
     AgentOutput,
     MissionState,
 )
+
+#: The telemetry a shard reads of its vehicles (its nodes, sequence, report and the 3D scene's
+#: tilts); the other streams are counted as heard, not decoded.
+STATION_READS = ("HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE", "ACTUATOR_OUTPUT_STATUS")
 
 
 @dataclass
@@ -96,7 +101,10 @@ class Shard(VehicleSequence, CoordinatorFollower, NodeSchedule, ShardReporting, 
         if unknown:
             raise ValueError(f"--agents: {unknown} not in the mission ({m.sysids})")
         urls = {a.sysid: a.mavlink for a in m.agents}
-        self.links = {a: VehicleLink(urls[a], a, signing_key=self.signing_key) for a in self.local}
+        self.links = {
+            a: VehicleLink(urls[a], a, signing_key=self.signing_key, reads=STATION_READS)
+            for a in self.local
+        }
         for lk in self.links.values():
             lk.send_heartbeats = False  # tick() beats on the ground-station clock
         #: simulated link impairment, applied here at both ends of each vehicle's link
@@ -122,6 +130,9 @@ class Shard(VehicleSequence, CoordinatorFollower, NodeSchedule, ShardReporting, 
             )
             for a in self.local
         }
+        #: the nodes' laws as one array step (node_control_all); each node's law a row
+        self.bank = FormationBank([n.law for n in self.nodes.values()])
+        self._bank_row = {a: i for i, a in enumerate(self.nodes)}
         self.seq = {a: _AgentSeq() for a in self.local}
         #: vehicles whose process a ``kill`` fault ended (the lockstep clock no longer waits)
         self.killed: set[int] = set()
