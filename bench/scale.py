@@ -96,10 +96,10 @@ from ground_station.generate import pinned_for, ring_mission
 NAME = "scale"
 PARTS = ("gs", "realtime", "vehicle", "lockstep", "launch")
 DEFAULT_COUNTS = {
-    "gs": [6, 12, 24],
-    "realtime": [6, 12, 24, 30],
-    "lockstep": ["builtin", 24, 100],
-    "launch": [1, 12, 30],
+    "gs": [6, 24, 100],
+    "realtime": [6, 24, 30, 100],
+    "lockstep": ["builtin@1", "builtin", 24, 100, 300],
+    "launch": [1, 30, 100],
 }
 QUICK_COUNTS = {
     "gs": [6, 12],
@@ -111,16 +111,21 @@ QUICK_COUNTS = {
 STALL_S = 180.0
 #: figure -> (comparison, target, unit)
 TARGETS = {
-    "gs_cpu_pct_per_agent": ("<=", 1.0, "% of a core per agent"),
+    "gs_cpu_pct_per_agent": ("<=", 0.5, "% of a core per agent"),
     "setpoint_rate_worst_hz": (">=", 49.0, "Hz"),
     "setpoint_age_p99_max_ms": ("<=", 20.0, "ms"),
+    #: beyond REALTIME_PROCESSES agents the vehicles are packed: 30 ms (issue 25)
+    "setpoint_age_p99_max_ms_packed": ("<=", 30.0, "ms"),
     "setpoint_age_p99_spread_ms": ("<=", 20.0, "ms"),
     "vehicle_cpu_pct": ("<=", 2.5, "% of a core"),
-    "lockstep_factor_builtin": (">=", 5.0, "x realtime"),
-    "lockstep_factor": (">=", 1.0, "x realtime"),
-    "lockstep_factor_large": (">", 0.0, "x realtime"),
+    #: the built-in mission with one vehicle a process (``builtin@1``) and packed (``builtin``)
+    "lockstep_factor_builtin_alone": (">=", 10.0, "x realtime"),
+    "lockstep_factor_builtin": (">=", 25.0, "x realtime"),
+    "lockstep_factor": (">=", 6.0, "x realtime"),  # 24 generated agents
+    "lockstep_factor_large": (">=", 2.0, "x realtime"),  # 100
+    "lockstep_factor_huge": (">", 0.0, "x realtime"),  # 300: it completes
     "lockstep_completed": ("==", True, ""),
-    "lockstep_peak_rss_gb": ("<", 8.0, "GB"),
+    "lockstep_peak_rss_gb": ("<", 4.0, "GB"),
     "launch_s": ("<=", 5.0, "s"),
 }
 
@@ -334,8 +339,10 @@ def part_realtime(counts, flight_s, ref, cache) -> dict:
         runs.append(r)
         age = r.get("setpoint_age_p99_ms", {})
         why = None if age else (r.get("failure") or "no setpoint received")
+        from ground_station.runtime.up import REALTIME_PROCESSES
+
         figs[f"setpoint_age_p99_max_ms_n{n}"] = figure(
-            "setpoint_age_p99_max_ms",
+            "setpoint_age_p99_max_ms" + ("_packed" if n > REALTIME_PROCESSES else ""),
             age.get("max"),
             ref,
             {"in_udp_rtts": age.get("max") and age["max"] / rtt_ms},
@@ -443,7 +450,8 @@ def lockstep_run(which, flight_s: float, limit_s: float, tmp: Path) -> dict:
 
     from sitl.launch import tiltswarm_argv
 
-    run_dir = tmp / f"lockstep_{which}"
+    which, _, per = str(which).partition("@")
+    run_dir = tmp / f"lockstep_{which}_{per or 'default'}"
     run_dir.mkdir(parents=True, exist_ok=True)
     summary_path = run_dir / "summary.json"
     argv = [
@@ -458,6 +466,8 @@ def lockstep_run(which, flight_s: float, limit_s: float, tmp: Path) -> dict:
         "--log",
         str(run_dir / "logs"),
     ]
+    if per:
+        argv += ["--vehicles-per-process", per]
     n = 6
     if which != "builtin":
         n = int(which)
@@ -510,6 +520,8 @@ def lockstep_run(which, flight_s: float, limit_s: float, tmp: Path) -> dict:
     res = {
         "mission": which,
         "agents": n,
+        "vehicles_per_process": int(per) if per else None,
+        "packing": next((ln for ln in _lines(out_path) if ln.startswith("vehicles:")), None),
         "wall_s": round(wall, 1),
         "returncode": proc.returncode,
         "peak_rss_mb": round(peak["rss_mb"], 1),
@@ -551,6 +563,10 @@ def lockstep_run(which, flight_s: float, limit_s: float, tmp: Path) -> dict:
     return res
 
 
+def _lines(path: Path) -> list[str]:
+    return path.read_text(errors="replace").splitlines() if path.exists() else []
+
+
 def _tree_bytes(folder: Path) -> int:
     total = 0
     with contextlib.suppress(OSError):
@@ -590,14 +606,19 @@ def lockstep_figures(r: dict, ref: dict) -> dict:
         why=r.get("why"),
     )
     builtin = r["mission"] == "builtin"
-    tag = "builtin" if builtin else f"n{r['agents']}"
-    kind = (
-        "lockstep_factor_builtin"
-        if builtin
-        else "lockstep_factor"
-        if r["agents"] <= 24
-        else "lockstep_factor_large"
-    )
+    alone = r.get("vehicles_per_process") == 1
+    tag = ("builtin_alone" if alone else "builtin") if builtin else f"n{r['agents']}"
+    extra["packing"] = r.get("packing")
+    if builtin:
+        kind = "lockstep_factor_builtin_alone" if alone else "lockstep_factor_builtin"
+    else:
+        kind = (
+            "lockstep_factor"
+            if r["agents"] <= 24
+            else "lockstep_factor_large"
+            if r["agents"] <= 100
+            else "lockstep_factor_huge"
+        )
     target = TARGETS["lockstep_peak_rss_gb"][1]
     pss = r["peak_pss_mb"] and round(r["peak_pss_mb"] / 1024, 3)
     return {
@@ -626,7 +647,8 @@ def part_lockstep(counts, flight_s, limit_s, ref) -> dict:
     runs, figs = [], {}
     with tempfile.TemporaryDirectory() as tmp:
         for which in counts:
-            big = which != "builtin" and int(which) > 30
+            size = str(which).partition("@")[0]
+            big = size != "builtin" and int(size) > 30
             lim = limit_s if limit_s else (900.0 if big else 600.0)
             r = lockstep_run(which, flight_s, lim, Path(tmp))
             runs.append(r)
@@ -638,25 +660,28 @@ def part_lockstep(counts, flight_s, limit_s, ref) -> dict:
 # ---------------------------------------------------------------- launch
 def part_launch(counts, ref) -> dict:
     from bench.sitl_swarm import Swarm
+    from ground_station.runtime.up import default_vehicles_per_process
 
     runs, figs = [], {}
     for n in counts:
+        per, _ = default_vehicles_per_process(n, "realtime")  # as tiltswarm up would
         with tempfile.TemporaryDirectory() as tmp:
-            sw = Swarm(n, "realtime", Path(tmp))
+            sw = Swarm(n, "realtime", Path(tmp), per_process=per)
             try:
-                per = sw.first_heartbeats(60.0)
-                got = len(per)
+                heard_s = sw.first_heartbeats(60.0)
+                got = len(heard_s)
                 # first_heartbeats: each from its own launch; here from the first launch
-                last = max((sw.t_launch[i] + s for i, s in enumerate(per)), default=None)
+                last = max((sw.t_launch[i] + s for i, s in enumerate(heard_s)), default=None)
             finally:
                 sw.close()
         total = None if got < n else round(last - sw.t_launch[0], 3)
         r = {
             "agents": n,
+            "vehicles_per_process": per,
             "launch_to_last_heartbeat_s": total,
             "heard": got,
             "popen_spread_s": round(sw.t_launch[-1] - sw.t_launch[0], 3),
-            "per_vehicle_median_s": round(statistics.median(per), 3) if per else None,
+            "per_vehicle_median_s": round(statistics.median(heard_s), 3) if heard_s else None,
         }
         runs.append(r)
         print(f"  launch N={n}: {json.dumps(r)}")
@@ -692,7 +717,7 @@ def plot(metrics: dict, path: Path) -> Path | None:
         ("realtime", "setpoint_age_p99_max_ms", "setpoint age p99, max over agents [ms]"),
         ("realtime", "setpoint_age_p99_spread_ms", "setpoint age p99 spread [ms]"),
         ("vehicle", "vehicle_cpu_pct", "one vehicle CPU [% core]"),
-        ("lockstep", "lockstep_factor", "lockstep realtime factor [x] (target 1x: 24 agents)"),
+        ("lockstep", "lockstep_factor", "lockstep factor [x] (targets 6x: 24, 2x: 100 agents)"),
         ("lockstep", "lockstep_peak_rss_gb", "lockstep peak memory, RSS sum [GB]"),
         ("launch", "launch_s", "launch to last HEARTBEAT [s]"),
     ]
@@ -702,11 +727,12 @@ def plot(metrics: dict, path: Path) -> Path | None:
         pts, targets = [], set()
         for name, f in figs.items():
             k = f.get("kind") or re.sub(r"_(n\d+|builtin)$", "", name)
-            if k == kind or (kind == "lockstep_factor" and k.startswith("lockstep_factor_")):
+            family = kind.startswith(("lockstep_factor", "setpoint_age"))
+            if k == kind or (family and k.startswith(kind)):
                 n = _n_of(name, f)
                 pts.append((n, f["value"], f["pass"], f["target"]))
-                if k != "lockstep_factor_large":
-                    targets.add((f["target"], n if k.endswith("builtin") else None))
+                if k != "lockstep_factor_huge":
+                    targets.add((f["target"], n if "builtin" in k or "packed" in k else None))
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("agents N")
         good = [(n, v, ok) for n, v, ok, _ in pts if isinstance(v, (int, float))]
@@ -731,7 +757,7 @@ def plot(metrics: dict, path: Path) -> Path | None:
             for name, f in figs.items():
                 if f.get("kind") == "lockstep_factor_builtin" and f["value"] is not None:
                     ax.annotate(
-                        "built-in (target 5x)",
+                        "built-in packed (target 25x)",
                         (_n_of(name, f), f["value"]),
                         textcoords="offset points",
                         xytext=(6, -10),
@@ -873,7 +899,9 @@ def code_version() -> dict:
 
 
 def _counts(spec: str) -> list:
-    return [c if c == "builtin" else int(c) for c in spec.split(",") if c]
+    """``--counts``: sizes (``24``), ``builtin``, and for lockstep ``SIZE@K``: K vehicles a
+    process (``builtin@1``: one a process)."""
+    return [c if (c == "builtin" or "@" in c) else int(c) for c in spec.split(",") if c]
 
 
 def main(argv: list[str] | None = None) -> int:

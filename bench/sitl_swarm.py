@@ -54,19 +54,42 @@ MODE_OFFBOARD = 3
 
 
 class Swarm:
-    def __init__(self, n: int, clock: str, log_dir: Path, extra: tuple[str, ...] = ()) -> None:
+    """``n`` vehicles, ``per_process`` a ``tiltswarm sitl`` process (``--sysid A-B``);
+    ``t_launch[i]``: when vehicle i's process was started."""
+
+    def __init__(
+        self,
+        n: int,
+        clock: str,
+        log_dir: Path,
+        extra: tuple[str, ...] = (),
+        per_process: int = 1,
+    ) -> None:
         self.procs, self.links, self.t_launch = [], [], []
-        for i in range(n):
-            port = free_udp_port()
-            sysid = i + 1
-            self.t_launch.append(time.monotonic())
-            argv = sitl_argv(sysid, port, clock, log_dir, ("--start", f"{3 * i},0", *extra))
+        for at in range(0, n, per_process):
+            ids = list(range(at + 1, min(n, at + per_process) + 1))
+            ports = [free_udp_port() for _ in ids]
+            t = time.monotonic()
+            if len(ids) == 1:
+                argv = sitl_argv(
+                    ids[0], ports[0], clock, log_dir, ("--start", f"{3 * at},0", *extra)
+                )
+            else:
+                argv = sitl_argv(f"{ids[0]}-{ids[-1]}", 0, clock, log_dir, extra)
+                argv = [a for a in argv if not a.startswith("udpin:") and a != "--mavlink"]
+                for s, port in zip(ids, ports, strict=True):
+                    argv += [
+                        f"--mavlink={s}:udpin:127.0.0.1:{port}",
+                        f"--start={s}:{3 * (s - 1)},0",
+                    ]
             self.procs.append(
                 subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             )
-            self.links.append(
-                VehicleLink(f"udpout:127.0.0.1:{port}", sysid, heartbeat_period_s=0.1)
-            )
+            for s, port in zip(ids, ports, strict=True):
+                self.t_launch.append(t)
+                self.links.append(
+                    VehicleLink(f"udpout:127.0.0.1:{port}", s, heartbeat_period_s=0.1)
+                )
 
     def first_heartbeats(self, timeout_s: float = 30.0) -> list[float]:
         got: dict[int, float] = {}
