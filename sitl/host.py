@@ -40,6 +40,31 @@ from tiltswarm.params import ParamError
 SELECT_S = 0.05
 
 
+#: One vehicle in real time, its streams and log on, hovering in offboard: fraction of one core
+#: (bench/scale.py part ``vehicle``; a packed vehicle costs less, sharing its process's
+#: wake-ups). The capacity warning counts with it.
+VEHICLE_CORE_FRACTION = 0.03
+#: Warn when the vehicles of a process would want more than this fraction of one core: a
+#: process runs on one core at a time.
+CORE_WARN_FRACTION = 0.8
+
+
+def capacity_warning(n_vehicles: int, clock: str) -> str | None:
+    """Why ``n_vehicles`` in one process may not keep up with ``clock`` (None: they should):
+    the estimate against the one core a process runs on. Under lockstep nothing is late."""
+    kind, factor = parse_clock(clock)
+    if kind == "lockstep":
+        return None
+    want = n_vehicles * VEHICLE_CORE_FRACTION * factor
+    if want <= CORE_WARN_FRACTION:
+        return None
+    return (
+        f"warning: {n_vehicles} vehicles at {clock} want about {want:.1f} cores "
+        f"({VEHICLE_CORE_FRACTION:.0%} of a core each x {factor:g}) and one process runs on one: "
+        "they will fall behind the clock (fewer vehicles a process, or --clock lockstep)"
+    )
+
+
 class HostError(ValueError):
     """A host's vehicles cannot start (a repeated id, a bad parameter of one of them)."""
 
@@ -242,6 +267,9 @@ def parse_sysids(text: str) -> list[int]:
 def main(configs: Sequence[VehicleConfig], control_stdin: bool = False) -> int:
     import signal
 
+    why = capacity_warning(len(configs), configs[0].clock) if configs else None
+    if why:
+        print(f"tiltswarm sitl: {why}", file=sys.stderr)
     host = VehicleHost.from_configs(configs, control_stdin)
 
     def stop(signum, frame):

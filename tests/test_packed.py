@@ -157,6 +157,15 @@ def test_a_packed_vehicle_that_fails_does_not_take_its_neighbours_down(tmp_path)
     assert read_flight_log(log / "vehicle1.mcap").complete
 
 
+def test_a_process_that_cannot_keep_up_is_warned_before_it_starts():
+    from sitl.host import capacity_warning
+
+    assert capacity_warning(8, "realtime") is None
+    assert capacity_warning(300, "lockstep") is None
+    why = capacity_warning(8, "speedup:10")
+    assert why is not None and "want about 2.4 cores" in why and "--clock lockstep" in why
+
+
 def test_default_packing():
     assert default_vehicles_per_process(6, "lockstep", cores=2)[0] == 3
     assert default_vehicles_per_process(100, "lockstep", cores=2)[0] == 50
