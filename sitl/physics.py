@@ -321,8 +321,11 @@ class ArrayView:
         return self._n
 
     def _list(self) -> list:
+        part = self._a[self._i : self._i + self._n]
+        if self._kind is float:  # an array's tolist() gives Python floats already
+            return part.tolist() if hasattr(part, "tolist") else [float(v) for v in part]
         k = self._kind
-        return [k(v) for v in self._a[self._i : self._i + self._n]]
+        return [k(v) for v in part]
 
     def __iter__(self):
         return iter(self._list())

@@ -495,8 +495,10 @@ class SitlVehicle:
             return 1
         f.steps(n * div, div)
         self._ticks += n
-        self.command = cmd = f.command()
-        self._cmd_w, self._cmd_a = cmd.rotor_speed_rad_s, cmd.tilt_rad
+        # the last tick's commands, as the next commander tick reads them (self.command, the
+        # whole ActuatorCommand, is built again at the next tick that reads it)
+        w0, w1, w2, a0, a1, a2 = f.cmd.tolist()
+        self._cmd_w, self._cmd_a = (w0, w1, w2), (a0, a1, a2)
         if not self.poll_in_ticks:  # the links' cut as the last tick set it
             cut = (ph.steps - div) * ph.dt < self._link_cut_until
             for link in self.links:
