@@ -8,7 +8,15 @@ import random
 
 import pytest
 
-from tiltswarm.mavlink import MavLink, SkippedMessage, _decode_unsigned, mav, pack
+from tiltswarm.mavlink import (
+    LightMessage,
+    MavLink,
+    SkippedMessage,
+    _decode_unsigned,
+    is_clock_marker,
+    mav,
+    pack,
+)
 
 _INT_RANGES = {
     "uint8_t": (0, 255),
@@ -90,6 +98,50 @@ def test_every_type_packs_and_decodes_as_pymavlink_does(pair):
                 ref.get_payload(),
                 ref.get_crc(),
             )
+
+
+def test_every_type_decodes_light_as_pymavlink_does(pair):
+    """A light record (MavLink.decode_light) has pymavlink's fields, sender and header."""
+    _ours, theirs = pair
+    rng = random.Random(26)
+    classes = sorted(set(mav.mavlink_map.values()), key=lambda c: c.id)
+    every = frozenset(c.id for c in classes)
+    for cls in classes:
+        for _ in range(3):
+            msg = _random_message(cls, rng)
+            theirs.mav.seq = rng.randint(0, 255)
+            frame = msg.pack(theirs.mav)
+            ref = theirs.mav.decode(bytearray(frame))
+            m = _decode_unsigned(frame, 0, len(frame), frozenset(), every)
+            assert isinstance(m, LightMessage), cls.msgname
+            for f in ref.get_fieldnames():
+                assert _same(getattr(m, f), getattr(ref, f)), (cls.msgname, f)
+            got = (m.get_type(), m.get_msgId(), m.get_srcSystem(), m.get_srcComponent())
+            assert got == (ref.get_type(), ref.get_msgId(), ref.get_srcSystem(), 1)
+            assert m.get_seq() == ref.get_seq() == m._header.seq
+            assert m._header.incompat_flags == 0
+
+
+def test_light_records_come_only_for_the_types_asked_and_markers_stay_markers(pair):
+    sender, receiver = pair
+    receiver.decode_light(["LOCAL_POSITION_NED"])
+    frames = b"".join(
+        m.pack(sender.mav)
+        for m in (
+            mav.MAVLink_local_position_ned_message(20, 1.0, 2.0, 3.0, 0, 0, 0),
+            mav.MAVLink_attitude_message(20, 0.5, 0, 0, 0, 0, 0),
+            mav.MAVLink_named_value_int_message(20, b"lockstep", 4),
+        )
+    )
+    p, att, marker = receiver._parse(frames)
+    assert isinstance(p, LightMessage) and p.x == 1.0 and p.time_boot_ms == 20
+    assert not isinstance(att, LightMessage) and att.roll == 0.5
+    assert isinstance(marker, LightMessage) and is_clock_marker(marker) and marker.value == 4
+    assert receiver.stats.rx_messages == 2  # the marker is the clock's, not counted
+    bad = bytearray(mav.MAVLink_local_position_ned_message(20, 1.0, 2, 3, 0, 0, 0).pack(sender.mav))
+    bad[-1] ^= 0xFF
+    assert receiver._parse(bytes(bad)) == []
+    assert receiver.stats.by_reason == {"bad CRC": 1}
 
 
 def test_a_skipped_type_is_counted_and_heard_not_decoded(pair):

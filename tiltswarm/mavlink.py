@@ -42,7 +42,8 @@ def is_clock_marker(msg) -> bool:
     plumbing, which a simulated link cut lets through and no counter counts (the cut is a fault
     of the simulated radio, the counters are its traffic; the clock is not part of what they
     model)."""
-    return type(msg) is _NAMED_VALUE_INT and msg.name == CLOCK_MARKER_NAME
+    t = type(msg)
+    return (t is _NAMED_VALUE_INT or t is _LIGHT_MARKER) and msg.name == CLOCK_MARKER_NAME
 
 
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, the MAVLink signing timestamp origin
@@ -249,6 +250,9 @@ class MavLink:
         #: message ids this reader does not use: their frames are checked (CRC) and counted
         #: but not decoded (:class:`SkippedMessage`); see :meth:`skip_unread`
         self.skip: frozenset[int] = frozenset()
+        #: message ids decoded into :class:`LightMessage` records (unsigned frames on an
+        #: unsigned link) instead of pymavlink objects; see :meth:`decode_light`
+        self.light: frozenset[int] = frozenset()
         self.cut = False  # link-cut fault: drop everything both ways
         #: simulated impairment (tiltswarm.impair) of what we receive / send, and its clock
         #: ``() -> (now_s, window_s)``; the lockstep clock's markers are never impaired
@@ -269,6 +273,15 @@ class MavLink:
         checked and counted as before, its fields left undecoded (``stats.skipped``)."""
         keep = {*used, "NAMED_VALUE_INT"}
         self.skip = frozenset(i for i, c in mavlink2.mavlink_map.items() if c.msgname not in keep)
+
+    def decode_light(self, types: Iterable[str]) -> None:
+        """Decode the message types named in ``types`` (the lockstep clock's markers too) into
+        :class:`LightMessage` records - their fields by name, the sender, the sequence number,
+        read-only - instead of pymavlink message objects (a ground station's telemetry: every
+        vehicle, every period). The frames refused, a signed frame or a signing link take
+        pymavlink's path as before."""
+        keep = {*types, "NAMED_VALUE_INT"}
+        self.light = frozenset(i for i, c in mavlink2.mavlink_map.items() if c.msgname in keep)
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -474,7 +487,7 @@ class MavLink:
         fast = mcrf4xx is not None and mav.signing.secret_key is None
         for start, end in frames:
             if fast and not data[start + 2]:  # unsigned, unsigned link: the fast decode
-                m = _decode_unsigned(data, start, end, self.skip)
+                m = _decode_unsigned(data, start, end, self.skip, self.light)
                 if m is not None:
                     mav.total_packets_received += 1
                     if type(m) is SkippedMessage:
@@ -576,12 +589,15 @@ def _field_plan(cls):
 _DECODE_PLANS: dict[int, tuple] = {}
 
 
-def _decode_unsigned(data: bytes, start: int, end: int, skip: frozenset[int]):
+def _decode_unsigned(
+    data: bytes, start: int, end: int, skip: frozenset[int], light: frozenset[int] = frozenset()
+):
     """One whole unsigned MAVLink 2 frame ``data[start:end]`` decoded as pymavlink's
     ``MAVLink.decode`` decodes it (the same message object, fields and header), without its
-    generic per-field work; a type in ``skip``: a :class:`SkippedMessage`. None when the frame
-    is not a known type with a good CRC: the caller hands it to pymavlink, which says what is
-    wrong (the same reasons, the same counters)."""
+    generic per-field work; a type in ``skip``: a :class:`SkippedMessage`; a type in ``light``:
+    a :class:`LightMessage` of the same fields. None when the frame is not a known type with a
+    good CRC: the caller hands it to pymavlink, which says what is wrong (the same reasons, the
+    same counters)."""
     msgid = data[start + 7] | data[start + 8] << 8 | data[start + 9] << 16
     cls = mavlink2.mavlink_map.get(msgid)
     if cls is None:
@@ -600,6 +616,8 @@ def _decode_unsigned(data: bytes, start: int, end: int, skip: frozenset[int]):
     if len(payload) < size:
         payload += bytes(size - len(payload))  # MAVLink 2 trims trailing zeros
     t = unpacker.unpack_from(payload)
+    if msgid in light:
+        return _light(cls, plan, t, data[start + 5], data[start + 6], data[start + 4])
     if type(plan) is tuple:
         args = []
         for tip, n in plan:
@@ -628,6 +646,80 @@ def _decode_unsigned(data: bytes, start: int, end: int, skip: frozenset[int]):
         data[start + 6],
     )
     return m
+
+
+class LightMessage(tuple):
+    """A received message as a read-only record (:meth:`MavLink.decode_light`): its fields by
+    name, as pymavlink's message of the same frame has them (a string field decoded, an array
+    a list), and what every reader asks of any message (type, id, sender, sequence number, the
+    header of an unsigned frame). One subclass per type (:func:`light_class`)."""
+
+    __slots__ = ()
+    _type = ""
+    _msgid = -1
+
+    def get_type(self) -> str:
+        return self._type
+
+    def get_msgId(self) -> int:  # noqa: N802 (pymavlink's name)
+        return self._msgid
+
+    def get_srcSystem(self) -> int:  # noqa: N802 (pymavlink's name)
+        return self[-3]
+
+    def get_srcComponent(self) -> int:  # noqa: N802 (pymavlink's name)
+        return self[-2]
+
+    def get_seq(self) -> int:
+        return self[-1]
+
+    @property
+    def _header(self) -> mavlink2.MAVLink_header:
+        """The header of the (unsigned) frame, as pymavlink's message has it (its length
+        not kept: 0)."""
+        return mavlink2.MAVLink_header(self._msgid, 0, 0, 0, self[-1], self[-3], self[-2])
+
+    def __repr__(self) -> str:
+        fields = ", ".join(f"{n}={v!r}" for n, v in zip(self._fieldnames, self, strict=False))
+        return f"{self._type} {{{fields}}}"
+
+
+_LIGHT: dict[int, type] = {}
+
+
+def light_class(cls) -> type:
+    """The :class:`LightMessage` subclass of pymavlink message class ``cls``: a tuple of its
+    fields (``cls.fieldnames``, the constructor's order) and the sender's system, component
+    and sequence number."""
+    lc = _LIGHT.get(cls.id)
+    if lc is None:
+        ns = {
+            "__slots__": (),
+            "_type": cls.msgname,
+            "_msgid": cls.id,
+            "_fieldnames": tuple(cls.fieldnames),
+        }
+        for i, name in enumerate(cls.fieldnames):
+            ns[name] = property(operator.itemgetter(i), doc=f"{cls.msgname}.{name}")
+        lc = _LIGHT[cls.id] = type(f"Light_{cls.msgname}", (LightMessage,), ns)
+    return lc
+
+
+def _light(cls, plan, t: tuple, src: int, comp: int, seq: int) -> LightMessage:
+    """The :class:`LightMessage` of ``cls`` from its unpacked payload ``t``."""
+    lc = _LIGHT.get(cls.id) or light_class(cls)
+    if type(plan) is not tuple:
+        return tuple.__new__(lc, (*plan(t), src, comp, seq))
+    args = []
+    for tip, n in plan:
+        f = t[tip]
+        if type(f) is bytes:  # as pymavlink's constructor decodes a char field
+            args.append(f.rstrip(b"\x00").split(b"\x00", 1)[0].decode("ascii", errors="replace"))
+        elif n == 1:
+            args.append(f)
+        else:
+            args.append(list(t[tip : tip + n]))
+    return tuple.__new__(lc, (*args, src, comp, seq))
 
 
 def _pack_plan(cls) -> tuple | None:
@@ -698,6 +790,8 @@ def _frame(cls, flat: list, mav_: mavlink2.MAVLink) -> bytes:
 
 #: each message type's CRC extra byte, as bytes
 _CRC_EXTRA = {c: bytes((c.crc_extra,)) for c in mavlink2.mavlink_map.values()}
+#: the lockstep clock marker's light record type (:func:`is_clock_marker`)
+_LIGHT_MARKER = light_class(_NAMED_VALUE_INT)
 
 
 @contextlib.contextmanager

@@ -79,11 +79,14 @@ class VehicleLink:
     ) -> None:
         """``reads``: the message types the caller reads from :attr:`state` (``latest``,
         ``history``); the others are counted (``counts``, ``received``, the arrival times)
-        but not decoded (:meth:`tiltswarm.mavlink.MavLink.skip_unread`). None: every type is
-        decoded and kept."""
+        but not decoded (:meth:`tiltswarm.mavlink.MavLink.skip_unread`), and the types in
+        ``reads`` (not in ``history``) are kept as read-only records of their fields
+        (:meth:`tiltswarm.mavlink.MavLink.decode_light`). None: every type is decoded and kept
+        as pymavlink's message."""
         self.link = MavLink(url, sysid, compid, signing_key)
         if reads is not None:
             self.link.skip_unread((*reads, *history, *ALWAYS_READ))
+            self.link.decode_light(t for t in reads if t not in history)
         self.link.stamp_arrivals()  # health reads when a message arrived, not when it was read
         self.target = target_sysid
         self.state = VehicleState(history={t: [] for t in history})
