@@ -131,6 +131,7 @@ class MarkerTracker:
         should_stop: Callable[[], bool] | None = None,
         meanwhile: Callable[[], None] | None = None,
         selector: selectors.BaseSelector | None = None,
+        until_marker: bool = False,
     ) -> list[int]:
         """Read ``links`` (:class:`tiltswarm.mavlink.MavLink`) until every sender's marker
         ``step`` is in, or ``timeout_s`` of wall time passes, or ``should_stop()`` holds;
@@ -141,7 +142,10 @@ class MarkerTracker:
         ``on_message(link, msg)`` sees every message as it arrives; ``meanwhile()`` is called
         first and then every 0.1 s of waiting (a greeting). ``selector``: ``links``
         registered in it, each with itself as its data (one registration for the whole run:
-        epoll where there is one), instead of a ``select`` over every socket at each wait."""
+        epoll where there is one), instead of a ``select`` over every socket at each wait.
+        ``until_marker``: a link's read stops at its sender's marker (a peer that waits for our
+        marker before it sends again: :meth:`tiltswarm.mavlink.MavLink.recv`); what came
+        after it is read on the next pass."""
         deadline = time.monotonic() + timeout_s
         by_fd = {lk.sock.fileno(): lk for lk in links} if selector is None else None
         ready = list(links)
@@ -151,7 +155,7 @@ class MarkerTracker:
         try:
             while True:
                 for lk in ready:
-                    for msg in lk.recv():
+                    for msg in lk.recv(until_marker=until_marker):
                         if on_message is not None:
                             on_message(lk, msg)
                         self.add(msg)
@@ -263,6 +267,7 @@ class VehicleClock:
             wait,
             meanwhile=(lambda: greet(links)) if step == 0 else None,
             selector=self._selector,
+            until_marker=True,  # a vehicle sends nothing after its marker until ours
         )
         for s in missing:
             self.dead.add(s)

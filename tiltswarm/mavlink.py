@@ -394,12 +394,19 @@ class MavLink:
         asked for with :meth:`stamp_arrivals`)."""
         return getattr(self.sock, "kernel", None)
 
-    def recv(self, max_datagrams: int = 256, stamps: list[float] | None = None) -> list:
+    def recv(
+        self,
+        max_datagrams: int = 256,
+        stamps: list[float] | None = None,
+        until_marker: bool = False,
+    ) -> list:
         """All messages that have arrived, decoded; malformed frames are counted, not returned.
         ``stamps``: gets each returned message's arrival on the monotonic clock - its
         datagram's kernel receive stamp after :meth:`stamp_arrivals` where the platform gives
         one, else the time it was read (a message the simulated impairment held: when it was
-        let through)."""
+        let through). ``until_marker``: stop after a datagram that ends with a lockstep clock
+        marker (the peer's step is in, and it sends nothing more until it is granted the next:
+        the read that would find the socket empty is left out)."""
         out = []
         sock = self.sock
         offset = None  # wall clock - monotonic clock, read once per call
@@ -424,6 +431,8 @@ class MavLink:
                         offset = time.time() - time.monotonic()
                     arrived = kernel - offset
                 stamps.extend([arrived] * (len(out) - n0))
+            if until_marker and len(out) > n0 and is_clock_marker(out[-1]):
+                break
         if self.impair_rx is not None and self.impair_rx.queued:
             n0 = len(out)
             out.extend(self.impair_rx.due(self.impair_clock()[0]))
