@@ -6,7 +6,7 @@ import control
 import numpy as np
 import pytest
 
-from ground_station.analysis.formation_law import FormationBank, FormationNode
+from ground_station.analysis.formation_law import FormationBank, FormationNode, errors
 from tiltswarm.lti import diagonal_tf
 
 s = control.tf("s")
@@ -83,3 +83,28 @@ def test_a_bank_refuses_laws_that_differ():
     b = _laws("setpoint", "first", 1)
     with pytest.raises(ValueError, match="share"):
         FormationBank(a + b)
+
+
+def test_the_errors_of_a_shard_in_one_array_step_are_the_nodes_to_the_bit():
+    """errors() against FormationNode.error, row by row: neighbours of every degree (none
+    too), in each row's order, pinned or not, zeros and signs of zero included."""
+    rng = np.random.default_rng(25)
+    for _ in range(200):
+        n = int(rng.integers(1, 9))
+        ref = rng.normal(size=6).tolist()
+        ys, hs, nbs, gs = [], [], [], []
+        for _i in range(n):
+            ys.append(rng.normal(size=6).tolist())
+            hs.append((rng.normal(size=6) * rng.integers(0, 2)).tolist())
+            deg = int(rng.integers(0, 5))
+            nbs.append(
+                {
+                    int(j): (float(rng.uniform(0.2, 2.0)), rng.normal(size=6).tolist(), ys[-1])
+                    for j in rng.permutation(20)[:deg]
+                }
+            )
+            gs.append(float(rng.choice([0.0, 1.0, rng.uniform(0, 2)])))
+        E = errors(ys, hs, nbs, gs, ref)
+        for k in range(n):
+            want = FormationNode.error(ys[k], hs[k], nbs[k], gs[k], ref)
+            assert E[k].tobytes() == want.tobytes()

@@ -337,5 +337,36 @@ class FormationBank:
         return u
 
 
+def errors(
+    ys: Sequence[Sequence[float]],
+    hs: Sequence[Sequence[float]],
+    neighbours: Sequence[Mapping[int, tuple[float, Sequence[float], Sequence[float]]]],
+    pinnings: Sequence[float],
+    reference: Sequence[float],
+) -> np.ndarray:
+    """:meth:`FormationNode.error` of every row ``k`` (``ys[k]``, ``hs[k]``,
+    ``neighbours[k]``, ``pinnings[k]``; one ``reference``) as one array step: (k, channels).
+    Each row's neighbour terms are added in its own order (the k-th neighbour of every row
+    that has one, a slot at a time), each element in the same order of operations as the
+    per-node sums, so the same result to the bit."""
+    Y = np.array(ys, float)
+    H = np.array(hs, float)
+    D = Y - H  # y_i - h_i
+    E = np.array(pinnings, float)[:, None] * ((np.asarray(reference, float) + H) - Y)
+    slots = [list(nb.values()) for nb in neighbours]
+    n = len(slots)
+    for k in range(max(map(len, slots), default=0)):
+        rows = [i for i in range(n) if len(slots[i]) > k]
+        terms = [slots[i][k] for i in rows]
+        A = np.array([t[0] for t in terms], float)[:, None]
+        YJ = np.array([t[1] for t in terms], float)
+        HJ = np.array([t[2] for t in terms], float)
+        if len(rows) == n:
+            E = E + A * ((YJ - HJ) - D)
+        else:
+            E[rows] = E[rows] + A * ((YJ - HJ) - D[rows])
+    return E
+
+
 def _same_limit(a, b) -> bool:
     return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))

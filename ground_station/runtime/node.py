@@ -321,6 +321,17 @@ class AgentNode:
     def inputs(self, t_mission_s: float, reference):
         """What the law of the coming period takes, from the latest inputs: ``(y_i, h_i,
         e_i, sigma_i)``; None before telemetry."""
+        got = self.gather(t_mission_s)
+        if got is None:
+            return None
+        y, h, nb, g, sigma = got
+        return y, h, self.law.error(y, h, nb, g, reference), sigma
+
+    def gather(self, t_mission_s: float):
+        """What e_i is made of, from the latest inputs: ``(y_i, h_i, neighbours, g_i,
+        sigma_i)`` (``neighbours[j] = (a_ij, y_j, h_j)``, :meth:`FormationNode.error`); None
+        before telemetry. A shard makes the errors of all its nodes in one array step
+        (:func:`~ground_station.analysis.formation_law.errors`)."""
         meas = self.measured_output()
         now = self.clock()[0]
         self.release(now)
@@ -350,7 +361,7 @@ class AgentNode:
         h = self.offset(t_mission_s, topo)
         sigma = topo.sigma.get(self.agent, 0.0)
         g = topo.pinning.get(self.agent, 0.0)
-        return y, h, self.law.error(y, h, nb, g, reference), sigma
+        return y, h, nb, g, sigma
 
     def reset(self) -> None:
         self.law.reset()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+from ground_station.analysis.formation_law import errors
 from ground_station.runtime.node import NodeStep
 from ground_station.runtime.shard_vehicles import _tilts
 from ground_station.runtime.station import MODE_LAND, MODE_OFFBOARD, NEIGHBOUR_WAIT_S, Sample, Stage
@@ -125,7 +126,13 @@ class NodeSchedule:
         for a in agents:
             node = self.nodes[a]
             was_flying = node.topology is not None and node.topology.sigma.get(a, 0.0) > 0
-            taken.append((a, was_flying, node.inputs(tm, r)))
+            taken.append([a, was_flying, node.gather(tm)])
+        got = [t for t in taken if t[2] is not None]
+        if got:  # every node's e_i in one array step
+            E = errors(*([t[2][k] for t in got] for k in (0, 1, 2, 3)), r)
+            for t, e in zip(got, E, strict=True):
+                y, h, _nb, _g, sigma = t[2]
+                t[2] = (y, h, e, sigma)
         law = [(a, inp) for a, _, inp in taken if inp is not None and inp[3] > 0.0]
         u = {}
         if law:
