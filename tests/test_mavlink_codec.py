@@ -102,24 +102,28 @@ def test_every_type_packs_and_decodes_as_pymavlink_does(pair):
 
 def test_every_type_decodes_light_as_pymavlink_does(pair):
     """A light record (MavLink.decode_light) has pymavlink's fields, sender and header."""
-    _ours, theirs = pair
+    ours, theirs = pair
     rng = random.Random(26)
     classes = sorted(set(mav.mavlink_map.values()), key=lambda c: c.id)
     every = frozenset(c.id for c in classes)
+    ours.decode_light(c.msgname for c in classes)
     for cls in classes:
         for _ in range(3):
             msg = _random_message(cls, rng)
             theirs.mav.seq = rng.randint(0, 255)
             frame = msg.pack(theirs.mav)
             ref = theirs.mav.decode(bytearray(frame))
-            m = _decode_unsigned(frame, 0, len(frame), frozenset(), every)
-            assert isinstance(m, LightMessage), cls.msgname
-            for f in ref.get_fieldnames():
-                assert _same(getattr(m, f), getattr(ref, f)), (cls.msgname, f)
-            got = (m.get_type(), m.get_msgId(), m.get_srcSystem(), m.get_srcComponent())
-            assert got == (ref.get_type(), ref.get_msgId(), ref.get_srcSystem(), 1)
-            assert m.get_seq() == ref.get_seq() == m._header.seq
-            assert m._header.incompat_flags == 0
+            m1 = _decode_unsigned(frame, 0, len(frame), frozenset(), every)
+            (m2,) = ours._parse(frame)  # the receive's own path
+            for m in (m1, m2):
+                assert isinstance(m, LightMessage), cls.msgname
+                for f in ref.get_fieldnames():
+                    assert _same(getattr(m, f), getattr(ref, f)), (cls.msgname, f)
+                got = (m.get_type(), m.get_msgId(), m.get_srcSystem(), m.get_srcComponent())
+                assert got == (ref.get_type(), ref.get_msgId(), ref.get_srcSystem(), 1)
+                assert m.get_seq() == ref.get_seq() == m._header.seq
+                assert m._header.incompat_flags == 0
+    assert ours.stats.bad_frames == 0
 
 
 def test_light_records_come_only_for_the_types_asked_and_markers_stay_markers(pair):

@@ -443,7 +443,7 @@ class MavLink:
     def _take_datagram(self, data: bytes, addr, out: list) -> None:
         """One datagram's messages into ``out`` (through the simulated impairment)."""
         msgs = self._parse(data)
-        if not msgs or not all(is_clock_marker(m) for m in msgs):
+        if not msgs or not is_clock_marker(msgs[0]) or not all(map(is_clock_marker, msgs)):
             self.stats.rx_datagrams += 1
             self.stats.rx_bytes += len(data)
         # a peer is whoever sent a frame we accept (with signing: a good signature), so
@@ -494,8 +494,33 @@ class MavLink:
         mav.total_bytes_received += len(data)
         msgs = []
         fast = mcrf4xx is not None and mav.signing.secret_key is None
+        light = self.light
         for start, end in frames:
             if fast and not data[start + 2]:  # unsigned, unsigned link: the fast decode
+                msgid = data[start + 7] | data[start + 8] << 8 | data[start + 9] << 16
+                if msgid in light:  # a light record straight from the frame's bytes
+                    spec = _LIGHT_SPECS.get(msgid) or _light_spec(msgid)
+                    lc, extra, unpacker, size, order = spec
+                    crc = data[end - 2] | data[end - 1] << 8
+                    if mcrf4xx(extra, mcrf4xx(data[start + 1 : end - 2], 0xFFFF)) == crc:
+                        if data[start + 1] >= size:
+                            t = unpacker.unpack_from(data, start + 10)
+                        else:  # MAVLink 2 trims trailing zeros
+                            payload = data[start + 10 : end - 2]
+                            t = unpacker.unpack_from(payload + bytes(size - len(payload)))
+                        src, comp, seq = data[start + 5], data[start + 6], data[start + 4]
+                        if order is None:
+                            m = tuple.__new__(lc, (*t, src, comp, seq))
+                        elif lc is _LIGHT_MARKER:  # (time_boot_ms, value, name) on the wire
+                            name = _NAMES.get(t[2]) or _name(t[2])
+                            m = tuple.__new__(lc, (t[0], name, t[1], src, comp, seq))
+                        else:
+                            m = _light(mavlink2.mavlink_map[msgid], order, t, src, comp, seq)
+                        mav.total_packets_received += 1
+                        msgs.append(m)
+                        if not is_clock_marker(m):  # the clock's plumbing is not counted
+                            self.stats.rx_messages += 1
+                        continue
                 m = _decode_unsigned(data, start, end, self.skip, self.light)
                 if m is not None:
                     mav.total_packets_received += 1
@@ -712,6 +737,40 @@ def light_class(cls) -> type:
             ns[name] = property(operator.itemgetter(i), doc=f"{cls.msgname}.{name}")
         lc = _LIGHT[cls.id] = type(f"Light_{cls.msgname}", (LightMessage,), ns)
     return lc
+
+
+#: msgid -> (light class, CRC extra byte, unpacker, payload size, plan): what the receive of
+#: a light type needs of it (plan None: the unpacked payload is the fields, in order)
+_LIGHT_SPECS: dict[int, tuple] = {}
+
+
+def _light_spec(msgid: int) -> tuple:
+    cls = mavlink2.mavlink_map[msgid]
+    plan = _DECODE_PLANS.get(msgid)
+    if plan is None:
+        plan = _DECODE_PLANS[msgid] = _field_plan(cls)
+    identity = list(cls.orders) == list(range(len(cls.orders))) and all(n == 1 for n in cls.lengths)
+    scalar = "s" not in cls.unpacker.format
+    spec = (
+        light_class(cls),
+        _CRC_EXTRA[cls],
+        cls.unpacker,
+        cls.unpacker.size,
+        None if identity and scalar else plan,
+    )
+    _LIGHT_SPECS[msgid] = spec
+    return spec
+
+
+#: NAMED_VALUE_INT names as pymavlink decodes them, by their bytes (the clock's markers)
+_NAMES: dict[bytes, str] = {}
+
+
+def _name(raw: bytes) -> str:
+    name = raw.split(b"\x00", 1)[0].decode("ascii", errors="replace")
+    if len(_NAMES) < 256:
+        _NAMES[raw] = name
+    return name
 
 
 def _light(cls, plan, t: tuple, src: int, comp: int, seq: int) -> LightMessage:
