@@ -6,6 +6,7 @@ import control
 import numpy as np
 import pytest
 
+from ground_station.analysis import formation_law
 from ground_station.analysis.formation_law import FormationBank, FormationNode, errors
 from tiltswarm.lti import diagonal_tf
 
@@ -85,7 +86,7 @@ def test_a_bank_refuses_laws_that_differ():
         FormationBank(a + b)
 
 
-def test_the_errors_of_a_shard_in_one_array_step_are_the_nodes_to_the_bit():
+def test_the_errors_of_a_shard_in_one_step_are_the_nodes_to_the_bit(monkeypatch):
     """errors() against FormationNode.error, row by row: neighbours of every degree (none
     too), in each row's order, pinned or not, zeros and signs of zero included."""
     rng = np.random.default_rng(25)
@@ -104,7 +105,10 @@ def test_the_errors_of_a_shard_in_one_array_step_are_the_nodes_to_the_bit():
                 }
             )
             gs.append(float(rng.choice([0.0, 1.0, rng.uniform(0, 2)])))
-        E = errors(ys, hs, nbs, gs, ref)
-        for k in range(n):
-            want = FormationNode.error(ys[k], hs[k], nbs[k], gs[k], ref)
-            assert E[k].tobytes() == want.tobytes()
+        for array_rows in (1, 100):  # over arrays, and per row in floats
+            monkeypatch.setattr(formation_law, "ERRORS_ARRAY_ROWS", array_rows)
+            E = errors(ys, hs, nbs, gs, ref)
+            for k in range(n):
+                want = FormationNode.error(ys[k], hs[k], nbs[k], gs[k], ref)
+                assert all(type(v) is float for v in E[k])
+                assert np.array(E[k]).tobytes() == want.tobytes()

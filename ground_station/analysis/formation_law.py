@@ -337,18 +337,39 @@ class FormationBank:
         return u
 
 
+#: From this many rows on :func:`errors` sums over numpy arrays; below, per row in floats
+#: (numpy's per-call cost is larger than a few rows' sums).
+ERRORS_ARRAY_ROWS = 16
+
+
 def errors(
     ys: Sequence[Sequence[float]],
     hs: Sequence[Sequence[float]],
     neighbours: Sequence[Mapping[int, tuple[float, Sequence[float], Sequence[float]]]],
     pinnings: Sequence[float],
     reference: Sequence[float],
-) -> np.ndarray:
+) -> list[list[float]]:
     """:meth:`FormationNode.error` of every row ``k`` (``ys[k]``, ``hs[k]``,
-    ``neighbours[k]``, ``pinnings[k]``; one ``reference``) as one array step: (k, channels).
-    Each row's neighbour terms are added in its own order (the k-th neighbour of every row
-    that has one, a slot at a time), each element in the same order of operations as the
-    per-node sums, so the same result to the bit."""
+    ``neighbours[k]``, ``pinnings[k]``; one ``reference``) in one step, as lists of floats.
+    Each row's neighbour terms are added in its own order, each element in the same order of
+    operations as the per-node sums, so the same result to the bit: from
+    :data:`ERRORS_ARRAY_ROWS` rows on over arrays (the k-th neighbour of every row that has
+    one, a slot at a time), below it per row in floats."""
+    if len(ys) < ERRORS_ARRAY_ROWS:
+        ref = [float(v) for v in reference]
+        out = []
+        for y_i, h_i, nb, g in zip(ys, hs, neighbours, pinnings, strict=True):
+            yi = [float(v) for v in y_i]
+            hi = [float(v) for v in h_i]
+            di = [yc - hc for yc, hc in zip(yi, hi, strict=True)]  # y_i - h_i
+            e = [g * ((rc + hc) - yc) for rc, hc, yc in zip(ref, hi, yi, strict=True)]
+            for a, yj, hj in nb.values():
+                e = [
+                    ec + a * ((float(yc) - float(hc)) - dc)
+                    for ec, yc, hc, dc in zip(e, yj, hj, di, strict=True)
+                ]
+            out.append(e)
+        return out
     Y = np.array(ys, float)
     H = np.array(hs, float)
     D = Y - H  # y_i - h_i
@@ -365,7 +386,7 @@ def errors(
             E = E + A * ((YJ - HJ) - D)
         else:
             E[rows] = E[rows] + A * ((YJ - HJ) - D[rows])
-    return E
+    return E.tolist()
 
 
 def _same_limit(a, b) -> bool:

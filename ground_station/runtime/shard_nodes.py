@@ -145,7 +145,7 @@ class NodeSchedule:
                 res = None
             else:
                 y, h, e, sigma = inp
-                res = NodeStep(y, h, u.get(a), sigma if a in u else 0.0, tuple(e.tolist()))
+                res = NodeStep(y, h, u.get(a), sigma if a in u else 0.0, tuple(e))
             self._node_sent(a, r, tm, was_flying, res)
 
     def _node_sent(self, a: int, r, tm: float, was_flying: bool, res: NodeStep | None) -> None:
