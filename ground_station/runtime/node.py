@@ -330,7 +330,7 @@ class AgentNode:
     def gather(self, t_mission_s: float):
         """What e_i is made of, from the latest inputs: ``(y_i, h_i, neighbours, g_i,
         sigma_i)`` (``neighbours[j] = (a_ij, y_j, h_j)``, :meth:`FormationNode.error`); None
-        before telemetry. A shard makes the errors of all its nodes in one array step
+        before telemetry. A shard makes the errors of all its nodes in one step
         (:func:`~ground_station.analysis.formation_law.errors`)."""
         meas = self.measured_output()
         now = self.clock()[0]

@@ -128,7 +128,7 @@ class NodeSchedule:
             was_flying = node.topology is not None and node.topology.sigma.get(a, 0.0) > 0
             taken.append([a, was_flying, node.gather(tm)])
         got = [t for t in taken if t[2] is not None]
-        if got:  # every node's e_i in one array step
+        if got:  # every node's e_i in one step (formation_law.errors)
             E = errors(*([t[2][k] for t in got] for k in (0, 1, 2, 3)), r)
             for t, e in zip(got, E, strict=True):
                 y, h, _nb, _g, sigma = t[2]
