@@ -70,8 +70,14 @@ def run(n: int, flight_s: float) -> dict:
             res = up(mission, "realtime", Path(tmp), seed=0)
             ages, rates = [], []
             t0 = captured["t0_s"]
+            missing = [a for a in mission.sysids if not (res.log_dir / f"vehicle{a}.mcap").exists()]
+            if missing or not res.summary["completed"]:
+                raise RuntimeError(
+                    f"N = {n}: the flight did not complete ({res.summary.get('failure')}); "
+                    f"no log of vehicles {missing}"
+                )
             for a in mission.sysids:
-                log = read_flight_log(Path(tmp) / f"vehicle{a}.mcap", {"/vehicle/setpoint_rx"})
+                log = read_flight_log(res.log_dir / f"vehicle{a}.mcap", {"/vehicle/setpoint_rx"})
                 rx = [m for m in log.messages if m.time_s >= t0 + 1.0]  # vehicle clock ~ ours
                 ages += [m.data["age_ms"] for m in rx]
                 if len(rx) > 1:
