@@ -1,6 +1,14 @@
 import json
+import os
 import subprocess
 from pathlib import Path
+
+# before numpy loads, here and in every process a test starts: the suite's matrices are tall
+# and thin (a record's samples by a few dozen columns), where OpenBLAS's threads gain little on
+# an idle machine and, on the shared 2-core machine the suite runs on, spin against the other
+# processes - a QR of 6000 x 36 then takes 0.3-1.5 s instead of 0.02 s (the vehicle processes
+# already set it, sitl/commands.py)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import pytest
 
