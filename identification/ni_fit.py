@@ -51,13 +51,25 @@ def regressor(A: np.ndarray, C: np.ndarray, u: np.ndarray, dt_s: float) -> np.nd
 def _filter_columns(Ad, Bd, C, D, u) -> np.ndarray:
     """(N, m): column j the output of the discrete system ``(Ad, Bd[:, j], C, D[j])`` for the
     input ``u`` from rest, by ``lfilter`` on its transfer function."""
-    from scipy.signal import lfilter, ss2tf
+    from scipy.signal import lfilter
 
+    den, nums = _column_tfs(Ad, Bd, C, D)
     out = np.empty((u.size, Bd.shape[1]))
-    for j in range(Bd.shape[1]):
-        num, den = ss2tf(Ad, Bd[:, j : j + 1], C, np.array([[D[j]]]))
-        out[:, j] = lfilter(np.ravel(num), den, u)
+    for j, num in enumerate(nums):
+        out[:, j] = lfilter(num, den, u)
     return out
+
+
+def _column_tfs(Ad, Bd, C, D) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The shared denominator and the numerator of each column j of ``(Ad, Bd[:, j], C,
+    D[j])``, as scipy's ``ss2tf`` computes them column by column (``poly(Ad)``, ``poly(Ad -
+    Bd_j C) + (D_j - 1) poly(Ad)``: the same numbers) with the denominator's eigenvalues
+    computed once and without its input checks: the output-error refinement calls this for
+    every trial denominator."""
+    den = np.poly(Ad)
+    return den, [
+        np.poly(Ad - Bd[:, j : j + 1] @ C) + (D[j] - 1.0) * den for j in range(Bd.shape[1])
+    ]
 
 
 def free_response(A: np.ndarray, C: np.ndarray, n_samples: int, dt_s: float) -> np.ndarray:
@@ -227,17 +239,10 @@ def fast_regressor(den: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
     """:func:`regressor` of :func:`observable_form` ``(den)``: column i is the ZOH response of
     ``s^(n-1-i) / den(s)``, by one exact discretization and a recursive filter per column
     (fast)."""
-    from scipy.signal import lfilter, ss2tf
-
     A, C = observable_form(den)
     n = A.shape[0]
     Ad, Bd = discretize(A, np.eye(n), dt_s)
-    u = np.asarray(u, dtype=float).reshape(-1)
-    out = np.empty((u.size, n))
-    for i in range(n):
-        numd, dend = ss2tf(Ad, Bd[:, i : i + 1], C, np.zeros((1, 1)))
-        out[:, i] = lfilter(np.ravel(numd), dend, u)
-    return out
+    return _filter_columns(Ad, Bd, C, np.zeros(n), np.asarray(u, dtype=float).reshape(-1))
 
 
 def free_basis(den: np.ndarray, n_samples: int, dt_s: float) -> np.ndarray:

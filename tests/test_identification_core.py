@@ -237,3 +237,28 @@ def test_prbs_records_give_every_pole_within_5_percent(name, snr_db, target, see
     want = sorted(np.asarray(poles, dtype=complex), key=abs)
     for a, b in zip(got, want, strict=True):
         assert abs(a - b) <= 0.05 * abs(b), (got, want)
+
+
+def test_column_filters_are_scipys_ss2tf_column_by_column():
+    """``regressor`` and ``fast_regressor`` build each column's transfer function with the
+    shared denominator computed once (``ni_fit._column_tfs``): the same numbers, to the bit, as
+    ``scipy.signal.ss2tf`` column by column followed by ``lfilter``, which they did before."""
+    from scipy.signal import lfilter, ss2tf
+
+    from identification.ni_fit import _filter_columns, fast_regressor, observable_form
+    from tiltswarm.lti import discretize
+
+    rng = np.random.default_rng(11)
+    u = U_ID - 2.0
+    for n in (1, 2, 3):
+        den = np.real(np.poly(-rng.uniform(0.3, 6.0, n)))
+        A, C = observable_form(den)
+        for Bc, D in ((np.eye(n), np.zeros(n)), (None, C[0])):
+            Ad, Bd = discretize(A, np.eye(n) if Bc is not None else np.zeros((n, 1)), DT)
+            Bd = Bd if Bc is not None else Ad  # the free response's columns
+            want = np.empty((u.size, n))
+            for j in range(n):
+                num, dend = ss2tf(Ad, Bd[:, j : j + 1], C, np.array([[D[j]]]))
+                want[:, j] = lfilter(np.ravel(num), dend, u)
+            assert np.array_equal(_filter_columns(Ad, Bd, C, D, u), want)
+        assert np.array_equal(fast_regressor(den, u, DT), regressor(A, C, u, DT))
