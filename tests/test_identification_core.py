@@ -149,10 +149,18 @@ POLE_TOL = {
 }
 
 
+#: noise seeds: 0 in the fast suite (every plant at both SNRs), 4 and 5 ``slow`` (the slow
+#: suite keeps them beside seed 0 since the tolerances were set over seeds 0-7)
+SEEDS = (0, pytest.param(4, marks=pytest.mark.slow), pytest.param(5, marks=pytest.mark.slow))
+
+
 @pytest.mark.parametrize("name", list(PLANTS))
 @pytest.mark.parametrize(("snr_db", "target"), [(20.0, 97.0), (10.0, 90.0)])
-@pytest.mark.parametrize("seed", [0, 4, 5])
+@pytest.mark.parametrize("seed", SEEDS)
 def test_identify_recovers_known_ni_plants_from_noisy_data(name, snr_db, target, seed):
+    """Both plants at both SNRs: order, NI, fit against the truth and the poles within the
+    tolerances measured over seeds 0-7; the fast suite flies seed 0 of each, the slow one
+    adds seeds 4 and 5."""
     g, poles = PLANTS[name]
     clean, y = _noisy(g, snr_db, seed=seed)
     # at 10 dB the automatic order is not reliable (docs/identification.md): give it, as the
