@@ -245,13 +245,16 @@ def fast_regressor(den: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
     return _filter_columns(Ad, Bd, C, np.zeros(n), np.asarray(u, dtype=float).reshape(-1))
 
 
-def free_basis(den: np.ndarray, n_samples: int, dt_s: float) -> np.ndarray:
+def free_basis(den: np.ndarray, n_samples: int, dt_s: float, roots=None) -> np.ndarray:
     """A basis (N, n) of the sampled free responses of ``1 / den`` (any initial state): the
     impulse response h of the ZOH-discretized denominator, shifted, ``h[i + j]``, j = 1..n
-    (each solves the homogeneous recursion for every i >= 0), columns scaled to unit norm."""
+    (each solves the homogeneous recursion for every i >= 0), columns scaled to unit norm.
+    ``roots``: ``np.roots(den)`` if the caller has them."""
     from scipy.signal import lfilter
 
-    z = np.exp(np.roots(np.asarray(den, dtype=float)) * dt_s)
+    if roots is None:
+        roots = np.roots(np.asarray(den, dtype=float))
+    z = np.exp(roots * dt_s)
     dend = np.real(np.poly(z))
     n = dend.size - 1
     imp = np.zeros(n_samples + n)
@@ -261,14 +264,15 @@ def free_basis(den: np.ndarray, n_samples: int, dt_s: float) -> np.ndarray:
     return out / np.maximum(np.linalg.norm(out, axis=0), 1e-300)
 
 
-def ni_rows(den: np.ndarray, n_freq: int = 120) -> np.ndarray:
+def ni_rows(den: np.ndarray, n_freq: int = 120, roots=None) -> np.ndarray:
     """Linear NI conditions on the numerator for a fixed denominator: ``G b <= 0`` (rows
     ``Im[s^(n-1-i) den(-s)] / w`` at ``s = jw``, normalized), so that ``Im g(jw) <= 0`` on a
     logarithmic grid around the poles. A grid, not a certificate: the refinement uses it to
-    keep its poles where the NI-constrained B fits well; the final B is the exact SDP."""
+    keep its poles where the NI-constrained B fits well; the final B is the exact SDP.
+    ``roots``: ``np.roots(den)`` if the caller has them."""
     den = np.asarray(den, dtype=float)
     n = den.size - 1
-    mag = np.abs(np.roots(den))
+    mag = np.abs(np.roots(den) if roots is None else roots)
     w = np.geomspace(max(mag.min(), 1e-6) / 100.0, max(mag.max(), 1e-6) * 100.0, n_freq)
     s = 1j * w
     dconj = np.polyval(den, -s)
@@ -326,12 +330,13 @@ def refine_output_error(
 
     def resid(theta):
         den = np.concatenate([[1.0], theta])
-        if np.any(np.roots(den).real >= 0):  # outside the stable region: a wall, not a NaN
+        roots = np.roots(den)  # once for the stability test, the free basis and the NI grid
+        if np.any(roots.real >= 0):  # outside the stable region: a wall, not a NaN
             return wall
         Phi = fast_regressor(den, u, dt_s)[r]
         cols = [ones]
         if initial_state:
-            cols.append(free_basis(den, y.size, dt_s))
+            cols.append(free_basis(den, y.size, dt_s, roots))
         Psi = np.hstack(cols)[r]
         if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(Psi))):
             return wall
@@ -342,7 +347,7 @@ def refine_output_error(
         Q, R = np.linalg.qr(Pp, mode="reduced")
         if np.min(np.abs(np.diag(R))) < 1e-12 * np.max(np.abs(np.diag(R))):
             return wall
-        b = least_squares_inequality(R, Q.T @ yp, ni_rows(den))
+        b = least_squares_inequality(R, Q.T @ yp, ni_rows(den, roots=roots))
         return yp - Pp @ b
 
     sol = least_squares(resid, den0[1:], method="lm", max_nfev=60)
