@@ -38,7 +38,7 @@ from identification.ni_fit import (
     regressor,
     stabilize,
 )
-from identification.subspace import IdentificationError, laguerre_subspace
+from identification.subspace import IdentificationError, observability_svd, subspace_from_svd
 
 INITIAL_CONDITIONS = ("estimate", "lead-in")
 
@@ -225,6 +225,7 @@ class _Problem:
     def __init__(self, du, dy, dt, pole, initial_state: bool, form: str, ni: bool):
         self.du, self.dy, self.dt, self.pole = du, dy, dt, pole
         self.initial_state, self.form, self.ni = initial_state, form, ni
+        self._svds: dict = {}  # (pole, rows) -> the subspace SVD, the same for every order
 
     def nuisance(self, A, C) -> np.ndarray:
         """Psi: initial state and offset (estimated), nothing (from rest after a lead-in)."""
@@ -297,16 +298,26 @@ class _Problem:
         return sub, self.fit_b(A, C, rows, final=final)
 
     def _subspace_at(self, pole, order, rows):
-        return laguerre_subspace(
-            self.du,
-            self.dy,
-            self.dt,
-            pole,
-            order,
-            form=self.form,
-            initial_state=self.initial_state,
-            columns=rows,
-        )
+        """:func:`identification.subspace.laguerre_subspace` of the record at ``pole`` on
+        ``rows``; its data matrices and their SVD computed once for all the orders tried."""
+        key = (pole, None if rows is None else np.packbits(rows).tobytes())
+        if key not in self._svds:
+            try:
+                self._svds[key] = observability_svd(
+                    self.du,
+                    self.dy,
+                    self.dt,
+                    pole,
+                    form=self.form,
+                    initial_state=self.initial_state,
+                    columns=rows,
+                )
+            except IdentificationError as exc:
+                self._svds[key] = exc
+        svd = self._svds[key]
+        if isinstance(svd, IdentificationError):
+            raise svd
+        return subspace_from_svd(svd, pole, order)
 
 
 def _holdout_fits(prob: _Problem, order: int, est_rows, val_rows, refine: bool):

@@ -110,8 +110,38 @@ def laguerre_subspace(
     observability estimate alone (its part beyond the window is in the column space of the
     observability matrix anyway). ``columns``: a boolean mask of the samples whose filtered
     values form the data matrices (the filters run over all of them), to hold some out.
-    Kept in one piece: the algorithm's equations one after another, on the same matrices.
+
+    Two steps: :func:`observability_svd` (the data matrices and their SVD, which does not
+    depend on the order: a caller that tries several orders on the same data computes it
+    once) and :func:`subspace_from_svd` (the order, At, then A and C).
     """
+    svd = observability_svd(u, y, dt_s, pole, rows, instruments, form, initial_state, columns)
+    return subspace_from_svd(svd, pole, order, rows, max_order)
+
+
+@dataclass(frozen=True)
+class ObservabilitySvd:
+    """``Ul`` (rows, rows) and ``sv`` (rows,): the SVD of ``Y P_U^perp Z^T / N``, whose column
+    space is the extended observability matrix's."""
+
+    Ul: np.ndarray
+    sv: np.ndarray
+
+
+def observability_svd(
+    u: np.ndarray,
+    y: np.ndarray,
+    dt_s: float,
+    pole: float,
+    rows: int = 12,
+    instruments: int = 12,
+    form: str = "po-moesp",
+    initial_state: bool = False,
+    columns=None,
+) -> ObservabilitySvd:
+    """The first step of :func:`laguerre_subspace` (same arguments): the checks, the filtered
+    data matrices, the projection and the SVD. Kept in one piece: the algorithm's equations one
+    after another, on the same matrices."""
     if form not in ("po-moesp", "eiv"):
         raise IdentificationError(f"subspace form {form!r}: po-moesp or eiv")
     u = np.asarray(u, dtype=float).reshape(-1)
@@ -161,6 +191,15 @@ def laguerre_subspace(
     Zp = Z - (Z @ Qu) @ Qu.T
     cross = Yp @ Zp.T / Y.shape[1]
     Ul, sv, _ = np.linalg.svd(cross)
+    return ObservabilitySvd(Ul, sv)
+
+
+def subspace_from_svd(
+    svd: ObservabilitySvd, pole: float, order: int | None, rows: int = 12, max_order: int = 6
+) -> SubspaceResult:
+    """The second step of :func:`laguerre_subspace`: the order (given, or by
+    :func:`choose_order`), At by shift invariance, then A and C in continuous time."""
+    Ul, sv = svd.Ul, svd.sv
     n = order if order is not None else choose_order(sv, max_order)
     if not 1 <= n < rows:
         raise IdentificationError(f"model order {n} must be between 1 and {rows - 1}")
