@@ -35,20 +35,41 @@ def up_cmd(*args: str) -> list[str]:
     return [*tiltswarm_cmd(), "up", *args, "--clock", "lockstep"]
 
 
+def up_start(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, Path]:
+    """Start ``tiltswarm up ARGS --clock lockstep`` with logs in ``tmp_path/logs`` and return
+    at once: (the process, ``tmp_path``), for :func:`up_wait`. Runs started together share
+    the machine; lockstep flights are the same whatever the load."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.Popen(
+        [
+            *up_cmd(*args),
+            *("--log", str(tmp_path / "logs"), "--summary-json", str(tmp_path / "summary.json")),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    return proc, tmp_path
+
+
+def up_wait(started: tuple[subprocess.Popen, Path]) -> tuple[dict, Path, str]:
+    """The end of a run :func:`up_start` began: as :func:`up_out`."""
+    proc, tmp_path = started
+    try:
+        out, err = proc.communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        raise
+    assert proc.returncode == 0, out[-3000:] + err[-3000:]
+    (tmp_path / "stdout.txt").write_text(out)  # what a pipe gets (tests read it)
+    return json.loads((tmp_path / "summary.json").read_text()), tmp_path / "logs", out
+
+
 def up_out(tmp_path: Path, *args: str) -> tuple[dict, Path, str]:
     """``tiltswarm up ARGS --clock lockstep`` with logs in ``tmp_path/logs``: (the summary JSON,
     the log folder, what it printed). Fails the test if ``up`` fails."""
-    log = tmp_path / "logs"
-    summary = tmp_path / "summary.json"
-    r = subprocess.run(
-        [*up_cmd(*args), "--log", str(log), "--summary-json", str(summary)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    (tmp_path / "stdout.txt").write_text(r.stdout)  # what a pipe gets (tests read it)
-    return json.loads(summary.read_text()), log, r.stdout
+    return up_wait(up_start(tmp_path, *args))
 
 
 def up_run(tmp_path: Path, *mission: str) -> tuple[dict, Path]:

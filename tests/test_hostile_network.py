@@ -13,7 +13,7 @@ import pytest
 
 from ground_station.mission import default_mission, load_mission
 from ground_station.view.report import build_report, read_logs
-from tests.conftest import phase, settled, up_out
+from tests.conftest import phase, settled, up_out, up_start, up_wait
 from tiltswarm.flightlog import log_difference, read_flight_log
 
 pytestmark = pytest.mark.slow
@@ -237,8 +237,11 @@ def test_impaired_lockstep_runs_are_identical(tmp_path):
     """Seeded impairment under the lockstep clock: two runs of the same mission and seed give
     the same flight, message for message, and the same fate to every message of every link:
     the same logs, byte for byte (bench/lockstep_stress.py repeats it under CPU load). Only
-    the summary's wall-clock figures may differ: it is compared on the flight's content."""
-    runs = [up(tmp_path / f"run{k}", str(MISSIONS / "short_impaired.toml")) for k in (0, 1)]
+    the summary's wall-clock figures may differ: it is compared on the flight's content. The
+    two runs fly at the same time, each under the other's load."""
+    mission = str(MISSIONS / "short_impaired.toml")
+    started = [up_start(tmp_path / f"run{k}", mission, "--no-figures") for k in (0, 1)]
+    runs = [up_wait(s) for s in started]
     (s0, log0, _), (s1, log1, _) = runs
     assert s0["phases"] == s1["phases"] and s0["losses"] == s1["losses"] == []
     l0, l1 = (intact(s, lg) for s, lg, _ in runs)
