@@ -136,8 +136,11 @@ def test_a_packed_vehicle_that_fails_does_not_take_its_neighbours_down(tmp_path)
 
         st = links[2].wait_for("its EMERGENCY text", failed, timeout_s=30)
         assert st.latest["HEARTBEAT"].system_status == mav.MAV_STATE_EMERGENCY
-        said = "".join(t for _, t in st.texts)  # STATUSTEXT carries 50 characters a message
-        assert "InjectedSoftwareError: injected software fault at 1 s" in said, said
+        # STATUSTEXT carries 50 characters a message: the reason's rest comes in the next ones
+        reason = "InjectedSoftwareError: injected software fault at 1 s"
+        links[2].wait_for(
+            "the reason, whole", lambda st: reason in "".join(t for _, t in st.texts), timeout_s=5
+        )
         wait_until(
             "vehicle 2's log closed", lambda: read_flight_log(log / "vehicle2.mcap").complete
         )
