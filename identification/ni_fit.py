@@ -51,13 +51,25 @@ def regressor(A: np.ndarray, C: np.ndarray, u: np.ndarray, dt_s: float) -> np.nd
 def _filter_columns(Ad, Bd, C, D, u) -> np.ndarray:
     """(N, m): column j the output of the discrete system ``(Ad, Bd[:, j], C, D[j])`` for the
     input ``u`` from rest, by ``lfilter`` on its transfer function."""
-    from scipy.signal import lfilter, ss2tf
+    from scipy.signal import lfilter
 
+    den, nums = _column_tfs(Ad, Bd, C, D)
     out = np.empty((u.size, Bd.shape[1]))
-    for j in range(Bd.shape[1]):
-        num, den = ss2tf(Ad, Bd[:, j : j + 1], C, np.array([[D[j]]]))
-        out[:, j] = lfilter(np.ravel(num), den, u)
+    for j, num in enumerate(nums):
+        out[:, j] = lfilter(num, den, u)
     return out
+
+
+def _column_tfs(Ad, Bd, C, D) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The shared denominator and the numerator of each column j of ``(Ad, Bd[:, j], C,
+    D[j])``, as scipy's ``ss2tf`` computes them column by column (``poly(Ad)``, ``poly(Ad -
+    Bd_j C) + (D_j - 1) poly(Ad)``: the same numbers) with the denominator's eigenvalues
+    computed once and without its input checks: the output-error refinement calls this for
+    every trial denominator."""
+    den = np.poly(Ad)
+    return den, [
+        np.poly(Ad - Bd[:, j : j + 1] @ C) + (D[j] - 1.0) * den for j in range(Bd.shape[1])
+    ]
 
 
 def free_response(A: np.ndarray, C: np.ndarray, n_samples: int, dt_s: float) -> np.ndarray:
@@ -227,26 +239,22 @@ def fast_regressor(den: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
     """:func:`regressor` of :func:`observable_form` ``(den)``: column i is the ZOH response of
     ``s^(n-1-i) / den(s)``, by one exact discretization and a recursive filter per column
     (fast)."""
-    from scipy.signal import lfilter, ss2tf
-
     A, C = observable_form(den)
     n = A.shape[0]
     Ad, Bd = discretize(A, np.eye(n), dt_s)
-    u = np.asarray(u, dtype=float).reshape(-1)
-    out = np.empty((u.size, n))
-    for i in range(n):
-        numd, dend = ss2tf(Ad, Bd[:, i : i + 1], C, np.zeros((1, 1)))
-        out[:, i] = lfilter(np.ravel(numd), dend, u)
-    return out
+    return _filter_columns(Ad, Bd, C, np.zeros(n), np.asarray(u, dtype=float).reshape(-1))
 
 
-def free_basis(den: np.ndarray, n_samples: int, dt_s: float) -> np.ndarray:
+def free_basis(den: np.ndarray, n_samples: int, dt_s: float, roots=None) -> np.ndarray:
     """A basis (N, n) of the sampled free responses of ``1 / den`` (any initial state): the
     impulse response h of the ZOH-discretized denominator, shifted, ``h[i + j]``, j = 1..n
-    (each solves the homogeneous recursion for every i >= 0), columns scaled to unit norm."""
+    (each solves the homogeneous recursion for every i >= 0), columns scaled to unit norm.
+    ``roots``: ``np.roots(den)`` if the caller has them."""
     from scipy.signal import lfilter
 
-    z = np.exp(np.roots(np.asarray(den, dtype=float)) * dt_s)
+    if roots is None:
+        roots = np.roots(np.asarray(den, dtype=float))
+    z = np.exp(roots * dt_s)
     dend = np.real(np.poly(z))
     n = dend.size - 1
     imp = np.zeros(n_samples + n)
@@ -256,14 +264,15 @@ def free_basis(den: np.ndarray, n_samples: int, dt_s: float) -> np.ndarray:
     return out / np.maximum(np.linalg.norm(out, axis=0), 1e-300)
 
 
-def ni_rows(den: np.ndarray, n_freq: int = 120) -> np.ndarray:
+def ni_rows(den: np.ndarray, n_freq: int = 120, roots=None) -> np.ndarray:
     """Linear NI conditions on the numerator for a fixed denominator: ``G b <= 0`` (rows
     ``Im[s^(n-1-i) den(-s)] / w`` at ``s = jw``, normalized), so that ``Im g(jw) <= 0`` on a
     logarithmic grid around the poles. A grid, not a certificate: the refinement uses it to
-    keep its poles where the NI-constrained B fits well; the final B is the exact SDP."""
+    keep its poles where the NI-constrained B fits well; the final B is the exact SDP.
+    ``roots``: ``np.roots(den)`` if the caller has them."""
     den = np.asarray(den, dtype=float)
     n = den.size - 1
-    mag = np.abs(np.roots(den))
+    mag = np.abs(np.roots(den) if roots is None else roots)
     w = np.geomspace(max(mag.min(), 1e-6) / 100.0, max(mag.max(), 1e-6) * 100.0, n_freq)
     s = 1j * w
     dconj = np.polyval(den, -s)
@@ -321,12 +330,13 @@ def refine_output_error(
 
     def resid(theta):
         den = np.concatenate([[1.0], theta])
-        if np.any(np.roots(den).real >= 0):  # outside the stable region: a wall, not a NaN
+        roots = np.roots(den)  # once for the stability test, the free basis and the NI grid
+        if np.any(roots.real >= 0):  # outside the stable region: a wall, not a NaN
             return wall
         Phi = fast_regressor(den, u, dt_s)[r]
         cols = [ones]
         if initial_state:
-            cols.append(free_basis(den, y.size, dt_s))
+            cols.append(free_basis(den, y.size, dt_s, roots))
         Psi = np.hstack(cols)[r]
         if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(Psi))):
             return wall
@@ -337,7 +347,7 @@ def refine_output_error(
         Q, R = np.linalg.qr(Pp, mode="reduced")
         if np.min(np.abs(np.diag(R))) < 1e-12 * np.max(np.abs(np.diag(R))):
             return wall
-        b = least_squares_inequality(R, Q.T @ yp, ni_rows(den))
+        b = least_squares_inequality(R, Q.T @ yp, ni_rows(den, roots=roots))
         return yp - Pp @ b
 
     sol = least_squares(resid, den0[1:], method="lm", max_nfev=60)

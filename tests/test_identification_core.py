@@ -149,10 +149,18 @@ POLE_TOL = {
 }
 
 
+#: noise seeds: 0 in the fast suite (every plant at both SNRs), 4 and 5 ``slow`` (the slow
+#: suite keeps them beside seed 0 since the tolerances were set over seeds 0-7)
+SEEDS = (0, pytest.param(4, marks=pytest.mark.slow), pytest.param(5, marks=pytest.mark.slow))
+
+
 @pytest.mark.parametrize("name", list(PLANTS))
 @pytest.mark.parametrize(("snr_db", "target"), [(20.0, 97.0), (10.0, 90.0)])
-@pytest.mark.parametrize("seed", [0, 4, 5])
+@pytest.mark.parametrize("seed", SEEDS)
 def test_identify_recovers_known_ni_plants_from_noisy_data(name, snr_db, target, seed):
+    """Both plants at both SNRs: order, NI, fit against the truth and the poles within the
+    tolerances measured over seeds 0-7; the fast suite flies seed 0 of each, the slow one
+    adds seeds 4 and 5."""
     g, poles = PLANTS[name]
     clean, y = _noisy(g, snr_db, seed=seed)
     # at 10 dB the automatic order is not reliable (docs/identification.md): give it, as the
@@ -237,3 +245,28 @@ def test_prbs_records_give_every_pole_within_5_percent(name, snr_db, target, see
     want = sorted(np.asarray(poles, dtype=complex), key=abs)
     for a, b in zip(got, want, strict=True):
         assert abs(a - b) <= 0.05 * abs(b), (got, want)
+
+
+def test_column_filters_are_scipys_ss2tf_column_by_column():
+    """``regressor`` and ``fast_regressor`` build each column's transfer function with the
+    shared denominator computed once (``ni_fit._column_tfs``): the same numbers, to the bit, as
+    ``scipy.signal.ss2tf`` column by column followed by ``lfilter``, which they did before."""
+    from scipy.signal import lfilter, ss2tf
+
+    from identification.ni_fit import _filter_columns, fast_regressor, observable_form
+    from tiltswarm.lti import discretize
+
+    rng = np.random.default_rng(11)
+    u = U_ID - 2.0
+    for n in (1, 2, 3):
+        den = np.real(np.poly(-rng.uniform(0.3, 6.0, n)))
+        A, C = observable_form(den)
+        for Bc, D in ((np.eye(n), np.zeros(n)), (None, C[0])):
+            Ad, Bd = discretize(A, np.eye(n) if Bc is not None else np.zeros((n, 1)), DT)
+            Bd = Bd if Bc is not None else Ad  # the free response's columns
+            want = np.empty((u.size, n))
+            for j in range(n):
+                num, dend = ss2tf(Ad, Bd[:, j : j + 1], C, np.array([[D[j]]]))
+                want[:, j] = lfilter(np.ravel(num), dend, u)
+            assert np.array_equal(_filter_columns(Ad, Bd, C, D, u), want)
+        assert np.array_equal(fast_regressor(den, u, DT), regressor(A, C, u, DT))
