@@ -98,6 +98,8 @@ def vehicle_args(mission: Mission, sysid: int) -> list[str]:
 #: and it did not read its sockets for 0.3-1.9 s at a time; at +10 it reads every 60 ms at
 #: worst and the vehicles fall behind their clock instead, which the station follows and
 #: reports (docs/performance.md). Where nothing overloads the machine it changes nothing.
+#: Not under lockstep: there the station waits for its vehicles anyway, and a vehicle process
+#: that flies several vehicles, niced, got a tenth of a core beside other busy processes.
 VEHICLE_NICE = 10
 
 
@@ -168,7 +170,8 @@ def _start_vehicles(
             stdin=subprocess.PIPE if len(ids) > 1 else subprocess.DEVNULL,
             env=env,
         )
-        lower_priority(proc.pid)
+        if not clock.startswith("lockstep"):  # under lockstep nothing is late: all go as one
+            lower_priority(proc.pid)
         for sysid in ids:
             procs[sysid] = _Vehicle(proc, out, ids)
     return procs, replace(mission, agents=tuple(agents))
