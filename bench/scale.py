@@ -114,7 +114,7 @@ TARGETS = {
     "gs_cpu_pct_per_agent": ("<=", 0.5, "% of a core per agent"),
     "setpoint_rate_worst_hz": (">=", 49.0, "Hz"),
     "setpoint_age_p99_max_ms": ("<=", 20.0, "ms"),
-    #: beyond REALTIME_PROCESSES agents the vehicles are packed: 30 ms (issue 25)
+    #: vehicles packed several a process: 30 ms (issue 25)
     "setpoint_age_p99_max_ms_packed": ("<=", 30.0, "ms"),
     "setpoint_age_p99_spread_ms": ("<=", 20.0, "ms"),
     "vehicle_cpu_pct": ("<=", 2.5, "% of a core"),
@@ -190,6 +190,8 @@ class _Watch:
     def say(self, text: str) -> None:
         pass
 
+    announce = say  # where a live view would be announced (none here)
+
     def close(self) -> None:
         if self.t0 is not None and self.t1 is None:
             self.t1 = self._now()
@@ -235,8 +237,11 @@ def setpoint_stats(log_dir: Path, sysids, skip_s: float = 1.0) -> dict:
     return {"rates": rates, "p99": p99s, "p50": p50s, "missing": missing}
 
 
-def realtime_run(n: int, flight_s: float) -> dict:
-    """Fly the ring mission of ``n`` agents in realtime, the station in this process."""
+def realtime_run(which, flight_s: float) -> dict:
+    """Fly the ring mission of ``n`` agents in realtime, the station in this process
+    (``which``: ``n``, or ``"n@k"`` for k vehicles a process; else ``up``'s default)."""
+    n_s, _, per = str(which).partition("@")
+    n = int(n_s)
     from ground_station.mission import parse_mission
     from ground_station.runtime.up import up
 
@@ -248,15 +253,24 @@ def realtime_run(n: int, flight_s: float) -> dict:
         try:
             with contextlib.redirect_stdout(io.StringIO()):
                 res = up(
-                    mission, "realtime", Path(tmp), seed=0, echo=lambda s: None, progress=watch
+                    mission,
+                    "realtime",
+                    Path(tmp),
+                    seed=0,
+                    echo=lambda s: None,
+                    progress=watch,
+                    vehicles_per_process=int(per) if per else None,
                 )
             completed, failure = bool(res.summary.get("completed")), res.summary.get("failure")
             log_dir = res.log_dir
         except Exception as exc:  # the figures say why
             completed, failure, log_dir = False, f"{type(exc).__name__}: {exc}", Path(tmp)
         sp = setpoint_stats(log_dir, mission.sysids)
+    from ground_station.runtime.up import default_vehicles_per_process
+
     out = {
         "agents": n,
+        "vehicles_per_process": int(per) if per else default_vehicles_per_process(n, "realtime")[0],
         "completed": completed,
         "failure": failure or None,
         "wall_s": round(time.monotonic() - t_start, 1),
@@ -293,8 +307,10 @@ def realtime_run(n: int, flight_s: float) -> dict:
 
 def part_gs(counts, flight_s, ref, cache) -> dict:
     runs, figs = [], {}
-    for n in counts:
-        r = cache.get(n) or cache.setdefault(n, realtime_run(n, flight_s))
+    for which in counts:
+        r = cache.get(which) or cache.setdefault(which, realtime_run(which, flight_s))
+        agents, per = r["agents"], r["vehicles_per_process"]
+        n = f"{agents}_k{per}" if "@" in str(which) else agents
         runs.append(r)
         raw = r.get("gs_cpu_pct_per_agent")
         rates = r.get("setpoint_rate_hz", {})
@@ -313,7 +329,7 @@ def part_gs(counts, flight_s, ref, cache) -> dict:
             cpu,
             ref,
             {"per_python_loop_ms": _per_loop(cpu, ref)},
-            agents=n,
+            agents=agents,
             measured_pct_per_agent=raw,
             gs_cpu_pct_of_one_core=r.get("gs_cpu_pct_of_one_core"),
             setpoint_rate_median_hz=med,
@@ -323,7 +339,7 @@ def part_gs(counts, flight_s, ref, cache) -> dict:
             "setpoint_rate_worst_hz",
             worst,
             ref,
-            agents=n,
+            agents=agents,
             why=None if worst is not None else (r.get("failure") or "no setpoint received"),
         )
         print(f"  gs N={n}: {json.dumps({k: v for k, v in r.items() if k != 'failure'})}")
@@ -333,30 +349,30 @@ def part_gs(counts, flight_s, ref, cache) -> dict:
 def part_realtime(counts, flight_s, ref, cache) -> dict:
     runs, figs = [], {}
     rtt_ms = ref["udp_rtt_us"] / 1e3
-    for n in counts:
-        shared = n in cache
-        r = cache.get(n) or cache.setdefault(n, realtime_run(n, flight_s))
+    for which in counts:
+        shared = which in cache
+        r = cache.get(which) or cache.setdefault(which, realtime_run(which, flight_s))
+        agents, per = r["agents"], r["vehicles_per_process"]
+        n = f"{agents}_k{per}" if "@" in str(which) else agents
         runs.append(r)
         age = r.get("setpoint_age_p99_ms", {})
         why = None if age else (r.get("failure") or "no setpoint received")
-        from ground_station.runtime.up import REALTIME_PROCESSES
-
         figs[f"setpoint_age_p99_max_ms_n{n}"] = figure(
-            "setpoint_age_p99_max_ms" + ("_packed" if n > REALTIME_PROCESSES else ""),
+            "setpoint_age_p99_max_ms" + ("_packed" if per > 1 else ""),
             age.get("max"),
             ref,
             {"in_udp_rtts": age.get("max") and age["max"] / rtt_ms},
-            agents=n,
+            agents=agents,
             median_p99_ms=age.get("median"),
             min_p99_ms=age.get("min"),
             why=why,
         )
         figs[f"setpoint_age_p99_spread_ms_n{n}"] = figure(
-            "setpoint_age_p99_spread_ms", age.get("spread"), ref, agents=n, why=why
+            "setpoint_age_p99_spread_ms", age.get("spread"), ref, agents=agents, why=why
         )
         worst = r.get("setpoint_rate_hz", {}).get("worst")
         figs[f"setpoint_rate_worst_hz_n{n}"] = figure(
-            "setpoint_rate_worst_hz", worst, ref, agents=n, why=why
+            "setpoint_rate_worst_hz", worst, ref, agents=agents, why=why
         )
         if shared:
             print(f"  realtime N={n}: the run of part gs")

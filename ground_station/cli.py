@@ -723,7 +723,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         metavar="K",
         help="vehicles one tiltswarm sitl process flies (default: under lockstep one process a "
-        "core; in real time a process each up to 30 vehicles, packed beyond); each is to the "
+        "core; in real time at most two vehicle processes a core); each is to the "
         "outside what a vehicle alone in its process is",
     )
     _quiet_arg(upp)

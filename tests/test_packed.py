@@ -172,5 +172,6 @@ def test_a_process_that_cannot_keep_up_is_warned_before_it_starts():
 def test_default_packing():
     assert default_vehicles_per_process(6, "lockstep", cores=2)[0] == 3
     assert default_vehicles_per_process(100, "lockstep", cores=2)[0] == 50
-    assert default_vehicles_per_process(30, "realtime", cores=2)[0] == 1
-    assert default_vehicles_per_process(100, "realtime", cores=2)[0] == 4
+    assert default_vehicles_per_process(3, "realtime", cores=2)[0] == 1
+    assert default_vehicles_per_process(30, "realtime", cores=2)[0] == 8
+    assert default_vehicles_per_process(100, "realtime", cores=2)[0] == 25

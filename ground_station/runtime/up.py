@@ -369,10 +369,12 @@ class _Processes:
         return out
 
 
-#: In real time ``up`` gives each vehicle a process of its own up to this many vehicles, and
-#: packs beyond (30 processes, one vehicle each, hold every agent's setpoint age within 20 ms
-#: on the project's 2-core machine: docs/performance.md).
-REALTIME_PROCESSES = 30
+#: In real time ``up`` starts at most this many vehicle processes a core and packs the swarm
+#: into them: a vehicle process pays about 1.5 s of CPU to start (numba and the compiled
+#: kernels), so 30 processes of one vehicle took 23 s from launch to the last first HEARTBEAT
+#: and 4 processes of 8 took 3.1 s (100 vehicles in 4: 3.3 s); packed vehicles also share
+#: their process's wake-ups (docs/performance.md).
+REALTIME_PROCESSES_PER_CORE = 2
 #: Under lockstep, vehicle processes a core: the vehicles of a step fly in parallel, one
 #: process a core keeps every core busy, more only adds start-up and wake-ups.
 LOCKSTEP_PROCESSES_PER_CORE = 1
@@ -385,14 +387,13 @@ def default_vehicles_per_process(
     from ground_station.runtime.capacity import available_cores
 
     cores = available_cores() if cores is None else cores
-    if clock_kind == "lockstep":
-        procs = max(1, cores * LOCKSTEP_PROCESSES_PER_CORE)
-        per = math.ceil(n_agents / procs)
-        return per, f"lockstep: {procs} vehicle processes for {cores} cores"
-    if n_agents <= REALTIME_PROCESSES:
-        return 1, f"real time: a process each up to {REALTIME_PROCESSES} vehicles"
-    per = math.ceil(n_agents / REALTIME_PROCESSES)
-    return per, f"real time: at most {REALTIME_PROCESSES} vehicle processes"
+    lockstep = clock_kind == "lockstep"
+    procs = max(
+        1, cores * (LOCKSTEP_PROCESSES_PER_CORE if lockstep else REALTIME_PROCESSES_PER_CORE)
+    )
+    per = math.ceil(n_agents / procs)
+    what = "lockstep" if lockstep else "real time"
+    return per, f"{what}: at most {procs} vehicle processes for {cores} cores"
 
 
 def packing(n_agents: int, clock_kind: str, asked: int | None, say=print, warming=None) -> int:
