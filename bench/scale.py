@@ -975,10 +975,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"part {part} {counts if counts else ''} ...", flush=True)
         t0, others = time.monotonic(), OthersCpu()
         if part == "gs":
-            res = part_gs([int(c) for c in counts if c != "builtin"], flight, ref, cache)
+            res = part_gs([c for c in counts if "builtin" not in str(c)], flight, ref, cache)
             p = {"counts": counts, "flight_s": flight}
         elif part == "realtime":
-            res = part_realtime([int(c) for c in counts if c != "builtin"], flight, ref, cache)
+            runs = [c for c in counts if "builtin" not in str(c)]
+            res = part_realtime(runs, flight, ref, cache)
             p = {"counts": counts, "flight_s": flight}
         elif part == "vehicle":
             res = part_vehicle(window, ref)
@@ -987,7 +988,7 @@ def main(argv: list[str] | None = None) -> int:
             res = part_lockstep(counts, ls_flight, args.limit, ref)
             p = {"counts": counts, "flight_s": ls_flight, "limit_s": args.limit}
         else:
-            res = part_launch([int(c) for c in counts if c != "builtin"], ref)
+            res = part_launch([int(c) for c in counts if isinstance(c, int)], ref)
             p = {"counts": counts}
         p["quick"] = args.quick
         res["utc"] = utc()

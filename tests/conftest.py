@@ -16,6 +16,15 @@ from sitl.params import noiseless_sensor_params
 from sitl.vehicle import VehicleSim
 
 
+def pytest_sessionstart(session) -> None:
+    """The flight kernels compiled (a clean clone's first run: 15-40 s) or loaded once, before
+    any test starts a vehicle process: a test's deadline is for what it checks, not for the
+    compiler (``python -m sitl.warm``, as ``tiltswarm up`` does it)."""
+    import sys
+
+    subprocess.run([sys.executable, "-m", "sitl.warm"], check=False)
+
+
 @pytest.fixture
 def hovering():
     """A noiseless vehicle in trimmed hover at 2 m altitude, as a factory of fresh sims."""
