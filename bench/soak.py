@@ -442,7 +442,8 @@ def run(args, faults: list[Fault], duration: float, log: Path, tmp: Path) -> int
     mission = tmp / "soak.toml"
     mission.write_text(tomli_w.dumps(mission_doc(args.agents, duration - 10.0, faults)))
     summary_path = tmp / "summary.json"
-    argv = [*tiltswarm_argv(), "up", str(mission), "--log", str(log)]
+    # one vehicle a process: a SIGSTOP or a kill of the soak is one vehicle's
+    argv = [*tiltswarm_argv(), "up", str(mission), "--log", str(log), "--vehicles-per-process", "1"]
     argv += ["--summary-json", str(summary_path), "--no-figures"]
     t_start = time.monotonic()
     up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
