@@ -31,7 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench._common import machine_reference, write_result
+from bench._common import machine_reference, proc_tree, write_result
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 #: Innermost frames that wait, or send and are preempted by the receiver they wake.
@@ -83,32 +83,13 @@ STATION_PARTS = [
 ]
 
 
-def _tree(pid: int) -> list[int]:
-    children: dict[int, list[int]] = {}
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                with open(f"/proc/{d}/stat") as f:
-                    children.setdefault(int(f.read().rsplit(")", 1)[1].split()[1]), []).append(
-                        int(d)
-                    )
-            except (OSError, ValueError, IndexError):
-                pass
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        out.append(p)
-        todo.extend(children.get(p, ()))
-    return out
-
-
 def run(argv: list[str]) -> tuple[float, dict]:
     """Run ``argv``; (wall s, {pid: (cmdline, user s, system s)}) of it and its descendants."""
     t0 = time.monotonic()
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL)
     seen: dict[int, tuple[str, float, float]] = {}
     while proc.poll() is None:
-        for pid in _tree(proc.pid):
+        for pid in proc_tree(proc.pid):
             try:
                 with open(f"/proc/{pid}/stat") as f:
                     fl = f.read().rsplit(")", 1)[1].split()
